@@ -1,0 +1,88 @@
+"""Shared benchmark plumbing: timing on device, result tables with date / device / commit."""
+
+from __future__ import annotations
+
+import datetime
+import os
+import subprocess
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def device_name() -> str:
+    d = jax.devices()[0]
+    kind = getattr(d, "device_kind", d.platform)
+    return f"{d.platform}:{kind} x{jax.device_count()} (jax {jax.__version__})"
+
+
+def commit() -> str:
+    env = os.environ.get("JAXMOTION_COMMIT")
+    if env:
+        return env
+    try:
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                             cwd=Path(__file__).resolve().parent, timeout=10)
+        sha = out.stdout.strip() or "unknown"
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, cwd=Path(__file__).resolve().parent,
+                               timeout=10).stdout.strip()
+        return sha + ("+dirty" if dirty else "")
+    except Exception:  # no git on the device copy
+        return "unknown"
+
+
+def block(x):
+    return jax.tree_util.tree_map(lambda a: a.block_until_ready() if hasattr(a, "block_until_ready") else a, x)
+
+
+def time_fn(fn, *args, warmup: int = 3, repeat: int = 20, min_time: float = 0.2) -> dict:
+    """Median / p10 / p90 wall time (s) of `fn(*args)` with results blocked; compiles in warm-up."""
+    for _ in range(warmup):
+        block(fn(*args))
+    times = []
+    t_start = time.perf_counter()
+    while len(times) < repeat or (time.perf_counter() - t_start < min_time and len(times) < 10 * repeat):
+        t0 = time.perf_counter()
+        block(fn(*args))
+        times.append(time.perf_counter() - t0)
+    t = np.array(times)
+    return {"median": float(np.median(t)), "p10": float(np.percentile(t, 10)),
+            "p90": float(np.percentile(t, 90)), "n": len(t)}
+
+
+def write_table(name: str, title: str, header: list[str], rows: list[list], notes: str = "",
+                extra_sections: str = "") -> Path:
+    """Write bench/results/<name>.md with date, device, commit, and a markdown table."""
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    lines = [f"# {title}", "",
+             f"- date: {datetime.datetime.now(datetime.timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}",
+             f"- device: {device_name()}",
+             f"- commit: {commit()}", ""]
+    if notes:
+        lines += [notes, ""]
+    lines.append("| " + " | ".join(header) + " |")
+    lines.append("|" + "---|" * len(header))
+    for r in rows:
+        lines.append("| " + " | ".join(_fmt(v) for v in r) + " |")
+    if extra_sections:
+        lines += ["", extra_sections]
+    path = RESULTS / f"{name}.md"
+    path.write_text("\n".join(lines) + "\n")
+    out = os.environ.get("OUT")
+    if out:  # the device run brings $OUT back
+        Path(out, f"{name}.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return path
+
+
+def _fmt(v) -> str:
+    if isinstance(v, float):
+        if v == 0 or 1e-3 <= abs(v) < 1e5:
+            return f"{v:.4g}"
+        return f"{v:.3e}"
+    return str(v)
