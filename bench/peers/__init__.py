@@ -1,0 +1,5 @@
+"""Side-by-side baselines for the benchmarks, each import-guarded (`AVAILABLE`).
+
+- `ompl_rrtconnect`: OMPL 2.0.1 RRTConnect + path simplification on the CPU, with jaxmotion's
+  collision check as state and motion validator (peer of bench/graph.py).
+"""

@@ -1,0 +1,349 @@
+"""Collision costs and queries over robot spheres: world (discrete and swept) and self collision.
+
+Pure functions with leading batch axes `...` (seeds x timesteps x spheres). Spheres are
+`(..., S, 4)` rows [x, y, z, r] in the robot base frame (= world frame); a sphere with r <= 0 is
+disabled, as in cuRobo's kernels (`if (sphere_cache.w <= 0.0)` -> zero cost). These are the
+plain-jnp references; the Pallas kernels in jaxmotion_kernels/ compute the same functions.
+
+Obstacles are stacked along one axis of length N = sum of the capacities, in
+`jaxmotion.world.PRIMITIVE_TYPES` order (cuboids, cylinders, capsules, spheres); masked slots read
+`FAR_DISTANCE`, so they never contribute.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxmotion.geometry import sdf as _sdf
+from jaxmotion.world.world import FAR_DISTANCE, PRIMITIVE_TYPES, World
+
+DEFAULT_ACTIVATION_DISTANCE = 0.025  # cuRobo's gradient_trajopt.yml / particle configs: 2.5 cm
+DEFAULT_SWEEP_STEPS = 4  # cuRobo's gradient_trajopt.yml `sweep_steps: 4`
+
+_SDF = {
+    "cuboid": (_sdf.box_sdf, _sdf.box_sdf_and_grad),
+    "cylinder": (_sdf.cylinder_sdf, _sdf.cylinder_sdf_and_grad),
+    "capsule": (_sdf.capsule_sdf, _sdf.capsule_sdf_and_grad),
+    "sphere": (_sdf.sphere_sdf, _sdf.sphere_sdf_and_grad),
+}
+
+
+def sdf_params(world: World, kind: str) -> tuple[jax.Array, ...]:
+    """The size arguments of the component SDF of `kind`, each (N_kind,): half extents / radius,
+    half height / radius, half length / radius."""
+    if kind == "cuboid":
+        h = 0.5 * world.cuboid_dims
+        return h[..., 0], h[..., 1], h[..., 2]
+    if kind == "cylinder":
+        return world.cylinder_radius, 0.5 * world.cylinder_height
+    if kind == "capsule":
+        return world.capsule_radius, 0.5 * world.capsule_length
+    if kind == "sphere":
+        return (world.sphere_radius,)
+    raise KeyError(kind)
+
+
+def _to_local(R, t, x, y, z):
+    """Elementwise R @ [x, y, z] + t; R (n, 3, 3), t (n, 3), x/y/z broadcast against (n,)."""
+    lx = R[:, 0, 0] * x + R[:, 0, 1] * y + R[:, 0, 2] * z + t[:, 0]
+    ly = R[:, 1, 0] * x + R[:, 1, 1] * y + R[:, 1, 2] * z + t[:, 1]
+    lz = R[:, 2, 0] * x + R[:, 2, 1] * y + R[:, 2, 2] * z + t[:, 2]
+    return lx, ly, lz
+
+
+def _per_type_points(world: World, points, paired: bool, frames=None):
+    """Yield (kind, R, t, mask, x, y, z) with x/y/z broadcastable to (..., N_kind)."""
+    frames = world.local_transforms() if frames is None else frames
+    start = 0
+    for kind in PRIMITIVE_TYPES:
+        R, t = frames[kind]
+        n = R.shape[0]
+        if paired:
+            p = points[..., start:start + n, :]
+        else:
+            p = points[..., None, :]
+        start += n
+        yield kind, R, t, world.mask(kind), p[..., 0], p[..., 1], p[..., 2]
+
+
+def _check_points(world: World, points, paired: bool):
+    points = jnp.asarray(points)
+    if points.shape[-1:] != (3,):
+        raise ValueError(f"points must have shape (..., 3), got {points.shape}")
+    if paired:
+        n = sum(world.capacity.of(k) for k in PRIMITIVE_TYPES)
+        if points.ndim < 2 or points.shape[-2] != n:
+            raise ValueError(f"paired points must have shape (..., {n}, 3) for this world, got {points.shape}")
+    return points
+
+
+def obstacle_sdf(world: World, points, paired: bool = False, frames=None) -> jax.Array:
+    """Signed distance from points to every obstacle slot.
+
+    Args:
+        world: an unbatched World (vmap for batches of worlds).
+        points: (..., 3) world-frame points, or with `paired=True` (..., N, 3): one point per slot.
+    Returns:
+        (..., N) distances, negative inside; masked slots give FAR_DISTANCE.
+    `frames` optionally passes `world.local_transforms()` computed once by the caller.
+    """
+    points = _check_points(world, points, paired)
+    out = []
+    for kind, R, t, mask, x, y, z in _per_type_points(world, points, paired, frames):
+        d = _SDF[kind][0](*_to_local(R, t, x, y, z), *sdf_params(world, kind))
+        out.append(jnp.where(mask, d, FAR_DISTANCE))
+    return jnp.concatenate(out, axis=-1)
+
+
+def obstacle_sdf_and_grad(world: World, points, paired: bool = False) -> tuple[jax.Array, jax.Array]:
+    """`obstacle_sdf` plus each slot's outward unit direction in the world frame.
+
+    Returns:
+        distances (..., N) and directions (..., N, 3) (zero for masked slots).
+    """
+    points = _check_points(world, points, paired)
+    ds, gs = [], []
+    for kind, R, t, mask, x, y, z in _per_type_points(world, points, paired):
+        d, gx, gy, gz = _SDF[kind][1](*_to_local(R, t, x, y, z), *sdf_params(world, kind))
+        # local -> world direction: R^T g
+        g = jnp.stack([R[:, 0, 0] * gx + R[:, 1, 0] * gy + R[:, 2, 0] * gz,
+                       R[:, 0, 1] * gx + R[:, 1, 1] * gy + R[:, 2, 1] * gz,
+                       R[:, 0, 2] * gx + R[:, 1, 2] * gy + R[:, 2, 2] * gz], axis=-1)
+        ds.append(jnp.where(mask, d, FAR_DISTANCE))
+        gs.append(jnp.where(mask[:, None], g, 0.0))
+    return jnp.concatenate(ds, axis=-1), jnp.concatenate(gs, axis=-2)
+
+
+def point_world_distance(world: World, points) -> jax.Array:
+    """points (..., 3) -> (...) signed distance to the nearest valid obstacle (FAR_DISTANCE if none)."""
+    return jnp.min(obstacle_sdf(world, points), axis=-1, initial=FAR_DISTANCE)
+
+
+def point_world_distance_and_direction(world: World, points) -> tuple[jax.Array, jax.Array]:
+    """points (..., 3) -> distance (...) and outward unit direction (..., 3) of the nearest obstacle
+    (zero direction when the world is empty)."""
+    d, g = obstacle_sdf_and_grad(world, points)
+    if d.shape[-1] == 0:
+        return jnp.full(d.shape[:-1], FAR_DISTANCE, d.dtype), jnp.zeros(d.shape[:-1] + (3,), d.dtype)
+    i = jnp.argmin(d, axis=-1)
+    dmin = jnp.take_along_axis(d, i[..., None], axis=-1)[..., 0]
+    gmin = jnp.take_along_axis(g, i[..., None, None], axis=-2)[..., 0, :]
+    return dmin, gmin
+
+
+def _check_spheres(spheres, name="spheres"):
+    spheres = jnp.asarray(spheres)
+    if spheres.ndim < 2 or spheres.shape[-1] != 4:
+        raise ValueError(f"{name} must have shape (..., n_spheres, 4) [x, y, z, r], got {spheres.shape}")
+    return spheres
+
+
+def sphere_world_distance(world: World, spheres) -> jax.Array:
+    """spheres (..., S, 4) -> (..., S): signed distance of each sphere's surface to the nearest
+    valid obstacle (centre distance minus radius; negative = penetration). Disabled spheres
+    (r <= 0) and empty worlds give FAR_DISTANCE-sized values, never inf or NaN."""
+    spheres = _check_spheres(spheres)
+    r = spheres[..., 3]
+    d = point_world_distance(world, spheres[..., :3]) - r
+    return jnp.where(r > 0, d, FAR_DISTANCE)
+
+
+def smooth_penetration(p, eta):
+    """cuRobo's activation-distance penalty of a penetration p = eta - d (d = sphere-surface distance).
+
+    0 for p <= 0; p^2 / (2 eta) for 0 < p <= eta; p - eta / 2 for p > eta: C1, gradient 0 -> 1.
+    With eta = 0 it is max(p, 0). Source: NVlabs/curobo `sphere_obb_kernel.cu`, `scale_eta_metric`
+    (`sph_dist > eta ? sph_dist - 0.5 * eta : (0.5 / eta) * sph_dist * sph_dist`, where sph_dist is
+    the penetration of the sphere inflated by eta).
+    """
+    eta = jnp.asarray(eta, dtype=jnp.result_type(p))
+    quad = 0.5 * p * p / jnp.where(eta > 0, eta, 1.0)
+    return jnp.where(p <= 0, 0.0, jnp.where(p <= eta, quad, p - 0.5 * eta))
+
+
+def world_collision_cost(world: World, spheres, activation_distance=DEFAULT_ACTIVATION_DISTANCE) -> jax.Array:
+    """Discrete world-collision cost (for IK and graph planning), cuRobo's `sphere_obb_distance_fn`.
+
+    Per sphere, the sum over valid obstacles of `smooth_penetration(eta - d_o, eta)`, d_o the
+    signed distance of the sphere's surface to obstacle o (exact for every primitive type).
+
+    Args:
+        world: unbatched World.
+        spheres: (..., S, 4) in the world frame.
+        activation_distance: eta (m); the cost starts eta before contact.
+    Returns:
+        (..., S) cost, zero for disabled spheres.
+    """
+    spheres = _check_spheres(spheres)
+    r = spheres[..., 3]
+    eta = jnp.asarray(activation_distance, spheres.dtype)
+    p = (r + eta)[..., None] - obstacle_sdf(world, spheres[..., :3])
+    cost = jnp.sum(smooth_penetration(p, eta), axis=-1)
+    return jnp.where(r > 0, cost, 0.0)
+
+
+def swept_world_collision_cost(world: World, spheres_traj, dt, activation_distance=DEFAULT_ACTIVATION_DISTANCE,
+                               sweep_steps: int = DEFAULT_SWEEP_STEPS, speed_metric: bool = True) -> jax.Array:
+    """Swept (continuous) world-collision cost for trajectories, cuRobo's `swept_sphere_obb_distance_fn`.
+
+    For each timestep t, sphere and obstacle: the smoothed penetration at t, plus samples on the
+    straight segments towards the midpoints with t-1 and t+1 ("Continuous Collision Checking" of
+    the seed). A segment is swept only where the sphere moves far enough that its eta-inflated
+    copies at t and at the neighbour do not overlap. Samples advance by signed-distance jumps
+    (sphere tracing): by the free distance to that obstacle, at least one inflated radius, so
+    free space is skipped and at most `sweep_steps` samples are taken per direction.
+
+    Speed metric (CHOMP, as in cuRobo's `scale_speed_metric`): where the sphere is swept both ways,
+    the summed cost is multiplied by its speed ||c[t+1] - c[t-1]|| / (2 dt). Elsewhere (ends of
+    the trajectory, slow spheres) it is not scaled, so a stopped sphere cannot hide its cost.
+
+    Gradients: each sample moves rigidly with the sphere of its timestep (cuRobo writes the
+    samples' gradients to that sphere: "loc_sphere_1 works better"); jump lengths are not
+    differentiated; the speed factor is differentiated (its gradient gives CHOMP's curvature term).
+
+    Args:
+        world: unbatched World.
+        spheres_traj: (..., T, S, 4) sphere trajectories in the world frame.
+        dt: timestep (s), scalar or broadcastable to the batch shape `...`.
+        activation_distance: eta (m).
+        sweep_steps: samples per direction (static); 0 gives the discrete cost (times the speed).
+        speed_metric: multiply by the sphere speed as above (static).
+    Returns:
+        (..., T, S) cost.
+    """
+    spheres_traj = _check_spheres(spheres_traj, "spheres_traj")
+    if spheres_traj.ndim < 3:
+        raise ValueError(f"spheres_traj must have shape (..., T, S, 4), got {spheres_traj.shape}")
+    sweep_steps = int(sweep_steps)
+    c = spheres_traj[..., :3]
+    r = spheres_traj[..., 3]
+    dtype = spheres_traj.dtype
+    eta = jnp.asarray(activation_distance, dtype)
+    active = r > 0
+    r1 = r + eta  # inflated radius (..., T, S)
+    T = c.shape[-3]
+    frames = world.local_transforms()
+    p_now = r1[..., None] - obstacle_sdf(world, c, frames=frames)  # (..., T, S, N)
+    total = smooth_penetration(p_now, eta)
+
+    # both sweep directions at once on a leading axis of 2: towards t-1 and towards t+1
+    t_idx = np.arange(T)
+    nbr_idx = np.stack([np.maximum(t_idx - 1, 0), np.minimum(t_idx + 1, T - 1)])  # (2, T) static
+    has_nbr = np.stack([t_idx > 0, t_idx < T - 1]).reshape((2,) + (1,) * (c.ndim - 3) + (T, 1))
+    seg = jax.lax.stop_gradient(jnp.stack([c[..., nbr_idx[0], :, :], c[..., nbr_idx[1], :, :]]) - c)  # (2, ..., T, S, 3)
+    length = _sdf.safe_norm(seg)
+    # swept only where the inflated spheres at t and at the neighbour do not overlap
+    sweep = active & (length > 2.0 * r1) & has_nbr  # (2, ..., T, S)
+
+    if sweep_steps > 0 and T > 1:
+        inv_len = jnp.where(sweep, 1.0 / jnp.where(sweep, length, 1.0), 0.0)[..., None]
+        half = 0.5 * length[..., None]
+        # sphere tracing: start one jump from t (>= one inflated radius), step by the free distance
+        jump0 = jax.lax.stop_gradient(jnp.broadcast_to(jnp.maximum(-p_now, r1[..., None]), (2,) + p_now.shape))
+
+        def step(_, state):
+            total, jump = state
+            go = sweep[..., None] & (jump < half)  # (2, ..., T, S, N)
+            frac = jax.lax.stop_gradient(jnp.where(go, jump * inv_len, 0.0))
+            # one sample per obstacle, moving rigidly with the sphere at t
+            x = c[..., None, :] + frac[..., None] * seg[..., None, :]  # (2, ..., T, S, N, 3)
+            p = r1[..., None] - obstacle_sdf(world, x, paired=True, frames=frames)
+            total = total + jnp.sum(jnp.where(go, smooth_penetration(p, eta), 0.0), axis=0)
+            return total, jump + jax.lax.stop_gradient(jnp.maximum(-p, r1[..., None]))
+
+        state = (total, jump0)
+        for k in range(sweep_steps):  # unrolled: sweep_steps is small, and XLA fuses across steps
+            state = step(k, state)
+        total = state[0]
+
+    cost = jnp.sum(total, axis=-1)  # (..., T, S)
+    if speed_metric and T >= 3:
+        dt = jnp.asarray(dt, dtype)
+        vel = c[..., nbr_idx[1], :, :] - c[..., nbr_idx[0], :, :]
+        speed = _sdf.safe_norm(vel) / (2.0 * dt[..., None, None])
+        cost = jnp.where(sweep[0] & sweep[1], speed * cost, cost)
+    return jnp.where(active, cost, 0.0)
+
+
+# ---- self collision ----
+
+def _pairs_array(pairs, n_spheres: int) -> np.ndarray:
+    p = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+    if p.size and (p.min() < 0 or p.max() >= n_spheres):
+        raise ValueError(f"self-collision pairs index spheres outside [0, {n_spheres}): "
+                         f"min {p.min()}, max {p.max()}")
+    return p
+
+
+def self_collision_distance(spheres, pairs, buffer=None) -> jax.Array:
+    """Smallest signed surface distance over the sphere pairs (negative = deepest penetration).
+
+    Args:
+        spheres: (..., S, 4) in the base frame.
+        pairs: (P, 2) int sphere index pairs (static: numpy, list or StaticArray).
+        buffer: (S,) per-sphere inflation added to the radii (the robot's per-link buffers).
+    Returns:
+        (...) min over pairs of |c_i - c_j| - (r_i + b_i) - (r_j + b_j); FAR_DISTANCE with no
+        (enabled) pairs.
+    """
+    spheres = _check_spheres(spheres)
+    S = spheres.shape[-2]
+    p = _pairs_array(pairs, S)
+    batch = spheres.shape[:-2]
+    if p.shape[0] == 0:
+        return jnp.full(batch, FAR_DISTANCE, spheres.dtype)
+    r = spheres[..., 3]
+    rb = r if buffer is None else r + jnp.asarray(buffer, spheres.dtype)
+    i, j = p[:, 0], p[:, 1]
+    dist = _sdf.safe_norm(spheres[..., i, :3] - spheres[..., j, :3])
+    d = dist - rb[..., i] - rb[..., j]
+    d = jnp.where((r[..., i] > 0) & (r[..., j] > 0), d, FAR_DISTANCE)
+    return jnp.min(d, axis=-1)
+
+
+def self_collision_cost(spheres, pairs, buffer=None) -> jax.Array:
+    """cuRobo's self-collision cost: the largest penetration over the sphere pairs, >= 0.
+
+    `max(0, max_{(i,j)} (r_i + b_i + r_j + b_j - |c_i - c_j|))` (NVlabs/curobo
+    `self_collision_kernel.cu`, `self_collision_distance_kernel`); the gradient flows to the two
+    spheres of the maximising pair, along the line between their centres. Shapes as in
+    `self_collision_distance`; returns (...).
+    """
+    return jnp.maximum(-self_collision_distance(spheres, pairs, buffer), 0.0)
+
+
+# ---- boolean queries ----
+
+def in_collision(robot, world: World, q, margin: float = 0.0, self_collision: bool = True) -> jax.Array:
+    """Whether configurations collide, for validation and planning.
+
+    Collision with the world: some sphere's surface is closer than `margin` to an obstacle.
+    Self collision (optional): some checked sphere pair, radii inflated by the robot's
+    self-collision buffers, is closer than `margin`. Touching exactly at distance `margin` is not
+    a collision.
+
+    Args:
+        robot: `jaxmotion.robot.Robot`.
+        world: unbatched World.
+        q: (..., dof) joint positions.
+        margin: clearance required (m).
+        self_collision: also check the robot's self-collision pairs.
+    Returns:
+        (...) bool.
+    """
+    from jaxmotion.robot.kinematics import forward_kinematics
+
+    spheres = forward_kinematics(robot, q).spheres
+    hit = jnp.any(sphere_world_distance(world, spheres) < margin, axis=-1)
+    if self_collision:
+        d_self = self_collision_distance(spheres, robot.self_collision_pairs, robot.self_collision_buffer)
+        hit = hit | (d_self < margin)
+    return hit
+
+
+# references for the kernel-backed versions (same signatures)
+world_collision_cost_reference = world_collision_cost
+swept_world_collision_cost_reference = swept_world_collision_cost
+self_collision_cost_reference = self_collision_cost

@@ -1,0 +1,1 @@
+"""Planning: IK, trajectory optimisation, geometric planning, motion generation."""

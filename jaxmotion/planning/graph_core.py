@@ -1,0 +1,506 @@
+"""The parallel geometric planner (the seed's "Parallel Geometric Planner"), generic over validity.
+
+`plan_path_core(valid_fn, lower, upper, start, goal, retract, config, key)` plans one query in one
+XLA program; `valid_fn(q: (M, dof)) -> (M,) bool` (True = collision-free) is the only coupling to
+a robot, so the same code plans for a 2-D point or a Franka. Batching is `jax.vmap` (or the
+work-queue scheduler in `graph_batch`).
+
+Algorithm (every set is processed in parallel; no Python loop per node or edge):
+1. Heuristics: steer start -> each goal and start -> retract -> each goal. The valid edges seed
+   the graph; when one reaches a goal no sampling happens.
+2. Rounds r = 0..R-1, a `lax.while_loop` that stops once a goal is reached:
+   - add n_r collision-free samples from the informed ellipse around start and goal (transverse
+     diameter c_max = (c_max0 + r c_max_growth) |goal - start|, a `uniform_fraction` uniform in
+     the limits); they were drawn as `oversample x n_r` candidates and checked one step earlier;
+   - connect each to its k_r nearest nodes by parallel steering: each neighbour is steered toward
+     the new node (at most `steer_range`); all edges are discretised at `resolution` and checked
+     in one packed call; a blocked edge keeps its valid prefix, whose end becomes a node (the
+     graph grows toward the sample as an RRT extension would);
+   - warm-started Bellman-Ford from the start.
+   Between rounds the sample count and k grow by `sample_growth` / `k_growth` (static schedule:
+   one loop body at the largest round's shapes, masked) and c_max by `c_max_growth` (traced).
+3. The graph's shortest path is shortcut (all-pairs vertex shortcut, then random partial
+   shortcuts), re-validated at `resolution` and padded to `max_waypoints`.
+
+Validity is evaluated at exactly two call sites, the main loop body (checking the current
+round's steering edges together with the next round's candidates) and the post-processing loop
+(one phase per shortcut pass), so a robot's collision model is compiled twice, not once per use.
+
+Goal sets: `goal` (G, dof) with an optional mask. Samples are spread over the valid goals'
+ellipses; success when any goal is reached; the goal with the shortest graph path is reported.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from jaxmotion import status as _status
+from jaxmotion._pytree import pytree_dataclass, static_field
+from jaxmotion.planning.graph_search import (bellman_ford, extract_path, path_edges, predecessors,
+                                             random_apply, random_candidates, vertex_apply,
+                                             vertex_edges)
+from jaxmotion.planning.graph_steer import ValidFn, check_edges, pad_path, path_length, point_on_edge
+
+# GraphResult.status codes: the shared ones of jaxmotion.status
+SUCCESS = _status.SUCCESS
+START_COLLISION = _status.INVALID_START_COLLISION  # start in collision
+START_LIMITS = _status.INVALID_START_LIMITS  # start outside the joint limits
+START_NONFINITE = _status.INVALID_START  # NaN / inf in the start
+GOAL_INVALID = _status.INVALID_GOAL  # every goal in collision, outside the limits, masked or NaN
+NO_PATH = _status.GRAPH_FAIL  # no goal reached within the rounds, or path over max_waypoints
+PATH_INVALID = _status.IN_COLLISION  # the final path failed re-validation (or post_budget)
+
+
+@pytree_dataclass
+class GraphPlannerConfig:
+    """Graph planner settings: static capacities / loop bounds, and traced tunables.
+
+    Static fields fix array shapes and loop bounds (changing them recompiles); the float fields
+    are pytree leaves, so tuning them does not recompile.
+
+    Capacities follow from the round schedule: round r adds n_r samples, up to n_r k_r prefix
+    nodes and n_r k_r edges, n_r = round(samples (1 + sample_growth)^r), k_r = round(k (1 +
+    k_growth)^r). Every round runs one loop body at the largest round's shapes, masked to
+    (n_r, k_r); see `round_schedule`, `node_capacity`, `edge_capacity`.
+    """
+
+    # --- static: shapes and loop bounds
+    rounds: int = static_field(default=6)  # sampling rounds after the heuristics
+    samples: int = static_field(default=32)  # new nodes in round 0
+    sample_growth: float = static_field(default=0.1)  # n_{r+1} = n_r (1 + growth)
+    oversample: int = static_field(default=4)  # candidates per kept sample (rejection sampling)
+    k: int = static_field(default=8)  # neighbours per new node in round 0
+    k_growth: float = static_field(default=0.1)
+    max_waypoints: int = static_field(default=32)  # path capacity (graph path and output)
+    steer_budget: int = static_field(default=16)  # checked states per graph edge, on average
+    heuristic_budget: int = static_field(default=256)  # checked states per heuristic edge
+    shortcut: bool = static_field(default=True)  # run the shortcut passes
+    shortcut_iters: int = static_field(default=8)  # random partial-shortcut passes
+    shortcut_candidates: int = static_field(default=32)  # parallel candidates per pass
+    post_budget: int = static_field(default=2048)  # checked states per post-processing pass
+    bf_max_iters: int = static_field(default=64)  # Bellman-Ford loop bound (x4 relaxations)
+    keep_prefix: bool = static_field(default=True)  # blocked edges' valid prefixes become nodes
+    # --- traced tunables
+    resolution: float = 0.05  # rad, max L2 distance between checked states of an edge
+    steer_range: float = 2.0  # rad, longest graph edge; a farther sample is approached this far
+    c_max: float = 1.25  # initial ellipse transverse diameter / |goal - start|
+    c_max_growth: float = 0.25  # added to c_max after every failed round
+    uniform_fraction: float = 0.1  # share of samples drawn uniformly in the joint limits
+    min_prefix_length: float = 0.1  # rad, shorter valid prefixes add no node
+
+    def round_schedule(self) -> tuple[tuple[int, int], ...]:
+        """(n_r, k_r) for every round, static."""
+        out = []
+        for r in range(self.rounds):
+            n = max(1, int(round(self.samples * (1.0 + self.sample_growth) ** r)))
+            k = max(1, int(round(self.k * (1.0 + self.k_growth) ** r)))
+            out.append((n, k))
+        return tuple(out)
+
+    def max_round(self) -> tuple[int, int]:
+        """(n_max, k_max): the loop body's shapes."""
+        sched = self.round_schedule()
+        return (max(n for n, _ in sched), max(k for _, k in sched)) if sched else (0, 0)
+
+    def node_capacity(self, n_goals: int = 1) -> int:
+        """Node slots: start, goals, retract, then per round n_max samples + n_max k_max prefixes."""
+        n, k = self.max_round()
+        return 2 + n_goals + self.rounds * (n + n * k)
+
+    def edge_capacity(self, n_goals: int = 1) -> int:
+        """Edge slots: 2 G + 1 heuristic edges, then n_max k_max per round."""
+        n, k = self.max_round()
+        return 1 + 2 * n_goals + self.rounds * n * k
+
+
+@pytree_dataclass
+class GraphResult:
+    """Result of one query (batched queries add a leading axis to every field).
+
+    A failed query returns the straight line [start, goal] (n_waypoints 2), never NaN; check
+    `success` / `status` before using the path.
+    """
+
+    success: jax.Array  # () bool
+    status: jax.Array  # () int32, a jaxmotion.status code (SUCCESS, GRAPH_FAIL, ...)
+    waypoints: jax.Array  # (max_waypoints, dof), padded by repeating the last waypoint
+    n_waypoints: jax.Array  # () int32
+    length: jax.Array  # () c-space (L2) length of the returned path
+    graph_length: jax.Array  # () length of the graph path before shortcutting (inf if none)
+    goal_index: jax.Array  # () int32, goal of the set that was reached (0 for one goal)
+    rounds: jax.Array  # () int32, sampling rounds run (0: solved by the heuristics)
+    n_nodes: jax.Array  # () int32, graph nodes in use at the end
+
+
+@pytree_dataclass
+class GraphState:
+    """One query's planner state between loop iterations (fixed shapes, see GraphPlannerConfig)."""
+
+    start: jax.Array  # (dof,)
+    goals: jax.Array  # (G, dof)
+    retract: jax.Array  # (dof,)
+    lower: jax.Array  # (dof,)
+    upper: jax.Array  # (dof,)
+    goal_mask: jax.Array  # (G,) bool, caller's mask
+    nodes: jax.Array  # (N, dof)
+    node_on: jax.Array  # (N,) bool
+    src: jax.Array  # (E,) int32
+    dst: jax.Array  # (E,) int32
+    weight: jax.Array  # (E,)
+    edge_on: jax.Array  # (E,) bool
+    dist: jax.Array  # (N,) shortest distance from the start
+    x_next: jax.Array  # (n_max, dof) checked samples for the coming round
+    x_next_ok: jax.Array  # (n_max,) bool
+    start_ok: jax.Array  # () bool
+    goal_ok: jax.Array  # (G,) bool
+    t: jax.Array  # () int32, loop iterations done (0: heuristics pending)
+    done: jax.Array  # () bool
+    key: jax.Array
+
+
+def _norm(x):
+    return jnp.sqrt(jnp.sum(jnp.square(x), axis=-1))
+
+
+def _householder_to(a: jax.Array) -> jax.Array:
+    """Symmetric orthogonal H (dof, dof) with H e_1 = a for a unit vector a (I when a = e_1)."""
+    dof = a.shape[-1]
+    e1 = jnp.zeros((dof,), a.dtype).at[0].set(1.0)
+    v = e1 - a
+    vv = jnp.dot(v, v)
+    safe = vv > 1e-12
+    H = jnp.eye(dof, dtype=a.dtype) - 2.0 * jnp.outer(v, v) / jnp.where(safe, vv, 1.0)
+    return jnp.where(safe, H, jnp.eye(dof, dtype=a.dtype))
+
+
+def sample_informed(key, m: int, lower, upper, start, goals, goal_order, n_goals_valid, c_factor,
+                    uniform_fraction) -> jax.Array:
+    """(m, dof) samples, uniform in the informed ellipses of the goals (some uniform in limits).
+
+    Candidate i uses goal goal_order[i mod n_goals_valid]; its ellipse has foci start and goal,
+    transverse diameter c_factor * |goal - start| and conjugate diameters
+    sqrt(c_max^2 - c_min^2). Samples are clipped to the joint limits (as in the seed).
+    """
+    dof = start.shape[-1]
+    k_ball, k_rad, k_uni, k_mix = jax.random.split(key, 4)
+    gi = goal_order[jnp.arange(m) % jnp.maximum(n_goals_valid, 1)]
+    goal = goals[gi]
+    diff = goal - start
+    c_min = _norm(diff)
+    unit = diff / jnp.where(c_min > 1e-9, c_min, 1.0)[:, None]
+    H = jax.vmap(_householder_to)(unit)
+    c_max = c_factor * c_min
+    r1 = 0.5 * c_max
+    r2 = 0.5 * jnp.sqrt(jnp.maximum(c_max * c_max - c_min * c_min, 0.0))
+    g = jax.random.normal(k_ball, (m, dof), start.dtype)
+    g = g / jnp.maximum(_norm(g)[:, None], 1e-12)
+    ball = g * jax.random.uniform(k_rad, (m, 1), start.dtype) ** (1.0 / dof)
+    radii = jnp.concatenate([r1[:, None], jnp.broadcast_to(r2[:, None], (m, dof - 1))], axis=-1)
+    ell = 0.5 * (start + goal) + jnp.einsum("mij,mj->mi", H, ball * radii)
+    uni = lower + jax.random.uniform(k_uni, (m, dof), start.dtype) * (upper - lower)
+    use_uni = (jax.random.uniform(k_mix, (m,)) < uniform_fraction) | (c_min < 1e-6)
+    return jnp.clip(jnp.where(use_uni[:, None], uni, ell), lower, upper)
+
+
+class _Layout:
+    """Static sizes and offsets for G goals under a config."""
+
+    def __init__(self, cfg: GraphPlannerConfig, n_goals: int):
+        self.G = n_goals
+        self.schedule = cfg.round_schedule()
+        self.n_max, self.k_max = cfg.max_round()
+        self.m = self.n_max * cfg.oversample  # candidates per round
+        self.n_fixed = n_goals + 2  # start, goals, retract
+        self.n_heur = 2 * n_goals + 1
+        self.n_steer = max(self.n_max * self.k_max, self.n_heur)  # steering slots per check
+        self.n_points = self.n_fixed + self.m  # point slots per check
+        self.budget = self.n_points + max(self.n_max * self.k_max * cfg.steer_budget,
+                                          self.n_heur * cfg.heuristic_budget)
+        self.node_stride = self.n_max + self.n_max * self.k_max
+        self.edge_stride = self.n_max * self.k_max
+        self.n_cap = cfg.node_capacity(n_goals)
+        self.e_cap = cfg.edge_capacity(n_goals)
+
+
+def _valid_in_limits(valid_fn, lower, upper):
+    def valid(q):
+        inside = jnp.all((q >= lower - 1e-6) & (q <= upper + 1e-6), axis=-1)
+        return valid_fn(q) & inside
+    return valid
+
+
+def init_state(lower, upper, start, goal, retract, config: GraphPlannerConfig, key,
+               goal_mask=None) -> GraphState:
+    """The state before the heuristics step (no validity calls). Shapes as in plan_path_core."""
+    start = jnp.asarray(start)
+    dtype = start.dtype if jnp.issubdtype(start.dtype, jnp.floating) else jnp.float32
+    start = start.astype(dtype)
+    goals = jnp.asarray(goal, dtype)
+    goals = goals[None] if goals.ndim == 1 else goals
+    n_goals, dof = goals.shape
+    L = _Layout(config, n_goals)
+    gmask = jnp.ones((n_goals,), bool) if goal_mask is None else jnp.asarray(goal_mask, bool)
+    retract = jnp.asarray(retract, dtype)
+    nodes = jnp.zeros((L.n_cap, dof), dtype).at[:L.n_fixed].set(
+        jnp.concatenate([start[None], goals, retract[None]]))
+    return GraphState(
+        start=start, goals=goals, retract=retract, lower=jnp.asarray(lower, dtype),
+        upper=jnp.asarray(upper, dtype), goal_mask=gmask, nodes=nodes,
+        node_on=jnp.zeros((L.n_cap,), bool), src=jnp.zeros((L.e_cap,), jnp.int32),
+        dst=jnp.zeros((L.e_cap,), jnp.int32), weight=jnp.zeros((L.e_cap,), dtype),
+        edge_on=jnp.zeros((L.e_cap,), bool),
+        dist=jnp.full((L.n_cap,), jnp.inf, dtype).at[0].set(0.0),
+        x_next=jnp.zeros((L.n_max, dof), dtype), x_next_ok=jnp.zeros((L.n_max,), bool),
+        start_ok=jnp.asarray(False), goal_ok=jnp.zeros((n_goals,), bool), t=jnp.int32(0),
+        done=jnp.asarray(False), key=key)
+
+
+def _pad_rows(x, n, value=0):
+    pad = n - x.shape[0]
+    if pad == 0:
+        return x
+    return jnp.concatenate([x, jnp.full((pad,) + x.shape[1:], value, x.dtype)])
+
+
+def step_state(valid_fn: ValidFn, state: GraphState, config: GraphPlannerConfig) -> GraphState:
+    """One loop iteration: the heuristics (t = 0) or sampling round t - 1, then Bellman-Ford.
+
+    Exactly one call of `valid_fn` (on `_Layout.budget` states).
+    """
+    cfg, st = config, state
+    G, dof = st.goals.shape
+    L = _Layout(cfg, G)
+    valid = _valid_in_limits(valid_fn, st.lower, st.upper)
+    goal_nodes = jnp.arange(1, 1 + G, dtype=jnp.int32)
+    r_node = G + 1
+    k_round, _ = jax.random.split(st.key)
+    n_tab = jnp.asarray([n for n, _ in L.schedule] + [0], jnp.int32)
+    k_tab = jnp.asarray([k for _, k in L.schedule] + [0], jnp.int32)
+    upd = jax.lax.dynamic_update_slice
+    h_src = jnp.concatenate([jnp.zeros((G + 1,), jnp.int32), jnp.full((G,), r_node, jnp.int32)])
+    h_dst = jnp.concatenate([goal_nodes, jnp.full((1,), r_node, jnp.int32), goal_nodes])
+
+    def candidates(r, goal_order, n_goals_valid):
+        c_factor = cfg.c_max + r.astype(st.start.dtype) * cfg.c_max_growth
+        return sample_informed(jax.random.fold_in(k_round, r), L.m, st.lower, st.upper, st.start,
+                               st.goals, goal_order, n_goals_valid, c_factor, cfg.uniform_fraction)
+
+    def goal_order_of(ok):
+        return jnp.argsort(~ok, stable=True).astype(jnp.int32), jnp.sum(ok).astype(jnp.int32)
+
+    # ---- builders: (nodes, node_on, a, b, active, aux) with identical shapes
+    def build_heuristics(_):
+        order, n_ok = goal_order_of(st.goal_mask)
+        cand = candidates(jnp.int32(0), order, n_ok)
+        fixed = st.nodes[:L.n_fixed]
+        pts = jnp.concatenate([fixed, cand])
+        a_s = _pad_rows(st.nodes[h_src], L.n_steer)
+        b_s = _pad_rows(st.nodes[h_dst], L.n_steer)
+        on_s = _pad_rows(jnp.concatenate([st.goal_mask, jnp.ones((1,), bool), st.goal_mask]),
+                         L.n_steer, False)
+        aux = dict(nbr=_pad_rows(h_src, L.n_steer), x_idx=_pad_rows(h_dst, L.n_steer),
+                   capped=jnp.zeros((L.n_steer,), bool))
+        return (st.nodes, st.node_on, jnp.concatenate([pts, a_s]), jnp.concatenate([pts, b_s]),
+                jnp.concatenate([jnp.ones((L.n_points,), bool), on_s]), aux)
+
+    def build_round(_):
+        r = st.t - 1
+        s_base = L.n_fixed + r * L.node_stride
+        nodes = upd(st.nodes, st.x_next, (s_base, 0))
+        node_on = upd(st.node_on, st.x_next_ok, (s_base,))
+        # k nearest active nodes of every new sample (itself excluded)
+        d2 = jnp.sum(jnp.square(st.x_next[:, None, :] - nodes[None, :, :]), axis=-1)
+        own = jnp.arange(L.n_cap)[None, :] == (s_base + jnp.arange(L.n_max))[:, None]
+        d2 = jnp.where(node_on[None, :] & ~own, d2, jnp.inf)
+        neg, nbr = jax.lax.top_k(-d2, L.k_max)
+        on = st.x_next_ok[:, None] & jnp.isfinite(neg) & (jnp.arange(L.k_max) < k_tab[r])[None]
+        nbr = nbr.reshape(-1).astype(jnp.int32)
+        # steer every neighbour toward its sample, at most steer_range far
+        a = nodes[nbr]
+        b = jnp.repeat(st.x_next, L.k_max, axis=0)
+        length = _norm(b - a)
+        capped = length > cfg.steer_range
+        scale = jnp.where(capped, cfg.steer_range / jnp.where(capped, length, 1.0), 1.0)
+        b = a + scale[:, None] * (b - a)
+        order, n_ok = goal_order_of(st.goal_ok)
+        cand = candidates(r + 1, order, n_ok)
+        pts = jnp.concatenate([st.nodes[:L.n_fixed], cand])
+        pts_on = jnp.arange(L.n_points) >= L.n_fixed
+        x_idx = jnp.repeat(s_base + jnp.arange(L.n_max, dtype=jnp.int32), L.k_max)
+        aux = dict(nbr=_pad_rows(nbr, L.n_steer), x_idx=_pad_rows(x_idx, L.n_steer),
+                   capped=_pad_rows(capped, L.n_steer, False))
+        return (nodes, node_on, jnp.concatenate([pts, _pad_rows(a, L.n_steer)]),
+                jnp.concatenate([pts, _pad_rows(b, L.n_steer)]),
+                jnp.concatenate([pts_on, _pad_rows(on.reshape(-1), L.n_steer, False)]), aux)
+
+    setup = st.t == 0
+    if cfg.rounds > 0:
+        nodes, node_on, a, b, active, aux = jax.lax.cond(setup, build_heuristics, build_round, None)
+    else:
+        nodes, node_on, a, b, active, aux = build_heuristics(None)
+
+    res = check_edges(valid, a, b, active, cfg.resolution, L.budget, short_first=True)
+    ok_all = res.valid
+    pt_ok = ok_all[:L.n_points]
+    s_res = jax.tree_util.tree_map(lambda x: x[L.n_points:], res)
+
+    def pick_samples(cand_ok, r):
+        """First n_r valid candidates (already checked) for round r."""
+        cand = a[L.n_fixed:L.n_points]
+        pick = jnp.argsort(~cand_ok, stable=True)[:L.n_max]
+        return cand[pick], cand_ok[pick] & (jnp.arange(L.n_max) < n_tab[jnp.minimum(r, cfg.rounds)])
+
+    # ---- consumers: new state fields from the check
+    def use_heuristics(_):
+        fixed_ok = pt_ok[:L.n_fixed]
+        goal_ok = fixed_ok[1:1 + G] & st.goal_mask
+        fixed_ok = fixed_ok.at[1:1 + G].set(goal_ok)
+        h_ok = s_res.valid[:L.n_heur] & fixed_ok[h_src] & fixed_ok[h_dst]
+        sl = (0,)
+        x, x_ok = pick_samples(pt_ok[L.n_fixed:], jnp.int32(0))
+        return dict(nodes=nodes, node_on=node_on.at[:L.n_fixed].set(fixed_ok),
+                    src=upd(st.src, h_src, sl), dst=upd(st.dst, h_dst, sl),
+                    weight=upd(st.weight, _norm(a[L.n_points:L.n_points + L.n_heur]
+                                                - b[L.n_points:L.n_points + L.n_heur]), sl),
+                    edge_on=upd(st.edge_on, h_ok, sl), x_next=x, x_next_ok=x_ok,
+                    start_ok=fixed_ok[0], goal_ok=goal_ok)
+
+    def use_round(_):
+        r = st.t - 1
+        E = L.edge_stride
+        p_base = L.n_fixed + r * L.node_stride + L.n_max
+        e_base = L.n_heur + r * L.edge_stride
+        sa, sb = a[L.n_points:L.n_points + E], b[L.n_points:L.n_points + E]
+        full = s_res.valid[:E]
+        checked = s_res.checked[:E]
+        capped = aux["capped"][:E]
+        prefix_end = point_on_edge(sa, sb, s_res.first_invalid[:E] - 1, s_res.n_steps[:E])
+        prefix = checked & ~full & (_norm(prefix_end - sa) >= cfg.min_prefix_length)
+        prefix = prefix & cfg.keep_prefix
+        end = jnp.where(full[:, None], sb, prefix_end)
+        p_idx = p_base + jnp.arange(E, dtype=jnp.int32)
+        e_dst = jnp.where(full & ~capped, aux["x_idx"][:E], p_idx)
+        x, x_ok = pick_samples(pt_ok[L.n_fixed:], r + 1)
+        return dict(nodes=upd(nodes, end, (p_base, 0)),
+                    node_on=upd(node_on, (full & capped) | prefix, (p_base,)),
+                    src=upd(st.src, aux["nbr"][:E], (e_base,)), dst=upd(st.dst, e_dst, (e_base,)),
+                    weight=upd(st.weight, _norm(end - sa), (e_base,)),
+                    edge_on=upd(st.edge_on, full | prefix, (e_base,)), x_next=x, x_next_ok=x_ok,
+                    start_ok=st.start_ok, goal_ok=st.goal_ok)
+
+    if cfg.rounds > 0:
+        new = jax.lax.cond(setup, use_heuristics, use_round, None)
+    else:
+        new = use_heuristics(None)
+    dist = bellman_ford(st.dist, new["src"], new["dst"], new["weight"], new["edge_on"],
+                        cfg.bf_max_iters)
+    reached = jnp.any(new["goal_ok"] & jnp.isfinite(dist[goal_nodes]))
+    t = st.t + 1
+    done = reached | ~new["start_ok"] | ~jnp.any(new["goal_ok"]) | (t > cfg.rounds)
+    return st.replace(dist=dist, t=t, done=done, **new)
+
+
+def finish_state(valid_fn: ValidFn, state: GraphState, config: GraphPlannerConfig) -> GraphResult:
+    """Graph path of the best reached goal, shortcut passes, re-validation, padded result.
+
+    Exactly one call of `valid_fn` (inside the post-processing scan, `post_budget` states).
+    """
+    cfg, st = config, state
+    G, dof = st.goals.shape
+    W = cfg.max_waypoints
+    valid = _valid_in_limits(valid_fn, st.lower, st.upper)
+    goal_nodes = jnp.arange(1, 1 + G, dtype=jnp.int32)
+    gdist = jnp.where(st.goal_ok, st.dist[goal_nodes], jnp.inf)
+    g_best = jnp.argmin(gdist).astype(jnp.int32)
+    found = jnp.isfinite(gdist[g_best]) & st.start_ok
+    n_valid_goals = jnp.sum(st.goal_ok)
+
+    pred = predecessors(st.dist, st.src, st.dst, st.weight, st.edge_on, 0)
+    idx, h0, complete = extract_path(pred, 0, goal_nodes[g_best], W)
+    wp0 = pad_path(st.nodes[idx], h0)
+    graph_len = jnp.where(found & complete, path_length(wp0, h0), jnp.inf)
+
+    # post-processing passes: 0 vertex shortcut, 1 random partial shortcut, 2 validation
+    kinds = ([0] + [1] * cfg.shortcut_iters if cfg.shortcut else []) + [2]
+    n_pairs = (W - 1) * (W - 2) // 2
+    n_edges = max(n_pairs, 3 * cfg.shortcut_candidates, W)
+    _, k_post = jax.random.split(st.key)
+
+    def post(carry, xs):
+        wp, h, ok = carry
+        kind, key = xs
+        va, vb, von = vertex_edges(wp, h)
+        cand, ra, rb, ron = random_candidates(wp, h, key, cfg.shortcut_candidates)
+        pa, pb, pon = path_edges(wp, h)
+
+        def pick(v, r, p):
+            v, r, p = (_pad_rows(x, n_edges, False if x.dtype == bool else 0) for x in (v, r, p))
+            return jnp.where(kind == 0, v, jnp.where(kind == 1, r, p))
+
+        e = check_edges(valid, pick(va, ra, pa), pick(vb, rb, pb), pick(von, ron, pon),
+                        cfg.resolution, cfg.post_budget, short_first=True)
+        vw, vh = vertex_apply(wp, h, e.valid[:n_pairs])
+        rw, rh = random_apply(wp, h, cand, e.valid[:3 * cfg.shortcut_candidates])
+        path_ok = jnp.all(jnp.where(pon, e.valid[:W], True))
+        wp = jnp.where(kind == 0, vw, jnp.where(kind == 1, rw, wp))
+        h = jnp.where(kind == 0, vh, jnp.where(kind == 1, rh, h))
+        return (wp, h, jnp.where(kind == 2, path_ok, ok)), None
+
+    def run_post(_):
+        xs = (jnp.asarray(kinds, jnp.int32), jax.random.split(k_post, len(kinds)))
+        (wp, h, ok), _ = jax.lax.scan(post, (wp0, h0, jnp.asarray(False)), xs)
+        status = jnp.where(~complete, NO_PATH, jnp.where(ok, SUCCESS, PATH_INVALID))
+        return wp, h, status.astype(jnp.int32)
+
+    def give_up(_):
+        g = jnp.where(n_valid_goals > 0, g_best, 0)
+        wp = jnp.concatenate([st.start[None], jnp.broadcast_to(st.goals[g], (W - 1, dof))])
+        finite = jnp.all(jnp.isfinite(st.start))
+        inside = jnp.all((st.start >= st.lower - 1e-6) & (st.start <= st.upper + 1e-6))
+        start_code = jnp.where(~finite, START_NONFINITE,
+                               jnp.where(~inside, START_LIMITS, START_COLLISION))
+        status = jnp.where(~st.start_ok, start_code,
+                           jnp.where(n_valid_goals == 0, GOAL_INVALID, NO_PATH))
+        return wp, jnp.int32(2), status.astype(jnp.int32)
+
+    wp, h, status = jax.lax.cond(found & complete, run_post, give_up, None)
+    status = jnp.where(found & ~complete, NO_PATH, status).astype(jnp.int32)
+    return GraphResult(success=status == SUCCESS, status=status, waypoints=wp, n_waypoints=h,
+                       length=path_length(wp, h), graph_length=graph_len,
+                       goal_index=jnp.where(found, g_best, 0).astype(jnp.int32),
+                       rounds=jnp.maximum(st.t - 1, 0).astype(jnp.int32),
+                       n_nodes=jnp.sum(st.node_on).astype(jnp.int32))
+
+
+def plan_path_core(valid_fn: ValidFn, lower: jax.Array, upper: jax.Array, start: jax.Array,
+                   goal: jax.Array, retract: jax.Array, config: GraphPlannerConfig, key: jax.Array,
+                   goal_mask: jax.Array | None = None) -> GraphResult:
+    """Plan a collision-free c-space path start -> goal (or -> any goal of a set).
+
+    Args:
+      valid_fn: (M, dof) -> (M,) bool, True where collision-free; pure and jittable. Joint
+        limits are checked here, `valid_fn` need not.
+      lower, upper: (dof,) joint limits.
+      start: (dof,); goal: (dof,) or a goal set (G, dof); retract: (dof,) the via configuration.
+      config: GraphPlannerConfig.
+      key: PRNG key.
+      goal_mask: optional (G,) bool, goals to consider (padded goal sets).
+
+    Returns:
+      GraphResult. Jittable and vmappable (vmap over start / goal / key / the world in valid_fn).
+    """
+    state = init_state(lower, upper, start, goal, retract, config, key, goal_mask)
+    state = jax.lax.while_loop(lambda s: ~s.done, lambda s: step_state(valid_fn, s, config), state)
+    return finish_state(valid_fn, state, config)
+
+
+def status_name(code) -> str:
+    """Readable name of a GraphResult.status code."""
+    return _status.name(code)
+
+
+__all__ = ["GraphPlannerConfig", "GraphResult", "GraphState", "plan_path_core", "init_state",
+           "step_state", "finish_state", "sample_informed", "status_name", "SUCCESS",
+           "START_COLLISION", "START_LIMITS", "START_NONFINITE", "GOAL_INVALID", "NO_PATH",
+           "PATH_INVALID"]

@@ -1,0 +1,214 @@
+"""Inverse kinematics over many seeds, collision-free when a world is given.
+
+Per problem: N quasi-random seeds within the joint limits, a particle (MPPI-style) warm start, then
+batched L-BFGS on the log-cosh pose cost + joint-limit cost (+ retract regularisation, + self and
+world collision). The best seed is picked by the seed paper's rule: among successful seeds the one
+closest to the retract (or current) configuration, otherwise the smallest pose error.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxmotion import status as st
+from jaxmotion._pytree import pytree_dataclass
+from jaxmotion.costs.collision import self_collision_distance, sphere_world_distance, world_collision_cost
+from jaxmotion.costs.collision import self_collision_cost
+from jaxmotion.costs.pose import bound_cost, cspace_distance, pose_cost, pose_errors
+from jaxmotion.optim import LBFGSConfig, ParticleConfig, lbfgs_minimize, particle_minimize
+from jaxmotion.planning.sampling import sample_configurations
+from jaxmotion.robot.kinematics import forward_kinematics
+from jaxmotion.robot.model import Robot
+from jaxmotion.world.world import World
+
+
+@dataclasses.dataclass(frozen=True)
+class IKConfig:
+    """IK settings (frozen, hashable: a jit static argument).
+
+    Tolerances follow cuRobo's defaults: 5 mm position, 0.05 rad rotation (geodesic angle).
+    """
+
+    num_seeds: int = 32
+    position_tolerance: float = 0.005
+    rotation_tolerance: float = 0.05
+    position_weight: float = 1.0
+    rotation_weight: float = 0.5
+    limit_weight: float = 100.0
+    retract_weight: float = 0.0
+    world_collision_weight: float = 50.0
+    self_collision_weight: float = 50.0
+    activation_distance: float = 0.01  # world collision cost starts this far from obstacles (m)
+    collision_margin: float = 0.0  # a solution must clear obstacles by this much to succeed
+    lbfgs: LBFGSConfig = LBFGSConfig(max_iterations=80, fixed_iterations=True, history=6, gradient_tol=1e-10,
+                                     cost_delta_tol=0.0,
+                                     line_search_scales=(0.01, 0.1, 0.3, 0.6, 1.0), step_clamp=0.3)
+    particle: Optional[ParticleConfig] = ParticleConfig(num_particles=16, iterations=4, init_std=0.2,
+                                                        beta=0.05)
+    return_seeds: bool = False
+
+
+@pytree_dataclass
+class IKResult:
+    """IK results; leading axes are the problems' batch shape.
+
+    q: (..., dof) best solution; success: (...) bool; position_error: (...) m;
+    rotation_error: (...) rad; status: (...) int32 (jaxmotion.status); goal_index: (...) index of
+    the reached goal in a goal set (0 otherwise); seeds: (..., N, dof) every seed's solution and
+    seed_success: (..., N) (only with `IKConfig.return_seeds`, else size-0 arrays).
+    """
+
+    q: jax.Array
+    success: jax.Array
+    position_error: jax.Array
+    rotation_error: jax.Array
+    status: jax.Array
+    goal_index: jax.Array
+    seeds: jax.Array
+    seed_success: jax.Array
+
+
+def _goal_terms(robot: Robot, q, goals, cfg: IKConfig):
+    """q (dof,), goals (G, n_tools, 7) -> pose cost per goal (G,), pos/rot errors per goal (G,)."""
+    tools = forward_kinematics(robot, q).tool_poses  # (n_tools, 7)
+    c = pose_cost(tools[None], goals, cfg.position_weight, cfg.rotation_weight).sum(-1)
+    pe, re = pose_errors(tools[None], goals)
+    return c, pe.max(-1), re.max(-1)
+
+
+def _ik_cost(q, robot: Robot, world: Optional[World], goals, retract, cfg: IKConfig):
+    c, _, _ = _goal_terms(robot, q, goals, cfg)
+    cost = jnp.min(c)  # a goal set pulls each seed to its nearest goal
+    cost = cost + cfg.limit_weight * bound_cost(q, robot.lower, robot.upper)
+    if cfg.retract_weight:
+        cost = cost + cfg.retract_weight * cspace_distance(q, retract)
+    if world is not None:
+        spheres = forward_kinematics(robot, q).spheres
+        cost = cost + cfg.world_collision_weight * jnp.sum(
+            world_collision_cost(world, spheres, cfg.activation_distance))
+        cost = cost + cfg.self_collision_weight * self_collision_cost(
+            spheres, robot.self_collision_pairs, robot.self_collision_buffer)
+    return cost
+
+
+def _evaluate(robot: Robot, world: Optional[World], q, goals, cfg: IKConfig):
+    """Per seed: success flags, errors, goal index, status."""
+    _, pe, re = _goal_terms(robot, q, goals, cfg)
+    g = jnp.argmin(pe / cfg.position_tolerance + re / cfg.rotation_tolerance)
+    pe, re = pe[g], re[g]
+    reached = (pe <= cfg.position_tolerance) & (re <= cfg.rotation_tolerance)
+    in_limits = jnp.all((q >= robot.lower - 1e-6) & (q <= robot.upper + 1e-6))
+    free = jnp.array(True)
+    if world is not None:
+        spheres = forward_kinematics(robot, q).spheres
+        d_world = jnp.min(sphere_world_distance(world, spheres))
+        d_self = self_collision_distance(spheres, robot.self_collision_pairs, robot.self_collision_buffer)
+        free = (d_world >= cfg.collision_margin) & (d_self >= 0.0)
+    status = jnp.where(~reached, st.POSE_NOT_REACHED,
+                       jnp.where(~in_limits, st.JOINT_LIMITS, jnp.where(~free, st.IN_COLLISION, st.SUCCESS)))
+    return reached & in_limits & free, pe, re, g, status.astype(jnp.int32)
+
+
+def _solve_one(robot: Robot, world: Optional[World], goals, key, seed_q, retract, cfg: IKConfig):
+    """One problem: goals (G, n_tools, 7), seed_q (n_given, dof) user seeds (may be empty)."""
+    k_seed, k_particle = jax.random.split(key)
+    seeds = sample_configurations(k_seed, cfg.num_seeds, robot.lower, robot.upper)
+    if seed_q.shape[0]:
+        n = min(seed_q.shape[0], cfg.num_seeds)
+        seeds = seeds.at[:n].set(jnp.clip(seed_q[:n], robot.lower, robot.upper))
+    fun = lambda q: _ik_cost(q, robot, world, goals, retract, cfg)  # noqa: E731
+    if cfg.particle is not None and cfg.particle.iterations > 0:
+        keys = jax.random.split(k_particle, cfg.num_seeds)
+        warm = jax.vmap(lambda s, k: particle_minimize(fun, s, k, config=cfg.particle, lower=robot.lower,
+                                                       upper=robot.upper))(seeds, keys)
+        seeds = warm.x
+    res = jax.vmap(lambda s: lbfgs_minimize(fun, s, config=cfg.lbfgs, lower=robot.lower,
+                                            upper=robot.upper))(seeds)
+    q_all = jnp.where(jnp.isfinite(res.x), res.x, seeds)
+    ok, pe, re, g, status = jax.vmap(lambda q: _evaluate(robot, world, q, goals, cfg))(q_all)
+    # the seed's selection: successful seeds by distance to retract, else by pose error
+    dist = cspace_distance(q_all, retract)
+    err = pe / cfg.position_tolerance + re / cfg.rotation_tolerance
+    score = jnp.where(ok, dist, 1e6 + err + 1e3 * (status != st.POSE_NOT_REACHED))
+    best = jnp.argmin(score)
+    return q_all, ok, pe, re, g, status, best
+
+
+def _solve_batch(robot, world, goals, keys, seed_q, retract, valid_goal, cfg: IKConfig) -> IKResult:
+    q_all, ok, pe, re, g, status, best = jax.vmap(
+        lambda gl, k, s, r: _solve_one(robot, world, gl, k, s, r, cfg))(goals, keys, seed_q, retract)
+    take = lambda a: jnp.take_along_axis(a, best[:, None], axis=1)[:, 0]  # noqa: E731
+    q = jnp.take_along_axis(q_all, best[:, None, None], axis=1)[:, 0]
+    success = take(ok) & valid_goal
+    stat = jnp.where(valid_goal, take(status), st.INVALID_GOAL).astype(jnp.int32)
+    pos_err = jnp.where(valid_goal, take(pe), jnp.inf)
+    rot_err = jnp.where(valid_goal, take(re), jnp.inf)
+    q = jnp.where(valid_goal[:, None], q, retract)
+    if cfg.return_seeds:
+        seeds, seed_ok = q_all, ok & valid_goal[:, None]
+    else:
+        seeds = jnp.zeros((q.shape[0], 0, q.shape[-1]), q.dtype)
+        seed_ok = jnp.zeros((q.shape[0], 0), bool)
+    return IKResult(q=q, success=success, position_error=pos_err, rotation_error=rot_err, status=stat,
+                    goal_index=take(g).astype(jnp.int32), seeds=seeds, seed_success=seed_ok)
+
+
+_solve_batch_jit = jax.jit(_solve_batch, static_argnames=("cfg",))
+
+
+def _is_concrete(x) -> bool:
+    return not isinstance(x, jax.core.Tracer)
+
+
+def solve_ik(robot: Robot, goal, world: Optional[World] = None, config: IKConfig = IKConfig(), key=None,
+             seed_config=None, retract_config=None, goal_set: bool = False) -> IKResult:
+    """Solve IK for a batch of pose goals.
+
+    Args:
+        robot: the Robot.
+        goal: poses [x, y, z, qw, qx, qy, qz]: (..., 7) for a single-tool robot, (..., n_tools, 7)
+            for one pose per tool frame; with `goal_set=True` an extra goal axis G before those
+            ((..., G, 7) or (..., G, n_tools, 7)): reaching any one goal succeeds.
+        world: optional World; then solutions are self- and world-collision-free.
+        config: IKConfig (static: one compile per config, batch size and world capacity).
+        key: PRNG key (default key 0): seeds are deterministic for a key.
+        seed_config: optional (..., n, dof) or (n, dof) seeds tried first.
+        retract_config: optional (..., dof) or (dof,) configuration preferred among solutions.
+    Returns:
+        IKResult with the problems' batch shape.
+    """
+    goal = jnp.asarray(goal)
+    nt = robot.n_tools
+    tool_shape = (7,) if nt == 1 else (nt, 7)
+    core = len(tool_shape) + int(goal_set)
+    if goal.ndim < core or goal.shape[goal.ndim - len(tool_shape):] != tool_shape:
+        raise ValueError(f"goal must have shape (..., {'G, ' if goal_set else ''}"
+                         f"{'' if nt == 1 else f'{nt}, '}7) for {robot.name!r} ({nt} tool frame(s)), "
+                         f"got {goal.shape}")
+    batch = goal.shape[:goal.ndim - core]
+    B = int(np.prod(batch)) if batch else 1
+    G = goal.shape[len(batch)] if goal_set else 1
+    goals = goal.reshape(B, G, nt, 7).astype(jnp.float32)
+    valid = jnp.all(jnp.isfinite(goals), axis=(1, 2, 3)) & jnp.all(
+        jnp.sum(goals[..., 3:] ** 2, -1) > 1e-12, axis=(1, 2))
+    if _is_concrete(valid) and not bool(jnp.all(valid)):
+        bad = np.flatnonzero(~np.asarray(valid))
+        raise ValueError(f"goal contains NaN/inf or a zero quaternion at batch index(es) {bad[:10].tolist()}")
+    goals = jnp.where(valid[:, None, None, None], goals, jnp.array([0, 0, 0, 1, 0, 0, 0], jnp.float32))
+    key = jax.random.PRNGKey(0) if key is None else key
+    keys = jax.random.split(key, B)
+    retract = robot.retract if retract_config is None else jnp.asarray(retract_config, jnp.float32)
+    retract = jnp.broadcast_to(retract.reshape((-1, robot.dof))[0] if retract.ndim == 1 else
+                               retract.reshape(B, robot.dof), (B, robot.dof))
+    if seed_config is None:
+        seeds = jnp.zeros((B, 0, robot.dof), jnp.float32)
+    else:
+        s = jnp.asarray(seed_config, jnp.float32)
+        seeds = jnp.broadcast_to(s, (B,) + s.shape[-2:]) if s.ndim == 2 else s.reshape(B, -1, robot.dof)
+    res = _solve_batch_jit(robot, world, goals, keys, seeds, retract, valid, config)
+    return jax.tree_util.tree_map(lambda a: a.reshape(batch + a.shape[1:]), res)

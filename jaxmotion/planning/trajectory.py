@@ -1,0 +1,91 @@
+"""Trajectory derivatives (5-point stencils), retiming and quintic interpolation to an output dt.
+
+A trajectory is T joint positions at a uniform dt. Derivatives use the 5-point central stencils on
+the positions padded with copies of the first and last waypoint, so a trajectory whose ends repeat
+starts and ends at rest (the seed's implicit start/end state duplication).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+_PAD = 3
+
+
+def _padded(q):
+    return jnp.concatenate([jnp.repeat(q[:1], _PAD, 0), q, jnp.repeat(q[-1:], _PAD, 0)], axis=0)
+
+
+def stencil_derivatives(q, dt):
+    """q (T, dof), dt scalar -> velocity, acceleration, jerk, each (T, dof)."""
+    P = _padded(q)
+    T = q.shape[0]
+    s = lambda k: P[_PAD + k:_PAD + k + T]  # noqa: E731  P shifted by k
+    vel = (-s(2) + 8 * s(1) - 8 * s(-1) + s(-2)) / (12 * dt)
+    acc = (-s(2) + 16 * s(1) - 30 * s(0) + 16 * s(-1) - s(-2)) / (12 * dt * dt)
+    jerk = (-s(3) + 8 * s(2) - 13 * s(1) + 13 * s(-1) - 8 * s(-2) + s(-3)) / (8 * dt * dt * dt)
+    return vel, acc, jerk
+
+
+def limit_ratio(q, dt, vmax, amax, jmax):
+    """How much dt must grow for the stencil derivatives to meet the limits: (T, dof) -> scalar >= 0.
+
+    Scaling time by s scales velocity by 1/s, acceleration by 1/s^2 and jerk by 1/s^3.
+    """
+    v, a, j = stencil_derivatives(q, dt)
+    rv = jnp.max(jnp.abs(v) / vmax)
+    ra = jnp.sqrt(jnp.max(jnp.abs(a) / amax))
+    rj = jnp.cbrt(jnp.max(jnp.abs(j) / jmax))
+    return jnp.maximum(jnp.maximum(rv, ra), rj)
+
+
+def _quintic_coeffs(p0, v0, a0, p1, v1, a1, h):
+    """Quintic Hermite on [0, h] matching position / velocity / acceleration at both ends."""
+    c0, c1, c2 = p0, v0, 0.5 * a0
+    d = p1 - (c0 + c1 * h + c2 * h * h)
+    dv = v1 - (c1 + 2 * c2 * h)
+    da = a1 - 2 * c2
+    h2, h3 = h * h, h * h * h
+    c3 = (10 * d - 4 * dv * h + 0.5 * da * h2) / h3
+    c4 = (-15 * d + 7 * dv * h - da * h2) / (h3 * h)
+    c5 = (6 * d - 3 * dv * h + 0.5 * da * h2) / (h3 * h2)
+    return c0, c1, c2, c3, c4, c5
+
+
+def interpolate(q, dt, out_dt, n_out: int):
+    """Quintic-Hermite interpolation of a coarse trajectory to `n_out` samples at `out_dt`.
+
+    Knot velocities / accelerations come from the stencils, forced to zero at both ends, so the
+    output starts and ends at rest (position, velocity and acceleration continuous). Samples past
+    the end hold the final state.
+
+    Returns q, qd, qdd, qddd (n_out, dof) and the number of valid samples.
+    """
+    T = q.shape[0]
+    v, a, _ = stencil_derivatives(q, dt)
+    v = v.at[0].set(0.0).at[-1].set(0.0)
+    a = a.at[0].set(0.0).at[-1].set(0.0)
+    duration = (T - 1) * dt
+    t = jnp.arange(n_out, dtype=q.dtype) * out_dt
+    t = jnp.minimum(t, duration)
+    seg = jnp.clip(jnp.floor(t / dt).astype(jnp.int32), 0, T - 2)
+    tau = (t - seg * dt)[:, None]
+    c0, c1, c2, c3, c4, c5 = _quintic_coeffs(q[seg], v[seg], a[seg], q[seg + 1], v[seg + 1], a[seg + 1], dt)
+    pos = c0 + tau * (c1 + tau * (c2 + tau * (c3 + tau * (c4 + tau * c5))))
+    vel = c1 + tau * (2 * c2 + tau * (3 * c3 + tau * (4 * c4 + tau * 5 * c5)))
+    acc = 2 * c2 + tau * (6 * c3 + tau * (12 * c4 + tau * 20 * c5))
+    jerk = 6 * c3 + tau * (24 * c4 + tau * 60 * c5)
+    n_valid = jnp.minimum(jnp.ceil(duration / out_dt - 1e-6).astype(jnp.int32) + 1, n_out)
+    done = (jnp.arange(n_out) >= n_valid - 1)[:, None]
+    vel, acc, jerk = (jnp.where(done, 0.0, x) for x in (vel, acc, jerk))
+    return pos, vel, acc, jerk, n_valid
+
+
+def interpolated_limit_ratio(q, dt, out_dt, n_out, vmax, amax, jmax):
+    """Like `limit_ratio` but on the analytic derivatives of the interpolated trajectory."""
+    _, v, a, j, _ = interpolate(q, dt, out_dt, n_out)
+    rv = jnp.max(jnp.abs(v) / vmax)
+    ra = jnp.sqrt(jnp.max(jnp.abs(a) / amax))
+    rj = jnp.cbrt(jnp.max(jnp.abs(j) / jmax))
+    return jnp.maximum(jnp.maximum(rv, ra), rj)

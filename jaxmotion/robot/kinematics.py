@@ -1,0 +1,195 @@
+"""Batched, differentiable forward kinematics.
+
+The chain is unrolled over links at trace time. Two layouts of the same maths:
+
+- "elementwise" (GPU default): every rotation / translation entry is its own array of the batch
+  shape, so each link is a few multiply-adds that XLA fuses into one loop over configurations: one
+  GPU thread walks one configuration's chain in registers and only q and the outputs touch memory.
+- "dense" (CPU default): frames are (..., 3, 3) arrays and each joint is two dots with constant
+  3x3 matrices (R J(theta) = R + sin(theta) R K + (1 - cos(theta)) R K^2, K the axis' cross matrix).
+  XLA's CPU fusion duplicates producers into consumers, which along a deep elementwise chain
+  makes compile time explode; dots are fusion boundaries, so this layout compiles in seconds.
+
+`JAXMOTION_FK_LAYOUT=elementwise|dense` overrides the choice.
+"""
+
+from __future__ import annotations
+
+import os
+
+import jax
+import jax.numpy as jnp
+
+from jaxmotion._pytree import pytree_dataclass
+from jaxmotion.geometry.rotation import matrix_to_quat
+from jaxmotion.robot.model import FIXED, PRISMATIC, REVOLUTE, Robot
+
+
+@pytree_dataclass
+class Kinematics:
+    """FK outputs in the robot's base frame; poses are [x, y, z, qw, qx, qy, qz]."""
+
+    link_poses: jax.Array  # (..., n_links, 7)
+    tool_poses: jax.Array  # (..., n_tools, 7)
+    spheres: jax.Array  # (..., n_spheres, 4) centre xyz + radius
+
+
+def fk_layout() -> str:
+    env = os.environ.get("JAXMOTION_FK_LAYOUT")
+    if env:
+        if env not in ("elementwise", "dense"):
+            raise ValueError(f"JAXMOTION_FK_LAYOUT must be 'elementwise' or 'dense', got {env!r}")
+        return env
+    return "dense" if jax.default_backend() == "cpu" else "elementwise"
+
+
+def _joint_value(robot: Robot, q, i):
+    src = robot.joint_source[i]
+    mult = robot.joint_multiplier[i].astype(q.dtype)
+    off = robot.joint_offset[i].astype(q.dtype)
+    if src >= 0:
+        return q[..., src] * mult + off
+    return jnp.broadcast_to(off, q.shape[:-1])
+
+
+# ---------------- elementwise layout ----------------
+
+def _mat_mul(A, B):
+    return [[A[i][0] * B[0][j] + A[i][1] * B[1][j] + A[i][2] * B[2][j] for j in range(3)] for i in range(3)]
+
+
+def _mat_vec(A, v):
+    return [A[i][0] * v[0] + A[i][1] * v[1] + A[i][2] * v[2] for i in range(3)]
+
+
+def _frames_elementwise(robot: Robot, q):
+    """Per link (R as 3x3 nested list, t as 3 list) of arrays with q's batch shape."""
+    batch = q.shape[:-1]
+    one = jnp.ones(batch, q.dtype)
+    zero = jnp.zeros(batch, q.dtype)
+    O = robot.joint_origin_rot.astype(q.dtype)
+    P = robot.joint_origin_pos.astype(q.dtype)
+    A = robot.joint_axis.astype(q.dtype)
+    Rs, ts = [], []
+    for i in range(robot.n_links):
+        p = robot.parent[i]
+        if p < 0:
+            Rs.append([[one if a == b else zero for b in range(3)] for a in range(3)])
+            ts.append([zero, zero, zero])
+            continue
+        Rp, tp = Rs[p], ts[p]
+        Ri = _mat_mul(Rp, [[O[i, a, b] for b in range(3)] for a in range(3)])
+        ti = [tp[k] + v for k, v in enumerate(_mat_vec(Rp, [P[i, 0], P[i, 1], P[i, 2]]))]
+        jt = robot.joint_type[i]
+        if jt != FIXED:
+            theta = _joint_value(robot, q, i)
+            x, y, z = A[i, 0], A[i, 1], A[i, 2]
+            if jt == REVOLUTE:
+                c, s = jnp.cos(theta), jnp.sin(theta)
+                C = 1.0 - c
+                J = [[c + x * x * C, x * y * C - z * s, x * z * C + y * s],
+                     [y * x * C + z * s, c + y * y * C, y * z * C - x * s],
+                     [z * x * C - y * s, z * y * C + x * s, c + z * z * C]]
+                Ri = _mat_mul(Ri, J)
+            elif jt == PRISMATIC:
+                d = _mat_vec(Ri, [x * theta, y * theta, z * theta])
+                ti = [ti[k] + d[k] for k in range(3)]
+        Rs.append(Ri)
+        ts.append(ti)
+    R = jnp.stack([jnp.stack([jnp.stack(row, -1) for row in Ri], -2) for Ri in Rs], -3)
+    t = jnp.stack([jnp.stack(ti, -1) for ti in ts], -2)
+    return R, t
+
+
+# ---------------- dense layout ----------------
+
+def _cross_matrix(a):
+    z = jnp.zeros((), a.dtype)
+    return jnp.stack([jnp.stack([z, -a[2], a[1]]), jnp.stack([a[2], z, -a[0]]), jnp.stack([-a[1], a[0], z])])
+
+
+def _frames_dense(robot: Robot, q):
+    batch = q.shape[:-1]
+    O = robot.joint_origin_rot.astype(q.dtype)
+    P = robot.joint_origin_pos.astype(q.dtype)
+    A = robot.joint_axis.astype(q.dtype)
+    Rs = [jnp.broadcast_to(jnp.eye(3, dtype=q.dtype), batch + (3, 3))]
+    ts = [jnp.zeros(batch + (3,), q.dtype)]
+    for i in range(1, robot.n_links):
+        p = robot.parent[i]
+        Ri = Rs[p] @ O[i]
+        ti = ts[p] + Rs[p] @ P[i]
+        jt = robot.joint_type[i]
+        if jt != FIXED:
+            theta = _joint_value(robot, q, i)[..., None]
+            if jt == REVOLUTE:
+                K = _cross_matrix(A[i])
+                s, c = jnp.sin(theta)[..., None], jnp.cos(theta)[..., None]
+                Ri = Ri + s * (Ri @ K) + (1.0 - c) * (Ri @ (K @ K))
+            elif jt == PRISMATIC:
+                ti = ti + (Ri @ A[i]) * theta
+        Rs.append(Ri)
+        ts.append(ti)
+    return jnp.stack(Rs, -3), jnp.stack(ts, -2)
+
+
+def link_frames(robot: Robot, q):
+    """Rotation (..., n_links, 3, 3) and translation (..., n_links, 3) of every link."""
+    robot.check_q(q)
+    q = jnp.asarray(q)
+    if not jnp.issubdtype(q.dtype, jnp.floating):
+        q = q.astype(jnp.float32)
+    if fk_layout() == "dense":
+        return _frames_dense(robot, q)
+    return _frames_elementwise(robot, q)
+
+
+def _spheres_from_frames(robot: Robot, R, t):
+    # spheres are stored grouped by link (loader order): per-link slices instead of a gather keep
+    # the backward pass free of scatters
+    L = robot.sphere_link.array.tolist()
+    C = robot.sphere_centers.astype(R.dtype)
+    out, start = [], 0
+    while start < len(L):
+        end = start
+        while end < len(L) and L[end] == L[start]:
+            end += 1
+        Rk, tk = R[..., L[start], None, :, :], t[..., L[start], None, :]
+        out.append(jnp.sum(Rk * C[start:end, None, :], axis=-1) + tk)
+        start = end
+    if not out:
+        return jnp.zeros(R.shape[:-3] + (0, 4), R.dtype)
+    c = jnp.concatenate(out, axis=-2)
+    r = jnp.broadcast_to(robot.sphere_radii.astype(R.dtype)[:, None], c.shape[:-1] + (1,))
+    return jnp.concatenate([c, r], axis=-1)
+
+
+def forward_kinematics(robot: Robot, q) -> Kinematics:
+    """Link poses, tool poses and collision spheres for joint positions `q` (..., dof).
+
+    Any batch shape; differentiable in `q` and in the robot's dynamic leaves. Outputs are in the
+    base-link frame. Unused outputs cost nothing under jit (XLA removes them).
+
+    >>> from jaxmotion import load_robot
+    >>> robot = load_robot("franka_panda")
+    >>> forward_kinematics(robot, robot.retract).spheres.shape
+    (61, 4)
+    """
+    R, t = link_frames(robot, q)
+    link_poses = jnp.concatenate([t, matrix_to_quat(R)], axis=-1)
+    tools = list(robot.tool_links)
+    return Kinematics(link_poses=link_poses, tool_poses=link_poses[..., tools, :],
+                      spheres=_spheres_from_frames(robot, R, t))
+
+
+def sphere_positions(robot: Robot, q) -> jax.Array:
+    """Collision spheres (..., n_spheres, 4) [x, y, z, r] in the base frame."""
+    R, t = link_frames(robot, q)
+    return _spheres_from_frames(robot, R, t)
+
+
+def tool_poses(robot: Robot, q) -> jax.Array:
+    """Tool-frame poses (..., n_tools, 7)."""
+    R, t = link_frames(robot, q)
+    tools = list(robot.tool_links)
+    return jnp.concatenate([t[..., tools, :], matrix_to_quat(R[..., tools, :, :])], axis=-1)

@@ -1,0 +1,1 @@
+"""Pallas kernels for jaxmotion's collision hot loops."""

@@ -1,0 +1,298 @@
+"""Self-collision: the largest penetration over a static table of sphere pairs, value and gradient
+in one pass (Pallas, Triton backend), with a plain-jnp reference and a `custom_vjp`.
+
+The function, per configuration (spheres `(S, 4)` = centre xyz + radius in one frame):
+
+    pen_p  = (r_i + b_i) + (r_j + b_j) - ||c_i - c_j||          for each pair p = (i, j)
+    cost   = max(0, max_p pen_p)
+
+`b` is the per-sphere self-collision buffer. Its gradient is that of the maximising pair p* =
+(i, j): with u = (c_i - c_j) / ||c_i - c_j||, d cost/d c_i = -u, d cost/d c_j = +u, d cost/d r_i =
+d cost/d r_j = d cost/d b_i = d cost/d b_j = 1, and zero everywhere when cost = 0 (the same as
+cuRobo's `self_collision_distance_kernel`). Ties go to the first pair in table order. Coincident
+centres give u = 0 (no NaN). Pairs with a disabled sphere (r <= 0, cuRobo's convention for unused
+slots) are skipped, as in `jaxmotion.costs.collision.self_collision_cost`, which is the reference.
+
+Kernel layout: spheres are moved batch-last, `(4, S, B)` with the buffer already added to the
+radius (one fused XLA transpose), so each pair costs four coalesced `(BLOCK_B,)` loads per sphere
+that hit L1/L2. One program handles `BLOCK_B` configurations and walks the pair table with a
+`fori_loop`, reading `(i, j)` as scalars; the running maximum, its pair and its unnormalised
+direction live in registers. The gradient leaves the kernel in factored form -- the pair `(i, j)`
+and the unit vector `u` per configuration, i.e. the whole Jacobian, since it is nonzero on two
+spheres only -- and the VJP expands it against the cotangent in one fused elementwise op, so no
+dense `(B, S, 4)` gradient is written twice.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+from jax.experimental import pallas as pl
+from jax.experimental.pallas import triton as pltriton
+
+from jaxmotion.costs import collision as _costs
+from jaxmotion.world.world import FAR_DISTANCE
+from jaxmotion_kernels import config as _config
+
+
+# ----------------------------------------------------------------------------------- reference
+
+
+def self_collision_reference(spheres: jax.Array, pairs, buffer: jax.Array) -> jax.Array:
+    """Plain-jnp self-collision cost, `jaxmotion.costs.collision.self_collision_cost`:
+    `max(0, max_p (r_i+b_i + r_j+b_j - ||c_i - c_j||))` over pairs of enabled spheres (r > 0).
+
+    Args:
+        spheres: (..., S, 4) centres xyz and radii, all in one frame.
+        pairs: (P, 2) static integer table of sphere index pairs (numpy / StaticArray).
+        buffer: (S,) per-sphere buffer added to the radius.
+
+    Returns:
+        (...,) largest penetration, >= 0. Differentiable in `spheres` and `buffer`; NaN-free.
+    """
+    return _costs.self_collision_cost(spheres, _check_pairs(pairs, jnp.shape(spheres)[-2]), buffer)
+
+
+# -------------------------------------------------------------------------------------- kernel
+
+
+def _lane_load(ref, c, s, b0, block, mask):
+    # `jnp.int32(c)`: a static Python int index trips the interpret-mode discharge of masked loads.
+    return pltriton.load(ref.at[jnp.int32(c), s, pl.ds(b0, block)], mask=mask, other=0.0)
+
+
+def _self_collision_kernel(sph_ref, pairs_ref, cost_ref, *grad_refs, n_pairs: int, batch: int,
+                           block_b: int):
+    """One program: `block_b` configurations, all pairs. `sph_ref` is (4, S, B) with r + buffer."""
+    b0 = pl.program_id(0) * block_b
+    lanes = b0 + jnp.arange(block_b)
+    mask = lanes < batch
+    dtype = sph_ref.dtype
+    with_grad = bool(grad_refs)
+
+    def pen_of(p):
+        i = pairs_ref[p, 0]
+        j = pairs_ref[p, 1]
+        dx = _lane_load(sph_ref, 0, i, b0, block_b, mask) - _lane_load(sph_ref, 0, j, b0, block_b, mask)
+        dy = _lane_load(sph_ref, 1, i, b0, block_b, mask) - _lane_load(sph_ref, 1, j, b0, block_b, mask)
+        dz = _lane_load(sph_ref, 2, i, b0, block_b, mask) - _lane_load(sph_ref, 2, j, b0, block_b, mask)
+        rr = _lane_load(sph_ref, 3, i, b0, block_b, mask) + _lane_load(sph_ref, 3, j, b0, block_b, mask)
+        dist = jnp.sqrt(dx * dx + dy * dy + dz * dz)
+        return i, j, dx, dy, dz, dist, rr - dist
+
+    zeros = jnp.zeros((block_b,), dtype)
+    if not with_grad:
+        def body(p, best):
+            return jnp.maximum(best, pen_of(p)[-1])
+
+        best = lax.fori_loop(0, n_pairs, body, zeros)
+        pltriton.store(cost_ref.at[pl.ds(b0, block_b)], best, mask=mask)
+        return
+
+    def body(p, carry):
+        best, bi, bj, ux, uy, uz, ud = carry
+        i, j, dx, dy, dz, dist, pen = pen_of(p)
+        better = pen > best  # strict: ties keep the earlier pair, zero penetration selects none
+        return (jnp.where(better, pen, best), jnp.where(better, i, bi), jnp.where(better, j, bj),
+                jnp.where(better, dx, ux), jnp.where(better, dy, uy), jnp.where(better, dz, uz),
+                jnp.where(better, dist, ud))
+
+    none = jnp.full((block_b,), -1, jnp.int32)
+    best, bi, bj, ux, uy, uz, ud = lax.fori_loop(
+        0, n_pairs, body, (zeros, none, none, zeros, zeros, zeros, zeros))
+    pltriton.store(cost_ref.at[pl.ds(b0, block_b)], best, mask=mask)
+    _store_grad(grad_refs, b0, block_b, mask, bi, bj, ux, uy, uz, ud, dtype)
+
+
+def _self_collision_kernel_unrolled(sph_ref, cost_ref, *grad_refs, pairs: tuple, group: int,
+                                    batch: int, block_b: int):
+    """The same program with the pair table unrolled at trace time (static indices, no index
+    loads). Pairs come ordered by sphere group (i // group, j // group); the spheres of the current
+    group pair stay in registers, so each sphere is loaded once per group pair, not once per pair."""
+    b0 = pl.program_id(0) * block_b
+    mask = (b0 + jnp.arange(block_b)) < batch
+    dtype = sph_ref.dtype
+    with_grad = bool(grad_refs)
+    cache, current = {}, None
+
+    def sphere(k):
+        if k not in cache:
+            cache[k] = tuple(_lane_load(sph_ref, c, jnp.int32(k), b0, block_b, mask) for c in range(4))
+        return cache[k]
+
+    best = jnp.zeros((block_b,), dtype)
+    if with_grad:
+        bi = bj = jnp.full((block_b,), -1, jnp.int32)
+        ux = uy = uz = ud = jnp.zeros((block_b,), dtype)
+    for i, j in pairs:
+        key = (i // group, j // group)
+        if key != current:  # new group pair: let the previous spheres die
+            cache, current = {}, key
+        xi, yi, zi, ri = sphere(i)
+        xj, yj, zj, rj = sphere(j)
+        dx, dy, dz = xi - xj, yi - yj, zi - zj
+        dist = jnp.sqrt(dx * dx + dy * dy + dz * dz)
+        pen = ri + rj - dist
+        if not with_grad:
+            best = jnp.maximum(best, pen)
+            continue
+        better = pen > best
+        best = jnp.where(better, pen, best)
+        bi = jnp.where(better, jnp.int32(i), bi)
+        bj = jnp.where(better, jnp.int32(j), bj)
+        ux, uy, uz = jnp.where(better, dx, ux), jnp.where(better, dy, uy), jnp.where(better, dz, uz)
+        ud = jnp.where(better, dist, ud)
+    pltriton.store(cost_ref.at[pl.ds(b0, block_b)], best, mask=mask)
+    if with_grad:
+        _store_grad(grad_refs, b0, block_b, mask, bi, bj, ux, uy, uz, ud, dtype)
+
+
+def _store_grad(grad_refs, b0, block_b, mask, bi, bj, ux, uy, uz, ud, dtype):
+    pair_ref, dir_ref = grad_refs
+    inv = jnp.where(ud > 0, 1.0 / jnp.where(ud > 0, ud, 1.0), 0.0).astype(dtype)
+    pltriton.store(pair_ref.at[jnp.int32(0), pl.ds(b0, block_b)], bi, mask=mask)
+    pltriton.store(pair_ref.at[jnp.int32(1), pl.ds(b0, block_b)], bj, mask=mask)
+    pltriton.store(dir_ref.at[jnp.int32(0), pl.ds(b0, block_b)], ux * inv, mask=mask)
+    pltriton.store(dir_ref.at[jnp.int32(1), pl.ds(b0, block_b)], uy * inv, mask=mask)
+    pltriton.store(dir_ref.at[jnp.int32(2), pl.ds(b0, block_b)], uz * inv, mask=mask)
+
+
+def _launch(spheres, buffer, pairs_np, with_grad: bool, cfg: _config.KernelConfig, interpret: bool):
+    """spheres (B, S, 4) -> cost (B,) [, pair (2, B) int32, u (3, B)]."""
+    B, S, _ = spheres.shape
+    dtype = spheres.dtype
+    r = spheres[..., 3]
+    rb = jnp.where(r > 0, r + buffer.astype(dtype), -FAR_DISTANCE)  # disabled: never penetrates
+    sph_t = jnp.transpose(jnp.concatenate([spheres[..., :3], rb[..., None]], axis=-1),
+                          (2, 1, 0))  # (4, S, B)
+    block_b = min(cfg.self_block_b, pl.next_power_of_2(max(B, 1)))
+    out_shape = [jax.ShapeDtypeStruct((B,), dtype)]
+    if with_grad:
+        out_shape += [jax.ShapeDtypeStruct((2, B), jnp.int32), jax.ShapeDtypeStruct((3, B), dtype)]
+    unroll = pairs_np.shape[0] <= cfg.self_unroll_max_pairs
+    if unroll:
+        g = cfg.self_group
+        order = np.lexsort((pairs_np[:, 1], pairs_np[:, 0], pairs_np[:, 1] // g, pairs_np[:, 0] // g))
+        kernel = functools.partial(_self_collision_kernel_unrolled, group=g, batch=B,
+                                   block_b=block_b,
+                                   pairs=tuple(map(tuple, pairs_np[order].tolist())))
+        args = (sph_t,)
+    else:
+        kernel = functools.partial(_self_collision_kernel, n_pairs=int(pairs_np.shape[0]), batch=B,
+                                   block_b=block_b)
+        args = (sph_t, jnp.asarray(pairs_np, jnp.int32))
+    outs = pl.pallas_call(
+        kernel, out_shape=out_shape, grid=(pl.cdiv(B, block_b),), interpret=interpret,
+        compiler_params=_config.compiler_params(num_warps=min(cfg.self_num_warps,
+                                                              max(1, block_b // 32))),
+        name="jaxmotion_self_collision",
+    )(*args)
+    return outs if with_grad else outs[0]
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
+def _self_collision_kernel_fn(spheres, buffer, pairs_key, cfg, interpret):
+    return _launch(spheres, buffer, pairs_key.array, False, cfg, interpret)
+
+
+def _fwd(spheres, buffer, pairs_key, cfg, interpret):
+    cost, pair, u = _launch(spheres, buffer, pairs_key.array, True, cfg, interpret)
+    return cost, (pair, u)
+
+
+def _bwd(pairs_key, cfg, interpret, res, g):
+    pair, u = res
+    s = jnp.arange(pairs_key.n_spheres, dtype=jnp.int32)
+    oi = (s[None, :] == pair[0][:, None]).astype(g.dtype)  # (B, S); all-zero rows when inactive
+    oj = (s[None, :] == pair[1][:, None]).astype(g.dtype)
+    gc = (g[:, None, None] * (oj - oi)[:, :, None]) * jnp.swapaxes(u, 0, 1)[:, None, :]
+    gr = g[:, None] * (oi + oj)
+    d_spheres = jnp.concatenate([gc, gr[..., None]], axis=-1)
+    return d_spheres, jnp.sum(gr, axis=0)
+
+
+_self_collision_kernel_fn.defvjp(_fwd, _bwd)
+
+
+# ----------------------------------------------------------------------------------- public API
+
+
+class _PairsKey:
+    """Hashable (pair table, sphere count): a `custom_vjp` non-differentiable argument."""
+
+    __slots__ = ("array", "n_spheres", "_hash")
+
+    def __init__(self, array: np.ndarray, n_spheres: int):
+        self.array = array
+        self.n_spheres = int(n_spheres)
+        self._hash = hash((array.shape, array.tobytes(), self.n_spheres))
+
+    def __hash__(self):
+        return self._hash
+
+    def __eq__(self, other):
+        return (isinstance(other, _PairsKey) and self._hash == other._hash
+                and self.n_spheres == other.n_spheres and np.array_equal(self.array, other.array))
+
+
+def _check_pairs(pairs, n_spheres: int) -> np.ndarray:
+    try:
+        arr = np.asarray(pairs)
+    except Exception as e:  # a traced array
+        raise TypeError("pairs must be a static (P, 2) integer table (numpy or StaticArray), "
+                        "not a traced array") from e
+    if arr.size == 0:
+        return np.zeros((0, 2), np.int32)
+    if arr.ndim != 2 or arr.shape[1] != 2 or not np.issubdtype(arr.dtype, np.integer):
+        raise ValueError(f"pairs must be a (P, 2) integer table, got shape {arr.shape} {arr.dtype}")
+    if arr.min() < 0 or arr.max() >= n_spheres:
+        raise ValueError(f"pairs index spheres outside [0, {n_spheres})")
+    return arr.astype(np.int32)
+
+
+def self_collision(spheres: jax.Array, pairs, buffer: jax.Array, *, impl: str = "auto",
+                   interpret: bool | None = None,
+                   config: _config.KernelConfig | None = None) -> jax.Array:
+    """Self-collision cost per configuration: largest pair penetration, >= 0.
+
+    Args:
+        spheres: (..., S, 4) sphere centres xyz and radii (metres), one frame per configuration.
+        pairs: (P, 2) static integer table of sphere pairs to check (e.g. Robot.self_collision_pairs).
+        buffer: (S,) per-sphere self-collision buffer added to the radius.
+        impl: "auto" (kernel on GPU, see `config.use_kernels`), "kernel" or "reference".
+        interpret: Pallas interpret mode; None = only when not on a GPU.
+        config: block sizes (`KernelConfig`).
+
+    Returns:
+        (...,) cost; differentiable in `spheres` and `buffer` (a custom VJP on the kernel path).
+
+    Example:
+        >>> import numpy as np, jax.numpy as jnp
+        >>> s = jnp.array([[0., 0, 0, .1], [.15, 0, 0, .1]])
+        >>> round(float(self_collision(s, np.array([[0, 1]]), jnp.zeros(2), impl="reference")), 6)
+        0.05
+    """
+    spheres = jnp.asarray(spheres)
+    if spheres.ndim < 2 or spheres.shape[-1] != 4:
+        raise ValueError(f"spheres must be (..., S, 4), got {spheres.shape}")
+    S = spheres.shape[-2]
+    buffer = jnp.asarray(buffer)
+    if buffer.shape != (S,):
+        raise ValueError(f"buffer must be ({S},), got {buffer.shape}")
+    pairs_np = _check_pairs(pairs, S)
+    if _config.resolve_impl(impl) == "reference":
+        return self_collision_reference(spheres, pairs_np, buffer)
+    batch = spheres.shape[:-2]
+    if pairs_np.shape[0] == 0 or int(np.prod(batch)) == 0:
+        return jnp.zeros(batch, spheres.dtype)
+    if not jnp.issubdtype(spheres.dtype, jnp.floating):
+        spheres = spheres.astype(jnp.float32)
+    flat = spheres.reshape((-1, S, 4))
+    cost = _self_collision_kernel_fn(flat, buffer.astype(spheres.dtype), _PairsKey(pairs_np, S),
+                                     config or _config.DEFAULT_CONFIG,
+                                     _config.resolve_interpret(interpret))
+    return cost.reshape(batch)

@@ -1,0 +1,400 @@
+"""Collision costs: sphere-world distance vs trimesh, the activation penalty, swept cost vs a loop
+reference of the seed's algorithm, self collision vs brute force, gradients, in_collision."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial.transform import Rotation
+
+from jaxmotion._pytree import StaticArray
+from jaxmotion.costs import collision as C
+from jaxmotion.world import FAR_DISTANCE, World, WorldCapacity, load_scene
+
+CAP = WorldCapacity(cuboids=4, cylinders=2, capsules=2, spheres=2)
+ETA = 0.025
+# jitted once per shape and shared: eager dispatch of these many small ops is far slower on CPU
+dist = jax.jit(C.sphere_world_distance)
+cost_fn = jax.jit(C.world_collision_cost)
+swept_fn = jax.jit(C.swept_world_collision_cost, static_argnames=("sweep_steps", "speed_metric"))
+self_cost = jax.jit(C.self_collision_cost, static_argnums=1)
+in_collision = jax.jit(C.in_collision, static_argnames=("self_collision",))
+
+
+@pytest.fixture(scope="module")
+def x64():
+    prev = jax.config.jax_enable_x64
+    jax.config.update("jax_enable_x64", True)
+    yield
+    jax.config.update("jax_enable_x64", prev)
+
+
+@pytest.fixture(scope="module")
+def robot():
+    from jaxmotion.robot import load_robot
+
+    return load_robot("franka_panda")
+
+
+def _penalty_np(p, eta):
+    """Independent numpy copy of cuRobo's scale_eta_metric on a penetration p."""
+    p = np.asarray(p, float)
+    return np.where(p <= 0, 0.0, np.where(p <= eta, p * p / (2 * eta), p - eta / 2))
+
+
+def _box_sdf_np(x, centre, R, half):
+    q = np.abs((x - centre) @ R) - half
+    return np.linalg.norm(np.maximum(q, 0), axis=-1) + np.minimum(q.max(-1), 0)
+
+
+# ---- distance ----
+
+def test_sphere_world_distance_matches_trimesh_on_the_default_scene(x64):
+    scene_world = load_scene("franka_table", dtype=jnp.float64)
+    meshes = []
+    for kind, names in scene_world.names.items():
+        for i, _ in enumerate(names):
+            if kind == "cuboid":
+                m = trimesh.creation.box(extents=np.asarray(scene_world.cuboid_dims[i]))
+                pose = np.asarray(scene_world.cuboid_pose[i])
+            elif kind == "cylinder":
+                m = trimesh.creation.cylinder(radius=float(scene_world.cylinder_radius[i]),
+                                              height=float(scene_world.cylinder_height[i]), sections=128)
+                pose = np.asarray(scene_world.cylinder_pose[i])
+            elif kind == "capsule":
+                m = trimesh.creation.capsule(height=float(scene_world.capsule_length[i]),
+                                             radius=float(scene_world.capsule_radius[i]), count=[64, 64])
+                pose = np.asarray(scene_world.capsule_pose[i])
+            else:
+                m = trimesh.creation.icosphere(subdivisions=4, radius=float(scene_world.sphere_radius[i]))
+                pose = np.concatenate([np.asarray(scene_world.sphere_center[i]), [1, 0, 0, 0]])
+            T = np.eye(4)
+            T[:3, :3] = Rotation.from_quat([*pose[4:], pose[3]]).as_matrix()
+            T[:3, 3] = pose[:3]
+            m.apply_transform(T)
+            meshes.append(m)
+    rng = np.random.default_rng(0)
+    # spheres near the obstacles: surface samples pushed in and out
+    centres = np.concatenate([trimesh.sample.sample_surface(m, 40, seed=k)[0] for k, m in enumerate(meshes)])
+    centres = centres + rng.normal(0, 0.03, centres.shape)
+    radii = rng.uniform(0.01, 0.06, len(centres))
+    ref = np.min([-trimesh.proximity.signed_distance(m, centres) for m in meshes], axis=0) - radii
+    spheres = jnp.asarray(np.concatenate([centres, radii[:, None]], -1))
+    got = np.asarray(dist(scene_world, spheres))
+    np.testing.assert_allclose(got, ref, atol=2e-4)  # mesh facet error of the curved meshes
+    assert np.sum(got < 0) > 20 and np.sum(got > 0) > 20
+
+
+def test_empty_world_and_disabled_spheres_give_large_finite_distances():
+    spheres = jnp.array([[0.0, 0.0, 0.0, 0.05], [1.0, 2.0, 3.0, -1.0]])
+    d = dist(World.empty(CAP), spheres)
+    assert np.all(np.isfinite(d)) and np.all(np.asarray(d) > 1e3)
+    g = jax.jit(jax.grad(lambda s: C.sphere_world_distance(World.empty(CAP), s).sum()))(spheres)
+    assert np.all(np.isfinite(g))
+    w = World.from_obstacles({"cuboid": {"b": {"dims": [1, 1, 1], "pose": [1, 2, 3, 1, 0, 0, 0]}}}, capacity=CAP)
+    d = dist(w, spheres)
+    assert float(d[1]) == FAR_DISTANCE, "a sphere with r <= 0 is disabled, even inside an obstacle"
+    assert float(cost_fn(w, spheres)[1]) == 0.0
+    assert float(jax.jit(C.point_world_distance)(World.empty(CAP), jnp.zeros(3))) == FAR_DISTANCE
+    dd, direction = jax.jit(C.point_world_distance_and_direction)(w, jnp.array([[1.0, 2.0, 4.0], [3.0, 2.0, 3.0]]))
+    np.testing.assert_allclose(dd, [0.5, 1.5], atol=1e-6)
+    np.testing.assert_allclose(direction, [[0, 0, 1], [1, 0, 0]], atol=1e-6)
+
+
+def test_masked_slots_contribute_nothing():
+    base = {"cuboid": {"wall": {"dims": [0.1, 1, 1], "pose": [0.5, 0, 0, 1, 0, 0, 0]}}}
+    w1 = World.from_obstacles(base, capacity=CAP)
+    # the same world with a second, overlapping box in slot 1 and a sphere in slot 0, both masked out
+    w2 = World.from_obstacles(dict(base, cuboid=dict(base["cuboid"], ghost={"dims": [2, 2, 2], "pose": [0, 0, 0, 1, 0, 0, 0]}),
+                                   sphere={"ball": {"radius": 1.0, "position": [0, 0, 0]}}), capacity=CAP)
+    w2 = w2.set_enabled("ghost", False).set_enabled("ball", False)
+    spheres = jnp.asarray(np.random.default_rng(1).uniform(-0.5, 0.5, (30, 4)) * [1, 1, 1, 0.2] + [0, 0, 0, 0.1])
+    for fn in (dist, cost_fn):
+        np.testing.assert_array_equal(fn(w1, spheres), fn(w2, spheres))
+    traj = spheres.reshape(5, 6, 4)
+    np.testing.assert_array_equal(swept_fn(w1, traj, 0.1), swept_fn(w2, traj, 0.1))
+    assert float(jnp.sum(cost_fn(w2.set_enabled("ghost", True), spheres))) > float(
+        jnp.sum(cost_fn(w1, spheres))) + 1.0
+
+
+# ---- discrete cost ----
+
+def test_world_cost_is_zero_far_away_and_grows_with_penetration(x64):
+    w = World.from_obstacles({"cuboid": {"b": {"dims": [0.2, 0.2, 0.2], "pose": [0, 0, 0, 1, 0, 0, 0]}},
+                              "cylinder": {"c": {"radius": 0.1, "height": 0.2, "pose": [0, 1, 0, 1, 0, 0, 0]}}},
+                             capacity=CAP, dtype=jnp.float64)
+    r = 0.05
+    gap = np.linspace(-0.12, 0.2, 321)  # sphere surface distance to the box's +x face
+    spheres = jnp.asarray(np.stack([0.1 + r + gap, 0 * gap, 0 * gap, np.full_like(gap, r)], -1))
+    cost = np.asarray(cost_fn(w, spheres))
+    np.testing.assert_allclose(cost, _penalty_np(ETA - gap, ETA), atol=1e-12)
+    assert np.all(cost[gap >= ETA - 1e-9] == 0) and np.all(cost[gap < ETA - 1e-9] > 0)
+    assert np.all(np.diff(cost[::-1]) >= 0), "monotone in penetration"
+    # quadratic below eta, linear beyond; C1 at both joints: the slope never jumps by more than its
+    # steady change in the quadratic part (step / eta)
+    slope = np.diff(cost) / np.diff(gap)
+    assert np.max(np.abs(np.diff(slope))) <= (gap[1] - gap[0]) / ETA + 1e-9
+    np.testing.assert_allclose(slope[gap[1:] < -0.01], -1.0, atol=1e-9)  # linear beyond eta
+    # the cylinder's rim is exact: 5 mm outside it diagonally is inside eta but not touching
+    c45 = np.array([(0.1 + 0.005 + r) / np.sqrt(2), 1 + (0.1 + 0.005 + r) / np.sqrt(2), 0.1 + 0.0, r])
+    c45[2] = 0.0
+    assert float(dist(w, jnp.asarray(c45[None]))[0]) == pytest.approx(0.005, abs=1e-12)
+
+
+def test_world_cost_sums_over_obstacles():
+    a = {"dims": [0.2, 0.2, 0.2], "pose": [0, 0, 0, 1, 0, 0, 0]}
+    b = {"dims": [0.2, 0.2, 0.2], "pose": [0.05, 0.05, 0, 0.9238795, 0, 0, 0.3826834]}
+    spheres = jnp.asarray(np.random.default_rng(2).uniform(-0.2, 0.2, (50, 4)) * [1, 1, 1, 0.1] + [0, 0, 0, 0.03])
+    wa, wb = World.from_obstacles({"cuboid": {"a": a}}, capacity=CAP), World.from_obstacles({"cuboid": {"b": b}}, capacity=CAP)
+    wab = World.from_obstacles({"cuboid": {"a": a, "b": b}}, capacity=CAP)
+    np.testing.assert_allclose(cost_fn(wab, spheres),
+                               cost_fn(wa, spheres) + cost_fn(wb, spheres), rtol=1e-6)
+    np.testing.assert_allclose(dist(wab, spheres),
+                               np.minimum(dist(wa, spheres), dist(wb, spheres)))
+
+
+def test_world_cost_gradients_match_finite_differences(x64):
+    w = load_scene("franka_table", dtype=jnp.float64)
+    rng = np.random.default_rng(3)
+    centres = np.asarray(w.cuboid_pose[:3, :3]).repeat(8, 0) + rng.normal(0, 0.08, (24, 3))
+    spheres = jnp.asarray(np.concatenate([centres, rng.uniform(0.02, 0.06, (24, 1))], -1))
+    f = jax.jit(lambda s, pose: jnp.sum(cost_fn(w.replace(cuboid_pose=pose), s)))
+    g_s, g_pose = jax.jit(jax.grad(lambda s, pose: jnp.sum(cost_fn(w.replace(cuboid_pose=pose), s)),
+                                   argnums=(0, 1)))(spheres, w.cuboid_pose)
+    assert float(f(spheres, w.cuboid_pose)) > 0.01, "the test must touch obstacles"
+    eps = 1e-6
+    for k in rng.choice(spheres.size, 30, replace=False):
+        e = jnp.zeros(spheres.size).at[k].set(eps).reshape(spheres.shape)
+        fd = (f(spheres + e, w.cuboid_pose) - f(spheres - e, w.cuboid_pose)) / (2 * eps)
+        assert float(g_s.reshape(-1)[k]) == pytest.approx(float(fd), abs=1e-5)
+    for k in range(3):  # obstacle positions of the table, divider, block
+        for j in range(3):
+            e = jnp.zeros_like(w.cuboid_pose).at[k, j].set(eps)
+            fd = (f(spheres, w.cuboid_pose + e) - f(spheres, w.cuboid_pose - e)) / (2 * eps)
+            assert float(g_pose[k, j]) == pytest.approx(float(fd), abs=1e-5)
+
+
+@pytest.mark.parametrize("batch", [(), (3, 1, 2)])
+def test_costs_take_any_batch_shape(batch):
+    w = load_scene("franka_table")
+    rng = np.random.default_rng(4)
+    T, S = 4, 5
+    traj = jnp.asarray(rng.uniform([0.2, -0.5, -0.1, 0.02], [0.7, 0.5, 0.4, 0.08], batch + (T, S, 4)), jnp.float32)
+    swept = swept_fn(w, traj, 0.05)
+    disc = cost_fn(w, traj)
+    assert swept.shape == batch + (T, S) and disc.shape == batch + (T, S)
+    flat = traj.reshape((-1, T, S, 4))
+    for i in range(flat.shape[0]):
+        np.testing.assert_allclose(swept.reshape((-1, T, S))[i], swept_fn(w, flat[i], 0.05), rtol=1e-5)
+    pairs = np.array([[0, 1], [0, 4], [2, 3]])
+    assert self_cost(traj, StaticArray(pairs), jnp.zeros(S)).shape == batch + (T,)
+
+
+# ---- swept cost ----
+
+def _swept_loop_reference(boxes, balls, traj, dt, eta, steps):
+    """The seed's swept check, written as loops (one sphere, timestep, obstacle at a time)."""
+    sdfs = [lambda x, b=b: _box_sdf_np(x, b[0], b[1], b[2]) for b in boxes]
+    sdfs += [lambda x, s=s: np.linalg.norm(x - s[0]) - s[1] for s in balls]
+    T, S = traj.shape[:2]
+    out = np.zeros((T, S))
+    for t in range(T):
+        for s in range(S):
+            c1, r = traj[t, s, :3], traj[t, s, 3]
+            if r <= 0:
+                continue
+            r1 = r + eta
+            nbrs = []
+            for off in (-1, 1):
+                if 0 <= t + off < T:
+                    cn = traj[t + off, s, :3]
+                    L = np.linalg.norm(cn - c1)
+                    if L > 2 * r1:
+                        nbrs.append((cn, L))
+            total = 0.0
+            for f in sdfs:
+                p0 = r1 - f(c1)
+                total += _penalty_np(p0, eta)
+                for cn, L in nbrs:
+                    jump = max(-p0, r1)
+                    for _ in range(steps):
+                        if jump >= L / 2:
+                            break
+                        p = r1 - f(c1 + jump / L * (cn - c1))
+                        total += _penalty_np(p, eta)
+                        jump += max(-p, r1)
+            if len(nbrs) == 2:
+                total *= np.linalg.norm(traj[t + 1, s, :3] - traj[t - 1, s, :3]) / (2 * dt)
+            out[t, s] = total
+    return out
+
+
+def test_swept_cost_matches_a_loop_reference_of_the_seed_algorithm(x64):
+    rng = np.random.default_rng(5)
+    boxes, obs = [], {"cuboid": {}, "sphere": {}}
+    for i in range(3):
+        q = Rotation.random(random_state=rng)
+        centre, half = rng.uniform(-0.15, 0.15, 3), rng.uniform([0.005, 0.1, 0.1], [0.05, 0.3, 0.3])
+        boxes.append((centre, q.as_matrix(), half))
+        x, y, z, w_ = q.as_quat()
+        obs["cuboid"][f"b{i}"] = {"dims": (2 * half).tolist(), "pose": [*centre, w_, x, y, z]}
+    balls = [(rng.uniform(-0.15, 0.15, 3), 0.08)]
+    obs["sphere"]["s"] = {"radius": 0.08, "position": balls[0][0].tolist()}
+    world = World.from_obstacles(obs, capacity=CAP, dtype=jnp.float64)
+    T, S = 7, 6
+    # straight-ish paths through the obstacle cluster at the origin, ~0.2 m per step
+    start = rng.uniform(-0.6, 0.6, (1, S, 3))
+    end = -start + rng.normal(0, 0.1, (1, S, 3))
+    centres = start + np.linspace(0, 1, T)[:, None, None] * (end - start) + rng.normal(0, 0.02, (T, S, 3))
+    radii = np.broadcast_to(rng.uniform(0.01, 0.05, (1, S, 1)), (T, S, 1)).copy()
+    radii[:, 0] = -1.0  # a disabled sphere
+    traj = np.concatenate([centres, radii], -1)
+    for dt, steps in ((0.05, 4), (0.2, 1), (0.1, 8)):
+        ref = _swept_loop_reference(boxes, balls, traj, dt, ETA, steps)
+        got = np.asarray(swept_fn(world, jnp.asarray(traj), dt, ETA, sweep_steps=steps))
+        np.testing.assert_allclose(got, ref, atol=1e-10, err_msg=f"dt {dt} steps {steps}")
+        assert np.sum(ref > 0) >= 5, "the random trajectories must hit something"
+        disc = np.asarray(cost_fn(world, jnp.asarray(traj), ETA))
+        assert np.sum(np.abs(got - disc) > 1e-6) >= 5, "and the sweep must matter"
+
+
+@pytest.fixture(scope="module")
+def wall_crossing():
+    wall = World.from_obstacles({"cuboid": {"wall": {"dims": [0.01, 1.0, 1.0], "pose": [0, 0, 0, 1, 0, 0, 0]}}}, capacity=CAP)
+    x = np.array([-0.45, -0.3, -0.15, 0.15, 0.3, 0.45])  # crosses the 1 cm wall between t=2 and t=3
+    traj = jnp.asarray(np.stack([x, 0 * x, 0 * x, np.full_like(x, 0.02)], -1)[:, None, :], jnp.float32)  # (T, 1, 4)
+    return wall, traj
+
+
+def test_swept_cost_catches_a_thin_wall_the_discrete_cost_misses(wall_crossing):
+    wall, traj = wall_crossing
+    disc = np.asarray(cost_fn(wall, traj))
+    swept = np.asarray(swept_fn(wall, traj, 0.1))
+    assert np.all(disc == 0), "every timestep is free: the discrete cost misses the crossing"
+    assert swept[2, 0] > 0 and swept[3, 0] > 0, "both timesteps beside the crossing are charged"
+    assert np.all(swept[[0, 1, 4, 5], 0] == 0), "free segments cost nothing"
+    # the speed metric: twice as fast (half the dt) costs twice as much at interior timesteps
+    np.testing.assert_allclose(swept_fn(wall, traj, 0.05)[2:4], 2 * swept[2:4], rtol=1e-5)
+    np.testing.assert_allclose(swept_fn(wall, traj, 0.1, speed_metric=False)[2:4] * 2.25,
+                               swept[2:4], rtol=1e-5)  # central difference: 0.45 m / (2 * 0.1 s)
+    # no sweep steps: back to the discrete cost
+    np.testing.assert_array_equal(swept_fn(wall, traj, 0.1, sweep_steps=0), 0 * swept)
+    # the same crossing far from the wall costs nothing
+    far = traj.at[..., 1].add(5.0)
+    assert float(jnp.sum(swept_fn(wall, far, 0.1))) == 0.0
+
+
+def test_swept_gradient_descent_routes_the_path_around_a_wall(wall_crossing):
+    _, traj = wall_crossing
+    # a 10 cm wall crossed 3 cm inside its edge (y = 0.5): the discrete cost still sees nothing
+    wall = World.from_obstacles({"cuboid": {"wall": {"dims": [0.1, 1.0, 1.0], "pose": [0, 0, 0, 1, 0, 0, 0]}}}, capacity=CAP)
+    traj = traj.at[..., 1].set(0.47)
+    assert float(jnp.sum(cost_fn(wall, traj))) == 0.0
+    value_and_grad = jax.jit(jax.value_and_grad(lambda tr: jnp.sum(C.swept_world_collision_cost(wall, tr, 0.1))))
+    v0, g = value_and_grad(traj)
+    assert v0 > 0.1 and np.all(np.isfinite(g))
+    assert float(g[2, 0, 1]) < 0 and float(g[3, 0, 1]) < 0, "pushes the crossing towards the edge (+y)"
+    tr, v = traj, v0
+    for _ in range(40):
+        tr = tr.at[..., :3].add(-0.005 * g[..., :3])
+        v_new, g = value_and_grad(tr)
+        assert v_new <= v + 1e-6, "monotone descent at this step size"
+        v = v_new
+    assert float(v) < 1e-6 and float(jnp.min(tr[2:4, 0, 1])) > 0.5 + 0.02, "the path now passes beside the wall"
+
+
+def test_swept_cost_of_a_slow_or_static_trajectory_is_the_discrete_cost():
+    w = load_scene("franka_table", capacity=CAP)
+    rng = np.random.default_rng(6)
+    S = 8
+    base = rng.uniform([0.3, -0.5, -0.05, 0.02], [0.6, 0.5, 0.3, 0.06], (1, S, 4))
+    slow = np.repeat(base, 5, 0)
+    slow[..., :3] += np.arange(5)[:, None, None] * 0.01  # 1 cm per step: inflated spheres overlap
+    slow = jnp.asarray(slow, jnp.float32)
+    disc = cost_fn(w, slow)
+    assert float(jnp.sum(disc)) > 0
+    np.testing.assert_allclose(swept_fn(w, slow, 0.02), disc, atol=1e-7)
+    # and so is its gradient
+    both = jax.jit(jax.jacrev(lambda t: jnp.stack([jnp.sum(C.swept_world_collision_cost(w, t, 0.02)),
+                                                   jnp.sum(C.world_collision_cost(w, t))])))
+    g, gd = both(slow)
+    np.testing.assert_allclose(g, gd, atol=1e-6)
+
+
+# ---- self collision ----
+
+def _self_ref(spheres, pairs, buffer):
+    c, r = spheres[..., :3], spheres[..., 3] + buffer
+    best = np.zeros(spheres.shape[:-2])
+    for i, j in pairs:
+        pen = r[..., i] + r[..., j] - np.linalg.norm(c[..., i, :] - c[..., j, :], axis=-1)
+        best = np.maximum(best, pen)
+    return best
+
+
+def test_self_collision_matches_brute_force_and_grads_hit_the_worst_pair(x64):
+    rng = np.random.default_rng(7)
+    S = 12
+    spheres = np.concatenate([rng.uniform(-0.3, 0.3, (16, S, 3)), rng.uniform(0.02, 0.1, (16, S, 1))], -1)
+    pairs = np.array([(i, j) for i in range(S) for j in range(i + 2, S)])  # skip neighbours, like ignored links
+    buffer = rng.uniform(0, 0.02, S)
+    pairs_s = StaticArray(pairs)
+    got = self_cost(jnp.asarray(spheres), pairs_s, jnp.asarray(buffer))
+    np.testing.assert_allclose(got, _self_ref(spheres, pairs, buffer), atol=1e-12)
+    assert np.sum(np.asarray(got) > 0) >= 8
+    g = jax.jit(jax.vmap(jax.grad(lambda s: C.self_collision_cost(s, pairs, buffer))))(jnp.asarray(spheres))
+    for b in range(16):
+        if float(got[b]) == 0:
+            assert np.all(g[b] == 0)
+            continue
+        nz = np.flatnonzero(np.abs(np.asarray(g[b, :, :3])).sum(-1))
+        assert len(nz) == 2 and tuple(nz) in {tuple(p) for p in pairs}
+        i, j = nz
+        u = (spheres[b, i, :3] - spheres[b, j, :3]) / np.linalg.norm(spheres[b, i, :3] - spheres[b, j, :3])
+        np.testing.assert_allclose(g[b, i, :3], -u, atol=1e-12)  # moving i towards j increases penetration
+        np.testing.assert_allclose(g[b, j, :3], u, atol=1e-12)
+        np.testing.assert_allclose(g[b, [i, j], 3], 1.0)  # radii
+    # far apart -> zero; no pairs -> zero; coincident centres -> finite gradient; disabled -> zero
+    far = spheres.copy()
+    far[..., :3] *= 100
+    disabled = spheres.copy()
+    disabled[:, :, 3] = -1.0
+    assert float(jnp.max(self_cost(jnp.asarray(far), pairs_s, buffer))) == 0.0
+    assert float(jnp.max(self_cost(jnp.asarray(disabled), pairs_s, buffer))) == 0.0
+    assert C.self_collision_cost(jnp.asarray(spheres), np.zeros((0, 2), int)).shape == (16,)
+    same = jnp.asarray(np.tile([[0.1, 0.2, 0.3, 0.05]], (S, 1)))
+    v, g_same = jax.jit(jax.value_and_grad(lambda s: C.self_collision_cost(s, pairs)))(same)
+    assert float(v) == pytest.approx(0.1) and np.all(np.isfinite(g_same))
+    with pytest.raises(ValueError, match="outside"):
+        C.self_collision_cost(jnp.asarray(spheres), np.array([[0, S]]))
+
+
+# ---- in_collision ----
+
+def test_in_collision_with_the_franka(robot):
+    from jaxmotion.robot import forward_kinematics
+    from jaxmotion.world import read_scene
+
+    q0 = np.asarray(robot.retract)
+    table = read_scene("franka_table")
+    # one batch shape (M, 1, 7) for every call: retract, perturbations, the demo starts and goals
+    qs = [q0, q0 + 0.1, q0 - 0.1] + [np.asarray(p[k], np.float32) for p in table.problems for k in ("start", "goal")]
+    Q = jnp.asarray(np.stack(qs)[:, None, :], jnp.float32)
+    spheres = np.asarray(jax.jit(forward_kinematics)(robot, jnp.asarray(q0)).spheres)
+    hand = spheres[np.argmax(spheres[:, 0])][:3]  # the sphere furthest forward
+    low = float(np.min(spheres[:, 2] - spheres[:, 3]))
+    empty = World.empty()
+    boxed = World.from_obstacles({"cuboid": {"box": {"dims": [0.1] * 3, "pose": [*hand, 1, 0, 0, 0]}}})
+    # a floor 3 cm below the lowest sphere at retract
+    plane = World.from_obstacles({"cuboid": {"floor": {"dims": [4, 4, 0.1], "pose": [0, 0, low - 0.03 - 0.05, 1, 0, 0, 0]}}})
+    hit = lambda rob, w, margin=0.0, self_collision=True: np.asarray(  # noqa: E731
+        in_collision(rob, w, Q, margin, self_collision=self_collision))[:, 0]
+    assert C.in_collision(robot, empty, Q[0, 0]).shape == () and hit(robot, empty).shape == (len(qs),)
+    assert not np.any(hit(robot, empty)), "retract, perturbations and demo configurations are free"
+    assert not np.any(hit(robot, table.world, 0.02)), "the demo problems are free with 2 cm clearance"
+    assert hit(robot, boxed)[0], "a box around the hand"
+    assert not hit(robot, plane, 0.02)[0] and hit(robot, plane, 0.04)[0], "margin is a clearance"
+    # self collision: huge per-link buffers make every configuration collide, unless not checked
+    fat = robot.replace(self_collision_buffer=robot.self_collision_buffer + 0.5)
+    assert np.all(hit(fat, empty)) and not np.any(hit(fat, empty, self_collision=False))

@@ -1,0 +1,302 @@
+"""Pallas kernels vs their plain-jnp references (interpret mode on the CPU, compiled on a GPU).
+
+Values and gradients on random inputs: odd batch sizes (masked last block), every primitive type,
+masked obstacle slots placed where they would collide, disabled spheres (r <= 0), both sweep
+directions with the speed metric active, and the World-gradient fallback.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxmotion.world import World, WorldCapacity
+from jaxmotion_kernels import config as kcfg
+from jaxmotion_kernels.self_collision import self_collision, self_collision_reference
+from jaxmotion_kernels.swept_collision import (obstacle_table, swept_world_collision,
+                                               swept_world_collision_reference, world_collision,
+                                               world_collision_reference)
+
+# small blocks so that a few lanes already span several programs and a partial last block
+SMALL = kcfg.KernelConfig(self_block_b=16, self_num_warps=1, world_block=32, world_num_warps=1)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _fast_cpu_compiles():
+    """Interpret-mode kernels are large XLA programs; skip XLA's optimisation passes on the CPU."""
+    if kcfg.on_gpu():
+        yield
+        return
+    old = jax.config.read("jax_disable_most_optimizations")
+    jax.config.update("jax_disable_most_optimizations", True)
+    yield
+    jax.config.update("jax_disable_most_optimizations", old)
+
+
+def _close(a, b, atol, what):
+    a, b = np.asarray(a), np.asarray(b)
+    assert a.shape == b.shape, f"{what}: shapes {a.shape} vs {b.shape}"
+    err = np.max(np.abs(a - b)) if a.size else 0.0
+    assert err <= atol, f"{what}: max |kernel - reference| = {err:.3e} > {atol:.1e}"
+
+
+# ---------------------------------------------------------------------------------- config
+
+
+def test_resolve_impl(monkeypatch):
+    with pytest.raises(ValueError, match="impl"):
+        kcfg.resolve_impl("fast")
+    assert kcfg.resolve_impl("reference") == "reference"
+    assert kcfg.resolve_impl("kernel") == "kernel"
+    monkeypatch.setenv("JAXMOTION_KERNELS", "0")
+    assert not kcfg.use_kernels()
+    assert kcfg.resolve_impl("auto") == "reference"
+    monkeypatch.delenv("JAXMOTION_KERNELS")
+    assert kcfg.use_kernels() == kcfg.on_gpu()
+    assert kcfg.resolve_interpret(None) == (not kcfg.on_gpu())
+    with pytest.raises(ValueError, match="power of two"):
+        kcfg.KernelConfig(self_block_b=48)
+
+
+# ---------------------------------------------------------------------------- self collision
+
+S_SELF = 11
+
+
+def _self_inputs(seed, batch):
+    rng = np.random.default_rng(seed)
+    c = rng.uniform(-0.3, 0.3, batch + (S_SELF, 3))
+    r = rng.uniform(0.01, 0.08, batch + (S_SELF, 1))
+    r[..., 3, 0] = -0.05  # disabled sphere: must never be picked, even with its buffer
+    r[..., 5, 0] = 0.0
+    return jnp.asarray(np.concatenate([c, r], -1), jnp.float32)
+
+
+PAIRS = np.array([(i, j) for i in range(S_SELF) for j in range(i + 1, S_SELF) if (i * 7 + j) % 4],
+                 np.int32)
+BUFFER = jnp.asarray(np.linspace(0.0, 0.03, S_SELF), jnp.float32)
+
+
+@pytest.fixture(scope="module")
+def self_fns():
+    def make(impl, cfg):
+        f = lambda s, b: self_collision(s, PAIRS, b, impl=impl, config=cfg)  # noqa: E731
+        vg = jax.value_and_grad(lambda s, b: jnp.sum(jnp.sin(3.0 * f(s, b))), argnums=(0, 1))
+        return jax.jit(f), jax.jit(vg)
+
+    return {"reference": make("reference", None), "unrolled": make("kernel", SMALL),
+            "loop": make("kernel", dataclasses.replace(SMALL, self_unroll_max_pairs=0))}
+
+
+@pytest.mark.parametrize("variant", ["unrolled", "loop"])
+@pytest.mark.parametrize("seed,batch", [(0, (37,)), (1, (3, 5)), (2, (1,))])
+def test_self_collision_matches_reference(self_fns, variant, seed, batch):
+    sph = _self_inputs(seed, batch)
+    val_k, vg_k = self_fns[variant]
+    val_r, vg_r = self_fns["reference"]
+    ck, cr = val_k(sph, BUFFER), val_r(sph, BUFFER)
+    assert 0.2 < float(jnp.mean(cr > 0)) < 1.0 or batch == (1,), "inputs should mix hits and misses"
+    _close(ck, cr, 1e-6, "self-collision value")
+    (vk, (gsk, gbk)), (vr, (gsr, gbr)) = vg_k(sph, BUFFER), vg_r(sph, BUFFER)
+    _close(vk, vr, 1e-5, "value of value_and_grad")
+    _close(gsk, gsr, 1e-5, "d/d spheres")
+    _close(gbk, gbr, 1e-5, "d/d buffer")
+    assert np.all(np.asarray(gsk)[..., 3, :] == 0) and np.all(np.asarray(gsk)[..., 5, :] == 0), \
+        "disabled spheres got a gradient"
+
+
+def test_self_collision_analytic():
+    # two spheres 0.15 apart with radii 0.1 + 0.1 and buffers 0.01 + 0.02: penetration 0.08
+    sph = jnp.array([[[0.0, 0.0, 0.0, 0.1], [0.15, 0.0, 0.0, 0.1], [5.0, 0.0, 0.0, 0.1]]])
+    buf = jnp.array([0.01, 0.02, 0.0])
+    pairs = np.array([[0, 1], [1, 2]])
+    f = lambda s: self_collision(s, pairs, buf, impl="kernel")[0]  # noqa: E731
+    np.testing.assert_allclose(float(f(sph)), 0.08, atol=1e-6)
+    g = np.asarray(jax.grad(f)(sph))[0]
+    np.testing.assert_allclose(g, [[-1, 0, 0, 1], [1, 0, 0, 1], [0, 0, 0, 0]], atol=1e-6)
+    far = sph.at[0, 1, 0].set(1.0)  # no overlap: zero cost, zero gradient
+    assert float(f(far)) == 0.0 and not np.any(np.asarray(jax.grad(f)(far)))
+
+
+def test_self_collision_rejects_bad_pairs():
+    sph = _self_inputs(0, (2,))
+    with pytest.raises(ValueError, match="outside"):
+        self_collision(sph, np.array([[0, S_SELF]]), BUFFER, impl="kernel")
+    with pytest.raises(ValueError, match="buffer"):
+        self_collision(sph, PAIRS, BUFFER[:-1], impl="kernel")
+
+
+# --------------------------------------------------------------------------- world collision
+
+
+def _rand_quat(rng):
+    q = rng.normal(size=4)
+    return (q / np.linalg.norm(q)).tolist()
+
+
+def _world():
+    """Every primitive type, rotated, plus padded slots; one obstacle of each type (and a big
+    cuboid over everything) disabled: they must contribute nothing."""
+    rng = np.random.default_rng(7)
+
+    def pose():
+        return rng.uniform(-0.35, 0.35, 3).tolist() + _rand_quat(rng)
+
+    obs = {
+        "cuboid": [{"name": f"box{i}", "dims": rng.uniform(0.05, 0.3, 3).tolist(), "pose": pose()}
+                   for i in range(3)] + [{"name": "box_off", "dims": [2.0, 2.0, 2.0], "pose": pose()}],
+        "cylinder": [{"name": "cyl0", "radius": 0.08, "height": 0.3, "pose": pose()},
+                     {"name": "cyl_off", "radius": 0.5, "height": 1.0, "pose": pose()}],
+        "capsule": [{"name": "cap0", "radius": 0.05, "length": 0.25, "pose": pose()},
+                    {"name": "cap_off", "radius": 0.5, "length": 1.0, "pose": pose()}],
+        "sphere": [{"name": "ball0", "radius": 0.1, "position": rng.uniform(-0.3, 0.3, 3).tolist()},
+                   {"name": "ball_off", "radius": 0.8, "position": [0.0, 0.0, 0.0]}],
+    }
+    world = World.from_obstacles(obs, WorldCapacity(cuboids=6, cylinders=3, capsules=3, spheres=3))
+    for name in ("box_off", "cyl_off", "cap_off", "ball_off"):
+        world = world.set_enabled(name, False)
+    return world
+
+
+def _spheres(seed, shape):
+    rng = np.random.default_rng(seed)
+    c = rng.uniform(-0.5, 0.5, shape + (3,))
+    r = rng.uniform(0.01, 0.08, shape + (1,))
+    r.reshape(-1)[::9] = -0.02  # some disabled spheres
+    return jnp.asarray(np.concatenate([c, r], -1), jnp.float32)
+
+
+@pytest.fixture(scope="module")
+def world():
+    return _world()
+
+
+@pytest.fixture(scope="module")
+def world_fns():
+    def make(impl, cfg):
+        f = lambda w, s, e: world_collision(w, s, e, impl=impl, config=cfg)  # noqa: E731
+        vg = jax.value_and_grad(lambda w, s, e: jnp.sum(jnp.sin(20.0 * f(w, s, e))), argnums=(1, 2))
+        return jax.jit(f), jax.jit(vg)
+
+    return {"kernel": make("kernel", SMALL), "reference": make("reference", None)}
+
+
+def test_world_collision_matches_reference(world, world_fns):
+    sph = _spheres(0, (9, 7))  # 63 lanes: two blocks of 32, the second partial
+    eta = jnp.float32(0.03)
+    (fk, vgk), (fr, vgr) = world_fns["kernel"], world_fns["reference"]
+    ck, cr = fk(world, sph, eta), fr(world, sph, eta)
+    assert 0.15 < float(jnp.mean(cr > 0)) < 0.9, "inputs should mix hits and misses"
+    _close(ck, cr, 2e-6, "world cost")
+    (vk, (gk, ek)), (vr, (gr, er)) = vgk(world, sph, eta), vgr(world, sph, eta)
+    _close(vk, vr, 1e-4, "value of value_and_grad")
+    _close(gk, gr, 1e-4, "d/d spheres")
+    _close(ek, er, 1e-3 * max(1.0, abs(float(er))), "d/d activation distance")
+    # the disabled obstacles cover most spheres: enabling them must change the cost
+    on = world.set_enabled("box_off", True)
+    assert float(jnp.sum(fr(on, sph, eta))) > float(jnp.sum(cr)) + 1.0
+
+
+def test_world_collision_skip_is_exact(world):
+    sph = _spheres(1, (40,))
+    ref = world_collision_reference(world, sph, 0.02)
+    for skip in (True, False):
+        cfg = kcfg.KernelConfig(world_block=16, world_num_warps=1, world_skip_far=skip)
+        _close(world_collision(world, sph, 0.02, impl="kernel", config=cfg), ref, 2e-6,
+               f"world cost, skip_far={skip}")
+
+
+def test_world_gradient_fallback(world):
+    """Gradients w.r.t. obstacle poses and sizes come from the reference and must be correct."""
+    sph = _spheres(2, (12,))
+    f = lambda impl: jax.grad(  # noqa: E731
+        lambda w: jnp.sum(world_collision(w, sph, 0.02, impl=impl, config=SMALL)))(world)
+    gk, gr = f("kernel"), f("reference")
+    assert float(jnp.max(jnp.abs(gr.cuboid_pose))) > 0, "test needs a nonzero obstacle gradient"
+    for name in ("cuboid_pose", "cuboid_dims", "cylinder_pose", "capsule_radius", "sphere_center"):
+        _close(getattr(gk, name), getattr(gr, name), 1e-5, f"d/d world.{name}")
+
+
+def test_obstacle_table_masks_and_bounds(world):
+    table, layout = obstacle_table(world, jnp.float32)
+    assert [k for k, _, _ in layout] == ["cuboid", "cylinder", "capsule", "sphere"]
+    assert table.shape == (6 + 3 + 3 + 3, 19)
+    bound = np.asarray(table[:, 3])
+    valid = np.concatenate([np.asarray(world.mask(k)) for k, _, _ in layout])
+    assert np.all(bound[~valid] < 0) and np.all(bound[valid] > 0)
+    # the centre column is the obstacle position
+    np.testing.assert_allclose(np.asarray(table[:3, :3]), np.asarray(world.cuboid_pose[:3, :3]),
+                               atol=1e-6)
+
+
+def test_empty_world_and_batch():
+    empty = World.empty(WorldCapacity(cuboids=2, cylinders=0, capsules=0, spheres=0))
+    sph = _spheres(3, (2, 3, 4))
+    out = world_collision(empty, sph, impl="kernel", config=SMALL)
+    assert out.shape == (2, 3, 4) and not np.any(np.asarray(out))
+
+
+# --------------------------------------------------------------------------- swept collision
+
+T_SW, S_SW, B_SW = 6, 5, 3
+
+
+def _trajectories(seed):
+    """Random walks with large steps (swept both ways, speed metric on) and slow spheres."""
+    rng = np.random.default_rng(seed)
+    steps = rng.normal(0.0, 0.09, (B_SW, T_SW, S_SW, 3))
+    steps[:, :, 0] *= 0.05  # a slow sphere: never swept, never speed-scaled
+    c = rng.uniform(-0.3, 0.3, (B_SW, 1, S_SW, 3)) + np.cumsum(steps, axis=1)
+    r = np.broadcast_to(rng.uniform(0.02, 0.06, (B_SW, 1, S_SW, 1)), (B_SW, T_SW, S_SW, 1)).copy()
+    r[:, :, 4] = -1.0  # disabled
+    return jnp.asarray(np.concatenate([c, r], -1), jnp.float32)
+
+
+@pytest.fixture(scope="module")
+def swept_fns():
+    def make(impl):
+        def f(w, s, dt, e):
+            return swept_world_collision(w, s, dt, e, 2, True, impl=impl, config=SMALL)
+
+        vg = jax.value_and_grad(lambda w, s, dt, e: jnp.sum(jnp.sin(10.0 * f(w, s, dt, e))),
+                                argnums=(1, 2, 3))
+        return jax.jit(f), jax.jit(vg)
+
+    return {"kernel": make("kernel"), "reference": make("reference")}
+
+
+def test_swept_collision_matches_reference(world, swept_fns):
+    traj = _trajectories(0)
+    dt = jnp.asarray([0.05, 0.1, 0.2], jnp.float32)
+    eta = jnp.float32(0.025)
+    (fk, vgk), (fr, vgr) = swept_fns["kernel"], swept_fns["reference"]
+    ck, cr = fk(world, traj, dt, eta), fr(world, traj, dt, eta)
+    assert ck.shape == (B_SW, T_SW, S_SW)
+    assert 0.1 < float(jnp.mean(cr > 0)) < 0.9, "inputs should mix hits and misses"
+    _close(ck, cr, 1e-5 * max(1.0, float(jnp.max(cr))), "swept cost")
+    (vk, gk), (vr, gr) = vgk(world, traj, dt, eta), vgr(world, traj, dt, eta)
+    _close(vk, vr, 1e-4, "value of value_and_grad")
+    scale = [max(1.0, float(jnp.max(jnp.abs(g)))) for g in gr]
+    _close(gk[0], gr[0], 1e-4 * scale[0], "d/d spheres")
+    _close(gk[1], gr[1], 1e-4 * scale[1], "d/d dt")
+    _close(gk[2], gr[2], 1e-4 * scale[2], "d/d activation distance")
+    assert float(jnp.max(jnp.abs(gr[1]))) > 0, "speed metric should be active somewhere"
+
+
+def test_swept_reduces_to_discrete(world):
+    """One timestep: no neighbours, no sweep, no speed metric -> the discrete cost."""
+    sph = _spheres(4, (4, 6))
+    out = swept_world_collision(world, sph[:, None], 0.1, 0.02, 2, True, impl="kernel", config=SMALL)
+    _close(out[:, 0], world_collision_reference(world, sph, 0.02), 2e-6, "T=1 swept vs discrete")
+
+
+def test_swept_reference_is_costs_function(world):
+    traj = _trajectories(1)
+    from jaxmotion.costs.collision import swept_world_collision_cost
+
+    _close(swept_world_collision_reference(world, traj, 0.1),
+           swept_world_collision_cost(world, traj, 0.1), 0.0, "reference identity")
