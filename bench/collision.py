@@ -9,11 +9,12 @@
 (c) self-collision value+gradient at the same size (384 configurations): us per call.
 
 Both implementations run in the same process on the same inputs; the table also gives their
-largest difference. `--quick` runs tiny sizes on the CPU (kernels in Pallas interpret mode, the swept
-kernel left out and 1 sweep step for compile time; tests/test_kernels.py covers the kernel) to check that the script
-works; only GPU results are kept.
+largest difference. A second self-collision kernel (dense register tile, opt-in in KernelConfig)
+is timed beside the default pair-loop kernel. `--quick` runs tiny sizes on the CPU to check that
+the script works (kernels in Pallas interpret mode; the swept kernel left out and 1 sweep step,
+for compile time; tests/test_kernels.py covers the kernel); only GPU results are kept.
 
-Usage: python bench/collision.py [--quick]
+Usage: python bench/collision.py [--quick] [--sizes 1000,100000,1000000]
 """
 
 from __future__ import annotations
@@ -69,36 +70,38 @@ def seed_trajectories(robot, seeds: int, T: int, seed: int) -> jax.Array:
     return jnp.clip(q0[:, None] + s * (q1 - q0)[:, None] + bump, robot.lower, robot.upper)
 
 
+TIMING = {}  # time_fn keyword overrides (--quick: fewer repeats)
+
+
 def _oom(e: Exception) -> bool:
     msg = str(e)
     return "RESOURCE_EXHAUSTED" in msg or "out of memory" in msg.lower()
 
 
-TIMING = {}  # time_fn keyword overrides (--quick: fewer repeats)
-
-
-def _measure(f, x, impl: str, want_grad_value: bool = False):
-    """(value, grad or None, t_value, t_value_and_grad) of `f(x, impl)`; None where it ran out of
-    memory (the reference's intermediates at batch 1M)."""
-    val = jax.jit(lambda s: f(s, impl))
-    vg = jax.jit(jax.value_and_grad(lambda s: jnp.sum(f(s, impl))))
+def _measure(f, x, tolerate: bool = False, want_grad: bool = False):
+    """(value, grad or None, t_value, t_value_and_grad, note) of `f(x)`. Out of memory (the
+    references' intermediates at batch 1M) gives None timings; with `tolerate`, so does any
+    error (a kernel variant not yet validated on this GPU), noted in the table."""
+    val = jax.jit(f)
+    vg = jax.jit(jax.value_and_grad(lambda s: jnp.sum(f(s))))
     out = grad = t_v = t_g = None
-    try:
-        out = jax.block_until_ready(val(x))
-        t_v = time_fn(val, x, **TIMING)["median"]
-    except Exception as e:
-        if not _oom(e):
-            raise
-        print(f"  {impl} value: out of memory")
-    try:
-        if want_grad_value:
-            grad = jax.block_until_ready(vg(x)[1])
-        t_g = time_fn(vg, x, **TIMING)["median"]
-    except Exception as e:
-        if not _oom(e):
-            raise
-        print(f"  {impl} value+grad: out of memory")
-    return out, grad, t_v, t_g
+    notes = []
+    for what in ("value", "value+grad"):
+        try:
+            if what == "value":
+                out = jax.block_until_ready(val(x))
+                t_v = time_fn(val, x, **TIMING)["median"]
+            else:
+                if want_grad:
+                    grad = jax.block_until_ready(vg(x)[1])
+                t_g = time_fn(vg, x, **TIMING)["median"]
+        except Exception as e:
+            if not (_oom(e) or tolerate):
+                raise
+            note = "out of memory" if _oom(e) else f"{type(e).__name__}: {str(e).splitlines()[0][:120]}"
+            print(f"  {what}: {note}")
+            notes.append(f"{what}: {note}")
+    return out, grad, t_v, t_g, "; ".join(notes)
 
 
 def _err(a, b):
@@ -115,39 +118,61 @@ def _winner(t_kernel, t_ref) -> str:
     return f"kernel x{t_ref / t_kernel:.2f}" if t_kernel < t_ref else f"reference x{t_kernel / t_ref:.2f}"
 
 
+def _compare(rows, name, size, unit, scale, x, reference, kernels, grads=False):
+    """Time the reference once and each kernel variant; one table row per kernel variant."""
+    ref = _measure(reference, x, want_grad=grads)
+    print(f"{name} {size} reference: value {_fmt(ref[2], scale)} value+grad {_fmt(ref[3], scale)} {unit}",
+          flush=True)
+    for label, (f, tolerate) in kernels.items():
+        k = _measure(f, x, tolerate=tolerate, want_grad=grads)
+        print(f"{name} {size} {label}: value {_fmt(k[2], scale)} value+grad {_fmt(k[3], scale)} {unit}",
+              flush=True)
+        err = _err(k[0], ref[0]) + (f" / grad {_err(k[1], ref[1])}" if grads else "")
+        note = "; ".join(n for n in (ref[4] and f"reference {ref[4]}", k[4] and f"kernel {k[4]}") if n)
+        rows.append([name, label, size, unit, _scaled(k[2], scale), _scaled(ref[2], scale),
+                     _winner(k[2], ref[2]), _scaled(k[3], scale), _scaled(ref[3], scale),
+                     _winner(k[3], ref[3]), err, note or "-"])
+
+
+def _scaled(t, scale):
+    return None if t is None else t * scale
+
+
+def _fmt(t, scale):
+    return "n/a" if t is None else f"{t * scale:.4g}"
+
+
+TILE = kcfg.KernelConfig(self_tile_max_spheres=128)
+
+
 def bench_a(robot, sizes, rows, split: bool = True):
     world = random_cuboid_world(50, seed=0)
     pairs, buf = robot.self_collision_pairs, robot.self_collision_buffer
     fk = jax.jit(lambda q: forward_kinematics(robot, q).spheres)
+
+    def world_cost(s, impl):
+        return jnp.sum(world_collision(world, s, ETA, impl=impl), -1)
+
+    def self_cost(s, impl, config=None):
+        return self_collision(s, pairs, buf, impl=impl, config=config)
+
     parts = {
-        "self + world": lambda s, impl: (jnp.sum(world_collision(world, s, ETA, impl=impl), -1)
-                                         + self_collision(s, pairs, buf, impl=impl)),
-        "world": lambda s, impl: jnp.sum(world_collision(world, s, ETA, impl=impl), -1),
-        "self": lambda s, impl: self_collision(s, pairs, buf, impl=impl),
+        "(a) self + world": (lambda s, impl: world_cost(s, impl) + self_cost(s, impl),
+                             {"kernel": (lambda s: world_cost(s, "kernel") + self_cost(s, "kernel"),
+                                         False)}),
+        "(a) world": (world_cost, {"kernel": (lambda s: world_cost(s, "kernel"), False)}),
+        "(a) self": (self_cost, {"kernel (pair loop)": (lambda s: self_cost(s, "kernel"), False),
+                                 "kernel (tile)": (lambda s: self_cost(s, "kernel", TILE), True)}),
     }
     if not split:
-        parts = {"self + world": parts["self + world"]}
+        parts = {k: parts[k] for k in ("(a) self + world",)}
     for B in sizes:
         spheres = jax.block_until_ready(fk(random_configs(robot, B, seed=B)))
-        for name, f in parts.items():
-            res = {}
-            for impl in ("kernel", "reference"):
-                res[impl] = _measure(f, spheres, impl)
-                print(f"(a) B={B} {name:12s} {impl:9s} value {_ns(res[impl][2], B)} ns/cfg, "
-                      f"value+grad {_ns(res[impl][3], B)} ns/cfg", flush=True)
-            (ok, _, kv, kg), (orf, _, rv, rg) = res["kernel"], res["reference"]
-            rows.append([f"(a) {name}", B, "ns/config", _ns(kv, B), _ns(rv, B), _winner(kv, rv),
-                         _ns(kg, B), _ns(rg, B), _winner(kg, rg), _err(ok, orf)])
+        for name, (ref, kernels) in parts.items():
+            _compare(rows, name, B, "ns/config", 1e9 / B, spheres,
+                     lambda s, ref=ref: ref(s, "reference"), kernels)
         frac = float(jnp.mean(world_collision(world, spheres, ETA, impl="reference") > 0))
         print(f"(a) B={B}: fraction of spheres with world cost > 0: {frac:.3f}")
-
-
-def _ns(t, B):
-    return None if t is None else t * 1e9 / B
-
-
-def _us(t):
-    return None if t is None else t * 1e6
 
 
 def bench_bc(robot, seeds, T, rows, swept_kernel: bool = True, sweep_steps: int = 4):
@@ -156,30 +181,28 @@ def bench_bc(robot, seeds, T, rows, swept_kernel: bool = True, sweep_steps: int 
     traj = jax.block_until_ready(jax.jit(lambda q: forward_kinematics(robot, q).spheres)(q))
     dt = jnp.full((seeds,), 0.05, traj.dtype)
     pairs, buf = robot.self_collision_pairs, robot.self_collision_buffer
-    cases = {
-        "(b) swept world": lambda s, impl: swept_world_collision(world, s, dt, ETA, sweep_steps, True,
-                                                                 impl=impl),
-        "(c) self": lambda s, impl: self_collision(s, pairs, buf, impl=impl),
-    }
-    for name, f in cases.items():
-        res = {"kernel": (None,) * 4}
-        for impl in ("kernel", "reference"):
-            if impl == "kernel" and name.startswith("(b)") and not swept_kernel:
-                continue
-            res[impl] = _measure(f, traj, impl, want_grad_value=True)
-            print(f"{name} {impl:9s} value {_us(res[impl][2])} us, value+grad {_us(res[impl][3])} us",
-                  flush=True)
-        (ok, gk, kv, kg), (orf, gr, rv, rg) = res["kernel"], res["reference"]
-        rows.append([name, f"{seeds}x{T}x{traj.shape[-2]}", "us/call", _us(kv), _us(rv),
-                     _winner(kv, rv), _us(kg), _us(rg), _winner(kg, rg),
-                     f"{_err(ok, orf)} / grad {_err(gk, gr)}"])
-    frac = float(jnp.mean(swept_world_collision(world, traj, dt, ETA, impl="reference") > 0))
+    size = f"{seeds}x{T}x{traj.shape[-2]}"
+
+    def swept(s, impl):
+        return swept_world_collision(world, s, dt, ETA, sweep_steps, True, impl=impl)
+
+    def self_cost(s, impl, config=None):
+        return self_collision(s, pairs, buf, impl=impl, config=config)
+
+    _compare(rows, "(b) swept world", size, "us/call", 1e6, traj, lambda s: swept(s, "reference"),
+             {"kernel": (lambda s: swept(s, "kernel"), False)} if swept_kernel else {}, grads=True)
+    _compare(rows, "(c) self", size, "us/call", 1e6, traj, lambda s: self_cost(s, "reference"),
+             {"kernel (pair loop)": (lambda s: self_cost(s, "kernel"), False),
+              "kernel (tile)": (lambda s: self_cost(s, "kernel", TILE), True)}, grads=True)
+    frac = float(jnp.mean(swept(traj, "reference") > 0))
     print(f"(b) fraction of sphere-timesteps with swept cost > 0: {frac:.3f}")
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="tiny sizes on the CPU (interpret mode)")
+    ap.add_argument("--sizes", default="1000,100000,1000000",
+                    help="comma-separated batch sizes of (a) (default: %(default)s)")
     args = ap.parse_args(argv)
     robot = load_robot("franka_panda")
     rows = []
@@ -189,7 +212,7 @@ def main(argv=None):
         bench_a(robot, [16], rows, split=False)
         bench_bc(robot, 2, 4, rows, swept_kernel=False, sweep_steps=1)
     else:
-        bench_a(robot, [1_000, 100_000, 1_000_000], rows)
+        bench_a(robot, [int(v) for v in args.sizes.split(",")], rows)
         bench_bc(robot, 12, 32, rows)
     gpu = kcfg.on_gpu()
     notes = (
@@ -201,10 +224,34 @@ def main(argv=None):
         "for the summed per-configuration cost; value+grad = `value_and_grad` of the batch sum "
         "w.r.t. the spheres. (b)/(c): 12 seeds x 32 steps joint-space trajectories, dt 0.05 s, "
         "20 cuboids, sweep_steps 4, speed metric. 'winner' compares medians. cuRobo reports ~10 ns "
-        "per configuration for collision at batch 100k (RTX 4090); target here <= 3 ns at 100k.")
-    header = ["case", "size", "unit", "kernel value", "reference value", "winner (value)",
+        "per configuration for collision at batch 100k (RTX 4090); target here <= 3 ns at 100k.\n\n"
+        "Where the kernel is kept (`impl=\"auto\"` on a GPU): the sphere-vs-world kernels always; the "
+        "self-collision pair-loop kernel for batches >= KernelConfig.self_auto_min_batch "
+        f"({kcfg.DEFAULT_CONFIG.self_auto_min_batch}) configurations, the reference below; the "
+        "dense-tile self-collision kernel only when enabled in KernelConfig (self_tile_max_spheres).")
+    header = ["case", "kernel", "size", "unit", "kernel value", "reference value", "winner (value)",
               "kernel value+grad", "reference value+grad", "winner (value+grad)",
-              "max |kernel - reference|"]
+              "max |kernel - reference|", "notes"]
+    write_table("collision", "Collision kernels vs jnp references", header, rows, notes,
+                extra_sections=_policy_check(rows))
+
+
+def _policy_check(rows) -> str:
+    """Compare the auto policy with the measured value+grad winners (what optimisers call)."""
+    lines = ["## auto policy vs this run (value+grad)", ""]
+    for case, label, size, *_, winner_vg, _, _ in rows:
+        if label not in ("kernel", "kernel (pair loop)") or case == "(a) self + world":
+            continue
+        configs = size if isinstance(size, int) else int(np.prod([int(v) for v in size.split("x")[:2]]))
+        uses_kernel = "self" not in case or configs >= kcfg.DEFAULT_CONFIG.self_auto_min_batch
+        measured = winner_vg.split(" ")[0]
+        ok = measured == ("kernel" if uses_kernel else "reference") or measured == "-"
+        lines.append(f"- {case} {label} at {size}: auto uses the {'kernel' if uses_kernel else 'reference'}"
+                     f"; measured winner {winner_vg}{'' if ok else '  <-- policy disagrees'}")
+    return "\n".join(lines)
+    header = ["case", "kernel", "size", "unit", "kernel value", "reference value", "winner (value)",
+              "kernel value+grad", "reference value+grad", "winner (value+grad)",
+              "max |kernel - reference|", "notes"]
     write_table("collision", "Collision kernels vs jnp references", header, rows, notes)
 
 

@@ -66,10 +66,12 @@ def world_capacity(problems):
 # ---- OMPL workers (CPU only, one thread each)
 
 _PEER = None
+_QUICK = False
 
 
-def _ompl_init(resolution: float, cache_dir: str):
-    os.environ["XLA_FLAGS"] = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+def _ompl_init(resolution: float, cache_dir: str, quick: bool):
+    flags = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+    os.environ["XLA_FLAGS"] = flags + (" --xla_backend_optimization_level=0" if quick else "")
     import jax
 
     jax.config.update("jax_platforms", "cpu")
@@ -79,8 +81,9 @@ def _ompl_init(resolution: float, cache_dir: str):
     from bench.peers.ompl_rrtconnect import OMPLPeer
     from jaxmotion.robot import load_robot
 
-    global _PEER
+    global _PEER, _QUICK
     _PEER = OMPLPeer(load_robot("franka_panda"), resolution=resolution)
+    _QUICK = quick
 
 
 def _ompl_solve(job):
@@ -89,21 +92,21 @@ def _ompl_solve(job):
     i, obstacles, cap, start, goal, time_limit = job
     world = World.from_obstacles(obstacles, cap)
     if getattr(_PEER, "_warm_cap", None) != cap:
-        _PEER.warmup(world)
+        _PEER.warmup(world, all_buckets=not _QUICK)
         _PEER._warm_cap = cap
     r = _PEER.plan(world, start, goal, time_limit=time_limit, seed=i)
     r.pop("path")
     return i, r
 
 
-def run_ompl(problems, idx, cap, workers: int, time_limit: float, cache_dir: str):
+def run_ompl(problems, idx, cap, workers: int, time_limit: float, cache_dir: str, quick: bool):
     jobs = [(i, problems[i]["obstacles"], cap, problems[i]["start"], problems[i]["goal"], time_limit)
             for i in idx]
     import multiprocessing as mp
 
     out = {}
     with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
-                             initializer=_ompl_init, initargs=(RESOLUTION, cache_dir)) as ex:
+                             initializer=_ompl_init, initargs=(RESOLUTION, cache_dir, quick)) as ex:
         for i, r in ex.map(_ompl_solve, jobs, chunksize=1):
             out[i] = r
     return out
@@ -121,6 +124,8 @@ def main(argv=None):
     ap.add_argument("--no-cage-fix", action="store_true")
     ap.add_argument("--name", default="graph")
     args = ap.parse_args(argv)
+    if args.quick and "XLA_FLAGS" not in os.environ:  # CPU smoke run: compile fast, run slower
+        os.environ["XLA_FLAGS"] = "--xla_backend_optimization_level=0"
 
     import jax
     import jax.numpy as jnp
@@ -205,7 +210,7 @@ def main(argv=None):
             workers = args.ompl_workers or max(1, min(len(idx), (os.cpu_count() or 2) - 2))
             cache = os.path.join(os.environ.get("TMPDIR", "/tmp"), "jaxmotion_ompl_cache")
             t0 = time.perf_counter()
-            ompl = run_ompl(problems, idx, cap, workers, args.ompl_time_limit, cache)
+            ompl = run_ompl(problems, idx, cap, workers, args.ompl_time_limit, cache, args.quick)
             ompl_note = (f"OMPL: {len(idx)} problems on {workers} worker processes (one thread "
                          f"each), {time.perf_counter() - t0:.0f} s wall incl. start-up; time limit "
                          f"{args.ompl_time_limit:g} s per problem.")

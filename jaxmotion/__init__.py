@@ -1,6 +1,35 @@
-"""jaxmotion: JAX-native collision-free minimum-jerk motion generation."""
+"""jaxmotion: JAX-native collision-free minimum-jerk motion generation.
 
+Pure functions over pytrees: `jit`, `vmap` and `grad` them inside your own code.
+"""
+
+from jaxmotion import status
+from jaxmotion.costs import (in_collision, self_collision_cost, sphere_world_distance, swept_world_collision_cost,
+                             world_collision_cost)
+from jaxmotion.costs.pose import pose_cost, pose_errors
+from jaxmotion.geometry.sphere_fit import SphereFit, fit_spheres, sphere_fit_quality
+from jaxmotion.optim import (GradientDescentConfig, LBFGSConfig, OptResult, ParticleConfig,
+                             gradient_descent_minimize, lbfgs_init, lbfgs_minimize, lbfgs_step, particle_minimize)
+from jaxmotion.planning.ik import IKConfig, IKResult, solve_ik
+from jaxmotion.planning.motion_gen import GoalSet, JointGoal, MotionPlan, PlanConfig, plan, plan_batch
+from jaxmotion.planning.trajopt import TrajOptConfig, TrajOptResult, optimize_trajectory
 from jaxmotion.robot import (Kinematics, Robot, RobotLoadError, available_robots, forward_kinematics,
                              load_robot, sphere_positions, tool_poses)
+from jaxmotion.world import World, WorldCapacity, load_scene, stack_worlds
 
 __version__ = "0.1.0"
+
+__all__ = [
+    "Robot", "Kinematics", "RobotLoadError", "load_robot", "available_robots", "forward_kinematics",
+    "sphere_positions", "tool_poses",
+    "World", "WorldCapacity", "load_scene", "stack_worlds",
+    "world_collision_cost", "swept_world_collision_cost", "self_collision_cost", "sphere_world_distance",
+    "in_collision", "pose_cost", "pose_errors",
+    "fit_spheres", "sphere_fit_quality", "SphereFit",
+    "LBFGSConfig", "ParticleConfig", "GradientDescentConfig", "OptResult", "lbfgs_init", "lbfgs_step",
+    "lbfgs_minimize", "particle_minimize", "gradient_descent_minimize",
+    "IKConfig", "IKResult", "solve_ik",
+    "TrajOptConfig", "TrajOptResult", "optimize_trajectory",
+    "PlanConfig", "MotionPlan", "JointGoal", "GoalSet", "plan", "plan_batch",
+    "status",
+]

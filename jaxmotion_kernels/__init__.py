@@ -1,1 +1,15 @@
-"""Pallas kernels for jaxmotion's collision hot loops."""
+"""Pallas kernels for jaxmotion's collision hot loops, each beside its plain-jnp reference.
+
+Every public function takes `impl="auto" | "kernel" | "reference"` (see `config`): on a GPU the
+kernels are compiled with Pallas' Triton backend; elsewhere `"auto"` uses the references and
+`"kernel"` runs Pallas interpret mode (tests).
+"""
+
+from jaxmotion_kernels.config import DEFAULT_CONFIG, KernelConfig, use_kernels
+from jaxmotion_kernels.self_collision import self_collision, self_collision_reference
+from jaxmotion_kernels.swept_collision import (swept_world_collision, swept_world_collision_reference,
+                                               world_collision, world_collision_reference)
+
+__all__ = ["KernelConfig", "DEFAULT_CONFIG", "use_kernels", "self_collision", "self_collision_reference",
+           "world_collision", "world_collision_reference", "swept_world_collision",
+           "swept_world_collision_reference"]

@@ -25,38 +25,55 @@ IMPLS = ("auto", "kernel", "reference")
 
 @dataclasses.dataclass(frozen=True)
 class KernelConfig:
-    """Launch parameters of the collision kernels.
+    """Launch parameters of the collision kernels (defaults measured on H100 / H200, see
+    bench/results/collision.md).
 
     Attributes:
-        self_block_b: configurations per program of the self-collision kernel (power of two).
-        self_num_warps: warps per program of the self-collision kernel.
-        self_unroll_max_pairs: unroll the pair loop at trace time (static indices, spheres kept in
-            registers per group pair) for tables of at most this many pairs; larger tables walk
-            the table with a `fori_loop` (one compiled loop body, more loads).
-        self_group: spheres per register group of the unrolled self-collision kernel.
-        world_block: spheres per program of the (swept) sphere-vs-world kernels (power of two).
+        self_block_b: configurations per program of the pair-loop self-collision kernel.
+        self_num_warps: warps per program of the self-collision kernels.
+        self_auto_min_batch: with `impl="auto"`, self-collision batches smaller than this use the
+            reference: one program walks all P pairs serially, so a few programs cannot fill the
+            GPU (measured: the kernel loses at 384 and 1k configurations, wins at 100k).
+        self_tile_max_spheres: use the dense register-tile self-collision kernel when the sphere
+            count rounded up to a power of two is at most this (0 = never: the pair loop). The
+            tile kernel is exact (tests) but not yet timed on a GPU, hence off by default.
+        self_tile_block_b: configurations per program of the tile kernel.
+        world_block: largest lane (sphere-timestep) block of the sphere-vs-world kernels.
         world_num_warps: warps per program of the sphere-vs-world kernels.
+        world_min_programs: shrink the world block (down to 32 lanes) until the grid has at
+            least this many programs, so small problems (one trajopt batch) still fill the GPU.
         world_skip_far: test each obstacle's bounding sphere first and skip the exact SDF for a
             whole block when no sphere of the block is near it (a uniform branch, no divergence).
+    All block sizes and warp counts are powers of two.
     """
 
     self_block_b: int = 128
     self_num_warps: int = 4
-    self_unroll_max_pairs: int = 4096
-    self_group: int = 16
-    world_block: int = 128
-    world_num_warps: int = 4
+    self_auto_min_batch: int = 8192
+    self_tile_max_spheres: int = 0
+    self_tile_block_b: int = 32
+    world_block: int = 64
+    world_num_warps: int = 1
+    world_min_programs: int = 512
     world_skip_far: bool = True
 
     def __post_init__(self):
-        for name in ("self_block_b", "world_block"):
+        for name in ("self_block_b", "self_tile_block_b", "world_block", "self_num_warps",
+                     "world_num_warps"):
             v = getattr(self, name)
-            if v < 1 or v & (v - 1):
-                raise ValueError(f"KernelConfig.{name} must be a power of two, got {v}")
-        for name in ("self_num_warps", "world_num_warps"):
-            v = getattr(self, name)
-            if v < 1 or v & (v - 1):
-                raise ValueError(f"KernelConfig.{name} must be a power of two, got {v}")
+            if not isinstance(v, int) or v < 1 or v & (v - 1):
+                raise ValueError(f"KernelConfig.{name} must be a power of two, got {v!r}")
+
+    def world_block_for(self, n_lanes: int) -> int:
+        """The lane block for a problem of `n_lanes` sphere-timesteps."""
+        block = self.world_block
+        while block > 32 and -(-n_lanes // block) < self.world_min_programs:
+            block //= 2
+        return min(block, _next_pow2(max(n_lanes, 1)))
+
+
+def _next_pow2(n: int) -> int:
+    return 1 << (int(n) - 1).bit_length()
 
 
 DEFAULT_CONFIG = KernelConfig()

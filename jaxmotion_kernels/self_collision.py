@@ -9,18 +9,31 @@ The function, per configuration (spheres `(S, 4)` = centre xyz + radius in one f
 `b` is the per-sphere self-collision buffer. Its gradient is that of the maximising pair p* =
 (i, j): with u = (c_i - c_j) / ||c_i - c_j||, d cost/d c_i = -u, d cost/d c_j = +u, d cost/d r_i =
 d cost/d r_j = d cost/d b_i = d cost/d b_j = 1, and zero everywhere when cost = 0 (the same as
-cuRobo's `self_collision_distance_kernel`). Ties go to the first pair in table order. Coincident
+cuRobo's `self_collision_distance_kernel`). Exact ties pick one maximising pair. Coincident
 centres give u = 0 (no NaN). Pairs with a disabled sphere (r <= 0, cuRobo's convention for unused
 slots) are skipped, as in `jaxmotion.costs.collision.self_collision_cost`, which is the reference.
 
 Kernel layout: spheres are moved batch-last, `(4, S, B)` with the buffer already added to the
-radius (one fused XLA transpose), so each pair costs four coalesced `(BLOCK_B,)` loads per sphere
-that hit L1/L2. One program handles `BLOCK_B` configurations and walks the pair table with a
-`fori_loop`, reading `(i, j)` as scalars; the running maximum, its pair and its unnormalised
-direction live in registers. The gradient leaves the kernel in factored form -- the pair `(i, j)`
-and the unit vector `u` per configuration, i.e. the whole Jacobian, since it is nonzero on two
-spheres only -- and the VJP expands it against the cotangent in one fused elementwise op, so no
-dense `(B, S, 4)` gradient is written twice.
+radius and disabled spheres' radii set to -FAR_DISTANCE (one fused XLA transpose; inside a larger
+jit it fuses into the producer, e.g. forward kinematics), so every load is a coalesced
+`(BLOCK_B,)` row. One program handles `BLOCK_B` configurations. Two kernels compute the same
+thing:
+
+- pair loop (default): a `fori_loop` over the pair table, reading `(i, j)` as scalars and loading
+  both spheres per pair; the running maximum, its pair and its unnormalised direction stay in
+  registers. Measured on H100/H200 (bench/results/collision.md): ~10 ns per configuration at
+  batch 100k (value), but a few programs per small batch leave the GPU idle, so `impl="auto"`
+  uses the reference below `KernelConfig.self_auto_min_batch` configurations.
+- dense tile (`KernelConfig.self_tile_max_spheres`): all spheres of the block in registers as
+  `(S_pad, BLOCK_B)` tiles, a loop over spheres i compares row i against every row at once under
+  the static allowed-pair mask. ~S * S_pad evaluations instead of P but 4 loads per sphere instead
+  of 8 per pair. (Unrolling the pair table at trace time was tried too: Triton took minutes to
+  compile 694 unrolled pairs.)
+
+The gradient leaves the kernel in factored form -- the pair `(i, j)` and the unit vector `u` per
+configuration, i.e. the whole Jacobian, since it is nonzero on two spheres only -- and the VJP
+expands it against the cotangent in one fused elementwise op, so no dense `(B, S, 4)` gradient is
+written twice.
 """
 
 from __future__ import annotations
@@ -108,49 +121,6 @@ def _self_collision_kernel(sph_ref, pairs_ref, cost_ref, *grad_refs, n_pairs: in
     _store_grad(grad_refs, b0, block_b, mask, bi, bj, ux, uy, uz, ud, dtype)
 
 
-def _self_collision_kernel_unrolled(sph_ref, cost_ref, *grad_refs, pairs: tuple, group: int,
-                                    batch: int, block_b: int):
-    """The same program with the pair table unrolled at trace time (static indices, no index
-    loads). Pairs come ordered by sphere group (i // group, j // group); the spheres of the current
-    group pair stay in registers, so each sphere is loaded once per group pair, not once per pair."""
-    b0 = pl.program_id(0) * block_b
-    mask = (b0 + jnp.arange(block_b)) < batch
-    dtype = sph_ref.dtype
-    with_grad = bool(grad_refs)
-    cache, current = {}, None
-
-    def sphere(k):
-        if k not in cache:
-            cache[k] = tuple(_lane_load(sph_ref, c, jnp.int32(k), b0, block_b, mask) for c in range(4))
-        return cache[k]
-
-    best = jnp.zeros((block_b,), dtype)
-    if with_grad:
-        bi = bj = jnp.full((block_b,), -1, jnp.int32)
-        ux = uy = uz = ud = jnp.zeros((block_b,), dtype)
-    for i, j in pairs:
-        key = (i // group, j // group)
-        if key != current:  # new group pair: let the previous spheres die
-            cache, current = {}, key
-        xi, yi, zi, ri = sphere(i)
-        xj, yj, zj, rj = sphere(j)
-        dx, dy, dz = xi - xj, yi - yj, zi - zj
-        dist = jnp.sqrt(dx * dx + dy * dy + dz * dz)
-        pen = ri + rj - dist
-        if not with_grad:
-            best = jnp.maximum(best, pen)
-            continue
-        better = pen > best
-        best = jnp.where(better, pen, best)
-        bi = jnp.where(better, jnp.int32(i), bi)
-        bj = jnp.where(better, jnp.int32(j), bj)
-        ux, uy, uz = jnp.where(better, dx, ux), jnp.where(better, dy, uy), jnp.where(better, dz, uz)
-        ud = jnp.where(better, dist, ud)
-    pltriton.store(cost_ref.at[pl.ds(b0, block_b)], best, mask=mask)
-    if with_grad:
-        _store_grad(grad_refs, b0, block_b, mask, bi, bj, ux, uy, uz, ud, dtype)
-
-
 def _store_grad(grad_refs, b0, block_b, mask, bi, bj, ux, uy, uz, ud, dtype):
     pair_ref, dir_ref = grad_refs
     inv = jnp.where(ud > 0, 1.0 / jnp.where(ud > 0, ud, 1.0), 0.0).astype(dtype)
@@ -161,6 +131,49 @@ def _store_grad(grad_refs, b0, block_b, mask, bi, bj, ux, uy, uz, ud, dtype):
     pltriton.store(dir_ref.at[jnp.int32(2), pl.ds(b0, block_b)], uz * inv, mask=mask)
 
 
+def _self_collision_tile_kernel(sph_ref, allow_ref, cost_ref, *grad_refs, n_spheres: int,
+                                s_pad: int, batch: int, block_b: int):
+    """Dense variant: the program's spheres stay in registers as (s_pad, block_b) tiles; a loop
+    over spheres i compares row i with every row j at once, masked by row i of the static
+    allowed-pair matrix. ~S * s_pad pair evaluations instead of P, but 4 (block_b,) loads per
+    sphere instead of 8 per pair: arithmetic is cheap, the pair loop's loads were not."""
+    b0 = pl.program_id(0) * block_b
+    cmask = (b0 + jnp.arange(block_b)) < batch
+    rows = jnp.arange(s_pad)
+    m2 = (rows < n_spheres)[:, None] & cmask[None, :]
+    dtype = sph_ref.dtype
+    X, Y, Z, R = (pltriton.load(sph_ref.at[jnp.int32(c), pl.ds(0, s_pad), pl.ds(b0, block_b)],
+                                mask=m2, other=0.0) for c in range(4))
+
+    def body(i, carry):
+        best, bi = carry
+        xi, yi, zi, ri = (_lane_load(sph_ref, c, i, b0, block_b, cmask) for c in range(4))
+        allow = allow_ref[i, pl.ds(0, s_pad)] != 0
+        dx, dy, dz = X - xi[None, :], Y - yi[None, :], Z - zi[None, :]
+        pen = R + ri[None, :] - jnp.sqrt(dx * dx + dy * dy + dz * dz)
+        better = allow[:, None] & (pen > best)  # strict: zero penetration selects nothing
+        return jnp.where(better, pen, best), jnp.where(better, i, bi)
+
+    best, bi = lax.fori_loop(0, n_spheres, body, (jnp.zeros((s_pad, block_b), dtype),
+                                                  jnp.full((s_pad, block_b), -1, jnp.int32)))
+    val = jnp.max(best, axis=0)
+    pltriton.store(cost_ref.at[pl.ds(b0, block_b)], val, mask=cmask)
+    if not grad_refs:
+        return
+    hit = val > 0
+    row_b = jnp.broadcast_to(rows[:, None], (s_pad, block_b))
+    bj = jnp.min(jnp.where(best == val[None, :], row_b, s_pad), axis=0)  # first maximising row
+    at_j = row_b == bj[None, :]
+    bi_sel = jnp.sum(jnp.where(at_j, bi, 0), axis=0)
+    at_i = row_b == bi_sel[None, :]
+    ux, uy, uz = (jnp.sum(jnp.where(at_i, A, 0.0), axis=0) - jnp.sum(jnp.where(at_j, A, 0.0), axis=0)
+                  for A in (X, Y, Z))
+    ud = jnp.sqrt(ux * ux + uy * uy + uz * uz)
+    none = jnp.full((block_b,), -1, jnp.int32)
+    _store_grad(grad_refs, b0, block_b, cmask, jnp.where(hit, bi_sel, none), jnp.where(hit, bj, none),
+                ux, uy, uz, ud, dtype)
+
+
 def _launch(spheres, buffer, pairs_np, with_grad: bool, cfg: _config.KernelConfig, interpret: bool):
     """spheres (B, S, 4) -> cost (B,) [, pair (2, B) int32, u (3, B)]."""
     B, S, _ = spheres.shape
@@ -169,18 +182,20 @@ def _launch(spheres, buffer, pairs_np, with_grad: bool, cfg: _config.KernelConfi
     rb = jnp.where(r > 0, r + buffer.astype(dtype), -FAR_DISTANCE)  # disabled: never penetrates
     sph_t = jnp.transpose(jnp.concatenate([spheres[..., :3], rb[..., None]], axis=-1),
                           (2, 1, 0))  # (4, S, B)
-    block_b = min(cfg.self_block_b, pl.next_power_of_2(max(B, 1)))
+    s_pad = pl.next_power_of_2(S)
+    tile = s_pad <= cfg.self_tile_max_spheres
+    block_b = min(cfg.self_tile_block_b if tile else cfg.self_block_b, pl.next_power_of_2(max(B, 1)))
     out_shape = [jax.ShapeDtypeStruct((B,), dtype)]
     if with_grad:
         out_shape += [jax.ShapeDtypeStruct((2, B), jnp.int32), jax.ShapeDtypeStruct((3, B), dtype)]
-    unroll = pairs_np.shape[0] <= cfg.self_unroll_max_pairs
-    if unroll:
-        g = cfg.self_group
-        order = np.lexsort((pairs_np[:, 1], pairs_np[:, 0], pairs_np[:, 1] // g, pairs_np[:, 0] // g))
-        kernel = functools.partial(_self_collision_kernel_unrolled, group=g, batch=B,
-                                   block_b=block_b,
-                                   pairs=tuple(map(tuple, pairs_np[order].tolist())))
-        args = (sph_t,)
+    if tile:
+        allow = np.zeros((S, s_pad), np.int32)
+        allow[pairs_np[:, 0], pairs_np[:, 1]] = 1
+        allow[pairs_np[:, 1], pairs_np[:, 0]] = 1
+        allow = np.triu(allow, 1)  # each pair once, at row min(i, j)
+        kernel = functools.partial(_self_collision_tile_kernel, n_spheres=S, s_pad=s_pad, batch=B,
+                                   block_b=block_b)
+        args = (sph_t, jnp.asarray(allow))
     else:
         kernel = functools.partial(_self_collision_kernel, n_pairs=int(pairs_np.shape[0]), batch=B,
                                    block_b=block_b)
@@ -263,7 +278,8 @@ def self_collision(spheres: jax.Array, pairs, buffer: jax.Array, *, impl: str = 
         spheres: (..., S, 4) sphere centres xyz and radii (metres), one frame per configuration.
         pairs: (P, 2) static integer table of sphere pairs to check (e.g. Robot.self_collision_pairs).
         buffer: (S,) per-sphere self-collision buffer added to the radius.
-        impl: "auto" (kernel on GPU, see `config.use_kernels`), "kernel" or "reference".
+        impl: "auto" (kernel on GPU for batches >= `config.self_auto_min_batch`, see
+            `config.use_kernels`), "kernel" or "reference".
         interpret: Pallas interpret mode; None = only when not on a GPU.
         config: block sizes (`KernelConfig`).
 
@@ -284,15 +300,16 @@ def self_collision(spheres: jax.Array, pairs, buffer: jax.Array, *, impl: str = 
     if buffer.shape != (S,):
         raise ValueError(f"buffer must be ({S},), got {buffer.shape}")
     pairs_np = _check_pairs(pairs, S)
-    if _config.resolve_impl(impl) == "reference":
-        return self_collision_reference(spheres, pairs_np, buffer)
+    cfg = config or _config.DEFAULT_CONFIG
     batch = spheres.shape[:-2]
+    use = _config.resolve_impl(impl)
+    if use == "reference" or (impl == "auto" and int(np.prod(batch)) < cfg.self_auto_min_batch):
+        return self_collision_reference(spheres, pairs_np, buffer)
     if pairs_np.shape[0] == 0 or int(np.prod(batch)) == 0:
         return jnp.zeros(batch, spheres.dtype)
     if not jnp.issubdtype(spheres.dtype, jnp.floating):
         spheres = spheres.astype(jnp.float32)
     flat = spheres.reshape((-1, S, 4))
-    cost = _self_collision_kernel_fn(flat, buffer.astype(spheres.dtype), _PairsKey(pairs_np, S),
-                                     config or _config.DEFAULT_CONFIG,
+    cost = _self_collision_kernel_fn(flat, buffer.astype(spheres.dtype), _PairsKey(pairs_np, S), cfg,
                                      _config.resolve_interpret(interpret))
     return cost.reshape(batch)

@@ -268,7 +268,7 @@ def _launch(spheres, table, eta, dt_b, *, layout, T: int, sweep_steps: int, spee
     N = spheres.shape[0]
     S = N // (dt_b.shape[0] * T)
     dtype = spheres.dtype
-    block = min(cfg.world_block, pl.next_power_of_2(max(N, 1)))
+    block = cfg.world_block_for(N)
     speed = speed_metric and T >= 3
     n_grad = (9 if speed else 5) if with_grad else 0
     out_shape = [jax.ShapeDtypeStruct((N,), dtype)]

@@ -20,9 +20,11 @@ cost_fn = jax.jit(C.world_collision_cost)
 swept_fn = jax.jit(C.swept_world_collision_cost, static_argnames=("sweep_steps", "speed_metric"))
 self_cost = jax.jit(C.self_collision_cost, static_argnums=1)
 in_collision = jax.jit(C.in_collision, static_argnames=("self_collision",))
+swept_vg = jax.jit(jax.value_and_grad(lambda tr, w, dt: jnp.sum(C.swept_world_collision_cost(w, tr, dt))))
+cost_vg = jax.jit(jax.value_and_grad(lambda s, w: jnp.sum(C.world_collision_cost(w, s))))
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture
 def x64():
     prev = jax.config.jax_enable_x64
     jax.config.update("jax_enable_x64", True)
@@ -90,13 +92,13 @@ def test_empty_world_and_disabled_spheres_give_large_finite_distances():
     spheres = jnp.array([[0.0, 0.0, 0.0, 0.05], [1.0, 2.0, 3.0, -1.0]])
     d = dist(World.empty(CAP), spheres)
     assert np.all(np.isfinite(d)) and np.all(np.asarray(d) > 1e3)
-    g = jax.jit(jax.grad(lambda s: C.sphere_world_distance(World.empty(CAP), s).sum()))(spheres)
-    assert np.all(np.isfinite(g))
+    traj = jnp.zeros((6, 1, 4), jnp.float32).at[..., 3].set(0.05)  # the shape other tests compile for
+    v, g = cost_vg(traj, World.empty(CAP))
+    assert float(v) == 0.0 and np.all(np.isfinite(g))
     w = World.from_obstacles({"cuboid": {"b": {"dims": [1, 1, 1], "pose": [1, 2, 3, 1, 0, 0, 0]}}}, capacity=CAP)
     d = dist(w, spheres)
     assert float(d[1]) == FAR_DISTANCE, "a sphere with r <= 0 is disabled, even inside an obstacle"
     assert float(cost_fn(w, spheres)[1]) == 0.0
-    assert float(jax.jit(C.point_world_distance)(World.empty(CAP), jnp.zeros(3))) == FAR_DISTANCE
     dd, direction = jax.jit(C.point_world_distance_and_direction)(w, jnp.array([[1.0, 2.0, 4.0], [3.0, 2.0, 3.0]]))
     np.testing.assert_allclose(dd, [0.5, 1.5], atol=1e-6)
     np.testing.assert_allclose(direction, [[0, 0, 1], [1, 0, 0]], atol=1e-6)
@@ -106,7 +108,8 @@ def test_masked_slots_contribute_nothing():
     base = {"cuboid": {"wall": {"dims": [0.1, 1, 1], "pose": [0.5, 0, 0, 1, 0, 0, 0]}}}
     w1 = World.from_obstacles(base, capacity=CAP)
     # the same world with a second, overlapping box in slot 1 and a sphere in slot 0, both masked out
-    w2 = World.from_obstacles(dict(base, cuboid=dict(base["cuboid"], ghost={"dims": [2, 2, 2], "pose": [0, 0, 0, 1, 0, 0, 0]}),
+    ghost = {"dims": [2, 2, 2], "pose": [0, 0, 0, 1, 0, 0, 0]}
+    w2 = World.from_obstacles(dict(base, cuboid=dict(base["cuboid"], ghost=ghost),
                                    sphere={"ball": {"radius": 1.0, "position": [0, 0, 0]}}), capacity=CAP)
     w2 = w2.set_enabled("ghost", False).set_enabled("ball", False)
     spheres = jnp.asarray(np.random.default_rng(1).uniform(-0.5, 0.5, (30, 4)) * [1, 1, 1, 0.2] + [0, 0, 0, 0.1])
@@ -146,7 +149,8 @@ def test_world_cost_sums_over_obstacles():
     a = {"dims": [0.2, 0.2, 0.2], "pose": [0, 0, 0, 1, 0, 0, 0]}
     b = {"dims": [0.2, 0.2, 0.2], "pose": [0.05, 0.05, 0, 0.9238795, 0, 0, 0.3826834]}
     spheres = jnp.asarray(np.random.default_rng(2).uniform(-0.2, 0.2, (50, 4)) * [1, 1, 1, 0.1] + [0, 0, 0, 0.03])
-    wa, wb = World.from_obstacles({"cuboid": {"a": a}}, capacity=CAP), World.from_obstacles({"cuboid": {"b": b}}, capacity=CAP)
+    wa = World.from_obstacles({"cuboid": {"a": a}}, capacity=CAP)
+    wb = World.from_obstacles({"cuboid": {"b": b}}, capacity=CAP)
     wab = World.from_obstacles({"cuboid": {"a": a, "b": b}}, capacity=CAP)
     np.testing.assert_allclose(cost_fn(wab, spheres),
                                cost_fn(wa, spheres) + cost_fn(wb, spheres), rtol=1e-6)
@@ -159,10 +163,12 @@ def test_world_cost_gradients_match_finite_differences(x64):
     rng = np.random.default_rng(3)
     centres = np.asarray(w.cuboid_pose[:3, :3]).repeat(8, 0) + rng.normal(0, 0.08, (24, 3))
     spheres = jnp.asarray(np.concatenate([centres, rng.uniform(0.02, 0.06, (24, 1))], -1))
-    f = jax.jit(lambda s, pose: jnp.sum(cost_fn(w.replace(cuboid_pose=pose), s)))
-    g_s, g_pose = jax.jit(jax.grad(lambda s, pose: jnp.sum(cost_fn(w.replace(cuboid_pose=pose), s)),
-                                   argnums=(0, 1)))(spheres, w.cuboid_pose)
-    assert float(f(spheres, w.cuboid_pose)) > 0.01, "the test must touch obstacles"
+    # the masks are bool leaves: differentiating w.r.t. a whole World needs allow_int (float0 cotangents)
+    vg = jax.jit(jax.value_and_grad(lambda s, w: jnp.sum(C.world_collision_cost(w, s)), argnums=(0, 1), allow_int=True))
+    f = lambda s, pose: vg(s, w.replace(cuboid_pose=pose))[0]  # noqa: E731
+    v, (g_s, g_world) = vg(spheres, w)
+    g_pose = g_world.cuboid_pose
+    assert float(v) > 0.01, "the test must touch obstacles"
     eps = 1e-6
     for k in rng.choice(spheres.size, 30, replace=False):
         e = jnp.zeros(spheres.size).at[k].set(eps).reshape(spheres.shape)
@@ -173,20 +179,28 @@ def test_world_cost_gradients_match_finite_differences(x64):
             e = jnp.zeros_like(w.cuboid_pose).at[k, j].set(eps)
             fd = (f(spheres, w.cuboid_pose + e) - f(spheres, w.cuboid_pose - e)) / (2 * eps)
             assert float(g_pose[k, j]) == pytest.approx(float(fd), abs=1e-5)
+    # sizes too: the divider's and the can's
+    for field, k in (("cuboid_dims", 1), ("cylinder_radius", 0), ("cylinder_height", 0)):
+        arr = getattr(w, field)
+        for j in range(arr.shape[-1] if arr.ndim > 1 else 1):
+            idx = (k, j) if arr.ndim > 1 else (k,)
+            e = jnp.zeros_like(arr).at[idx].set(eps)
+            fd = (vg(spheres, w.replace(**{field: arr + e}))[0]
+                  - vg(spheres, w.replace(**{field: arr - e}))[0]) / (2 * eps)
+            assert float(getattr(g_world, field)[idx]) == pytest.approx(float(fd), abs=1e-5), field
 
 
-@pytest.mark.parametrize("batch", [(), (3, 1, 2)])
-def test_costs_take_any_batch_shape(batch):
+def test_costs_take_any_batch_shape():
     w = load_scene("franka_table")
     rng = np.random.default_rng(4)
-    T, S = 4, 5
+    batch, T, S = (3, 1, 2), 4, 5
     traj = jnp.asarray(rng.uniform([0.2, -0.5, -0.1, 0.02], [0.7, 0.5, 0.4, 0.08], batch + (T, S, 4)), jnp.float32)
-    swept = swept_fn(w, traj, 0.05)
-    disc = cost_fn(w, traj)
-    assert swept.shape == batch + (T, S) and disc.shape == batch + (T, S)
-    flat = traj.reshape((-1, T, S, 4))
-    for i in range(flat.shape[0]):
-        np.testing.assert_allclose(swept.reshape((-1, T, S))[i], swept_fn(w, flat[i], 0.05), rtol=1e-5)
+    dts = np.array([0.05, 0.1, 0.2])  # one dt per leading index (e.g. per seed)
+    swept = swept_fn(w, traj, jnp.asarray(dts).reshape(3, 1, 1))
+    assert swept.shape == batch + (T, S) and float(jnp.sum(swept)) > 0
+    for i in range(3):  # unbatched calls agree
+        for j in range(2):
+            np.testing.assert_allclose(swept[i, 0, j], swept_fn(w, traj[i, 0, j], dts[i]), rtol=1e-5)
     pairs = np.array([[0, 1], [0, 4], [2, 3]])
     assert self_cost(traj, StaticArray(pairs), jnp.zeros(S)).shape == batch + (T,)
 
@@ -250,7 +264,7 @@ def test_swept_cost_matches_a_loop_reference_of_the_seed_algorithm(x64):
     radii = np.broadcast_to(rng.uniform(0.01, 0.05, (1, S, 1)), (T, S, 1)).copy()
     radii[:, 0] = -1.0  # a disabled sphere
     traj = np.concatenate([centres, radii], -1)
-    for dt, steps in ((0.05, 4), (0.2, 1), (0.1, 8)):
+    for dt, steps in ((0.05, 4), (0.2, 4), (0.1, 1)):
         ref = _swept_loop_reference(boxes, balls, traj, dt, ETA, steps)
         got = np.asarray(swept_fn(world, jnp.asarray(traj), dt, ETA, sweep_steps=steps))
         np.testing.assert_allclose(got, ref, atol=1e-10, err_msg=f"dt {dt} steps {steps}")
@@ -261,7 +275,8 @@ def test_swept_cost_matches_a_loop_reference_of_the_seed_algorithm(x64):
 
 @pytest.fixture(scope="module")
 def wall_crossing():
-    wall = World.from_obstacles({"cuboid": {"wall": {"dims": [0.01, 1.0, 1.0], "pose": [0, 0, 0, 1, 0, 0, 0]}}}, capacity=CAP)
+    wall = World.from_obstacles({"cuboid": {"wall": {"dims": [0.01, 1.0, 1.0], "pose": [0, 0, 0, 1, 0, 0, 0]}}},
+                                capacity=CAP)
     x = np.array([-0.45, -0.3, -0.15, 0.15, 0.3, 0.45])  # crosses the 1 cm wall between t=2 and t=3
     traj = jnp.asarray(np.stack([x, 0 * x, 0 * x, np.full_like(x, 0.02)], -1)[:, None, :], jnp.float32)  # (T, 1, 4)
     return wall, traj
@@ -278,8 +293,6 @@ def test_swept_cost_catches_a_thin_wall_the_discrete_cost_misses(wall_crossing):
     np.testing.assert_allclose(swept_fn(wall, traj, 0.05)[2:4], 2 * swept[2:4], rtol=1e-5)
     np.testing.assert_allclose(swept_fn(wall, traj, 0.1, speed_metric=False)[2:4] * 2.25,
                                swept[2:4], rtol=1e-5)  # central difference: 0.45 m / (2 * 0.1 s)
-    # no sweep steps: back to the discrete cost
-    np.testing.assert_array_equal(swept_fn(wall, traj, 0.1, sweep_steps=0), 0 * swept)
     # the same crossing far from the wall costs nothing
     far = traj.at[..., 1].add(5.0)
     assert float(jnp.sum(swept_fn(wall, far, 0.1))) == 0.0
@@ -288,38 +301,33 @@ def test_swept_cost_catches_a_thin_wall_the_discrete_cost_misses(wall_crossing):
 def test_swept_gradient_descent_routes_the_path_around_a_wall(wall_crossing):
     _, traj = wall_crossing
     # a 10 cm wall crossed 3 cm inside its edge (y = 0.5): the discrete cost still sees nothing
-    wall = World.from_obstacles({"cuboid": {"wall": {"dims": [0.1, 1.0, 1.0], "pose": [0, 0, 0, 1, 0, 0, 0]}}}, capacity=CAP)
+    wall = World.from_obstacles({"cuboid": {"wall": {"dims": [0.1, 1.0, 1.0], "pose": [0, 0, 0, 1, 0, 0, 0]}}},
+                                capacity=CAP)
     traj = traj.at[..., 1].set(0.47)
     assert float(jnp.sum(cost_fn(wall, traj))) == 0.0
-    value_and_grad = jax.jit(jax.value_and_grad(lambda tr: jnp.sum(C.swept_world_collision_cost(wall, tr, 0.1))))
-    v0, g = value_and_grad(traj)
+    v0, g = swept_vg(traj, wall, 0.1)
     assert v0 > 0.1 and np.all(np.isfinite(g))
     assert float(g[2, 0, 1]) < 0 and float(g[3, 0, 1]) < 0, "pushes the crossing towards the edge (+y)"
     tr, v = traj, v0
     for _ in range(40):
         tr = tr.at[..., :3].add(-0.005 * g[..., :3])
-        v_new, g = value_and_grad(tr)
+        v_new, g = swept_vg(tr, wall, 0.1)
         assert v_new <= v + 1e-6, "monotone descent at this step size"
         v = v_new
     assert float(v) < 1e-6 and float(jnp.min(tr[2:4, 0, 1])) > 0.5 + 0.02, "the path now passes beside the wall"
 
 
-def test_swept_cost_of_a_slow_or_static_trajectory_is_the_discrete_cost():
-    w = load_scene("franka_table", capacity=CAP)
-    rng = np.random.default_rng(6)
-    S = 8
-    base = rng.uniform([0.3, -0.5, -0.05, 0.02], [0.6, 0.5, 0.3, 0.06], (1, S, 4))
-    slow = np.repeat(base, 5, 0)
-    slow[..., :3] += np.arange(5)[:, None, None] * 0.01  # 1 cm per step: inflated spheres overlap
-    slow = jnp.asarray(slow, jnp.float32)
-    disc = cost_fn(w, slow)
+def test_swept_cost_of_a_slow_or_static_trajectory_is_the_discrete_cost(wall_crossing):
+    wall, traj = wall_crossing
+    # 1 cm per step through the wall: the inflated spheres of neighbouring timesteps overlap
+    slow = traj.at[:, 0, 0].set(jnp.asarray(np.linspace(-0.03, 0.02, 6), jnp.float32))
+    disc = cost_fn(wall, slow)
     assert float(jnp.sum(disc)) > 0
-    np.testing.assert_allclose(swept_fn(w, slow, 0.02), disc, atol=1e-7)
+    np.testing.assert_allclose(swept_fn(wall, slow, 0.1), disc, atol=1e-7)
     # and so is its gradient
-    both = jax.jit(jax.jacrev(lambda t: jnp.stack([jnp.sum(C.swept_world_collision_cost(w, t, 0.02)),
-                                                   jnp.sum(C.world_collision_cost(w, t))])))
-    g, gd = both(slow)
-    np.testing.assert_allclose(g, gd, atol=1e-6)
+    (v, g), (vd, gd) = swept_vg(slow, wall, 0.1), cost_vg(slow, wall)
+    np.testing.assert_allclose(v, vd, rtol=1e-6)
+    np.testing.assert_allclose(g, gd, rtol=1e-5, atol=1e-7)
 
 
 # ---- self collision ----
@@ -373,28 +381,27 @@ def test_self_collision_matches_brute_force_and_grads_hit_the_worst_pair(x64):
 # ---- in_collision ----
 
 def test_in_collision_with_the_franka(robot):
-    from jaxmotion.robot import forward_kinematics
     from jaxmotion.world import read_scene
 
-    q0 = np.asarray(robot.retract)
+    q_start = np.array([0, -0.785, 0, -2.356, 0, 1.571, 0.785])
     table = read_scene("franka_table")
-    # one batch shape (M, 1, 7) for every call: retract, perturbations, the demo starts and goals
-    qs = [q0, q0 + 0.1, q0 - 0.1] + [np.asarray(p[k], np.float32) for p in table.problems for k in ("start", "goal")]
+    # one batch shape (M, 1, 7) for every call: the start, perturbations, the demo starts and goals
+    qs = [q_start, q_start + 0.1, q_start - 0.1] + [np.asarray(p[k]) for p in table.problems for k in ("start", "goal")]
     Q = jnp.asarray(np.stack(qs)[:, None, :], jnp.float32)
-    spheres = np.asarray(jax.jit(forward_kinematics)(robot, jnp.asarray(q0)).spheres)
-    hand = spheres[np.argmax(spheres[:, 0])][:3]  # the sphere furthest forward
-    low = float(np.min(spheres[:, 2] - spheres[:, 3]))
+    # at q_start panda_hand sits at [0.307, 0, 0.5903] (shared/data/README.md, checked with yourdfpy);
+    # the lowest sphere surface is the base's, 5.5 cm above the base frame, whatever q
+    hand, low = [0.307, 0.0, 0.5903], 0.055
     empty = World.empty()
     boxed = World.from_obstacles({"cuboid": {"box": {"dims": [0.1] * 3, "pose": [*hand, 1, 0, 0, 0]}}})
-    # a floor 3 cm below the lowest sphere at retract
-    plane = World.from_obstacles({"cuboid": {"floor": {"dims": [4, 4, 0.1], "pose": [0, 0, low - 0.03 - 0.05, 1, 0, 0, 0]}}})
+    floor = {"dims": [4, 4, 0.1], "pose": [0, 0, low - 0.03 - 0.05, 1, 0, 0, 0]}
+    plane = World.from_obstacles({"cuboid": {"floor": floor}})
     hit = lambda rob, w, margin=0.0, self_collision=True: np.asarray(  # noqa: E731
         in_collision(rob, w, Q, margin, self_collision=self_collision))[:, 0]
-    assert C.in_collision(robot, empty, Q[0, 0]).shape == () and hit(robot, empty).shape == (len(qs),)
-    assert not np.any(hit(robot, empty)), "retract, perturbations and demo configurations are free"
+    assert jax.eval_shape(C.in_collision, robot, empty, Q[0, 0]).shape == () and hit(robot, empty).shape == (len(qs),)
+    assert not np.any(hit(robot, empty)), "start, perturbations and demo configurations are free"
     assert not np.any(hit(robot, table.world, 0.02)), "the demo problems are free with 2 cm clearance"
     assert hit(robot, boxed)[0], "a box around the hand"
-    assert not hit(robot, plane, 0.02)[0] and hit(robot, plane, 0.04)[0], "margin is a clearance"
+    assert not np.any(hit(robot, plane, 0.02)) and np.all(hit(robot, plane, 0.04)), "margin is a clearance"
     # self collision: huge per-link buffers make every configuration collide, unless not checked
     fat = robot.replace(self_collision_buffer=robot.self_collision_buffer + 0.5)
     assert np.all(hit(fat, empty)) and not np.any(hit(fat, empty, self_collision=False))

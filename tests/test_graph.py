@@ -63,8 +63,8 @@ def wall_valid(gap, q):
 # ----------------------------------------------------------------------------------------------
 # steering
 
-@pytest.mark.parametrize("budget", [4000, 60])
-def test_check_edges_matches_bruteforce(budget):
+@pytest.mark.parametrize("budget,chunk", [(4000, None), (60, None), (4000, 64), (60, 16)])
+def test_check_edges_matches_bruteforce(budget, chunk):
     rng = np.random.default_rng(0)
     E, res = 40, 0.03
     centers = rng.uniform(0, 1, (6, 2))
@@ -74,8 +74,15 @@ def test_check_edges_matches_bruteforce(budget):
     a[:5] = b[:5]  # zero-length edges check their end state
     active = rng.uniform(size=E) < 0.8
     valid_fn = lambda q: jnp.all(jnp.linalg.norm(q[:, None, :] - centers[None], axis=-1) > radius, axis=1)
-    out = jax.jit(lambda a, b, on: check_edges(valid_fn, a, b, on, res, budget, short_first=True))(
-        a, b, active)
+    calls = []
+
+    def counted(q):
+        calls.append(q.shape[0])  # trace time: one call site, `chunk` states per call
+        return valid_fn(q)
+
+    out = jax.jit(lambda a, b, on: check_edges(counted, a, b, on, res, budget, short_first=True,
+                                               chunk=chunk))(a, b, active)
+    assert calls == [chunk or budget]
     # reference: pack active edges shortest first (stable), keep the prefix that fits
     counts = {}
     for e in range(E):

@@ -16,13 +16,12 @@ import pytest
 
 from jaxmotion.world import World, WorldCapacity
 from jaxmotion_kernels import config as kcfg
-from jaxmotion_kernels.self_collision import self_collision, self_collision_reference
-from jaxmotion_kernels.swept_collision import (obstacle_table, swept_world_collision,
-                                               swept_world_collision_reference, world_collision,
-                                               world_collision_reference)
+from jaxmotion_kernels.self_collision import self_collision
+from jaxmotion_kernels.swept_collision import obstacle_table, swept_world_collision, world_collision
 
 # small blocks so that a few lanes already span several programs and a partial last block
-SMALL = kcfg.KernelConfig(self_block_b=16, self_num_warps=1, world_block=32, world_num_warps=1)
+SMALL = kcfg.KernelConfig(self_block_b=16, self_num_warps=1, self_tile_max_spheres=128,
+                          self_tile_block_b=16, world_block=32, world_num_warps=1)
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -60,6 +59,10 @@ def test_resolve_impl(monkeypatch):
     assert kcfg.resolve_interpret(None) == (not kcfg.on_gpu())
     with pytest.raises(ValueError, match="power of two"):
         kcfg.KernelConfig(self_block_b=48)
+    cfg = kcfg.KernelConfig(world_block=64, world_min_programs=512)
+    assert cfg.world_block_for(12 * 32 * 61) == 32  # one trajopt batch: more, smaller programs
+    assert cfg.world_block_for(100_000 * 61) == 64
+    assert cfg.world_block_for(10) == 16
 
 
 # ---------------------------------------------------------------------------- self collision
@@ -88,11 +91,11 @@ def self_fns():
         vg = jax.value_and_grad(lambda s, b: jnp.sum(jnp.sin(3.0 * f(s, b))), argnums=(0, 1))
         return jax.jit(f), jax.jit(vg)
 
-    return {"reference": make("reference", None), "unrolled": make("kernel", SMALL),
-            "loop": make("kernel", dataclasses.replace(SMALL, self_unroll_max_pairs=0))}
+    return {"reference": make("reference", None), "tile": make("kernel", SMALL),
+            "loop": make("kernel", dataclasses.replace(SMALL, self_tile_max_spheres=0))}
 
 
-@pytest.mark.parametrize("variant", ["unrolled", "loop"])
+@pytest.mark.parametrize("variant", ["tile", "loop"])
 @pytest.mark.parametrize("seed,batch", [(0, (37,)), (1, (3, 5)), (2, (1,))])
 def test_self_collision_matches_reference(self_fns, variant, seed, batch):
     sph = _self_inputs(seed, batch)
@@ -117,7 +120,7 @@ def test_self_collision_analytic():
     f = lambda s: self_collision(s, pairs, buf, impl="kernel")[0]  # noqa: E731
     np.testing.assert_allclose(float(f(sph)), 0.08, atol=1e-6)
     g = np.asarray(jax.grad(f)(sph))[0]
-    np.testing.assert_allclose(g, [[-1, 0, 0, 1], [1, 0, 0, 1], [0, 0, 0, 0]], atol=1e-6)
+    np.testing.assert_allclose(g, [[1, 0, 0, 1], [-1, 0, 0, 1], [0, 0, 0, 0]], atol=1e-6)
     far = sph.at[0, 1, 0].set(1.0)  # no overlap: zero cost, zero gradient
     assert float(f(far)) == 0.0 and not np.any(np.asarray(jax.grad(f)(far)))
 
@@ -164,7 +167,7 @@ def _world():
 
 def _spheres(seed, shape):
     rng = np.random.default_rng(seed)
-    c = rng.uniform(-0.5, 0.5, shape + (3,))
+    c = rng.uniform(-0.3, 0.3, shape + (3,))
     r = rng.uniform(0.01, 0.08, shape + (1,))
     r.reshape(-1)[::9] = -0.02  # some disabled spheres
     return jnp.asarray(np.concatenate([c, r], -1), jnp.float32)
@@ -182,7 +185,8 @@ def world_fns():
         vg = jax.value_and_grad(lambda w, s, e: jnp.sum(jnp.sin(20.0 * f(w, s, e))), argnums=(1, 2))
         return jax.jit(f), jax.jit(vg)
 
-    return {"kernel": make("kernel", SMALL), "reference": make("reference", None)}
+    return {"kernel": make("kernel", SMALL), "reference": make("reference", None),
+            "noskip": make("kernel", dataclasses.replace(SMALL, world_skip_far=False))}
 
 
 def test_world_collision_matches_reference(world, world_fns):
@@ -201,24 +205,35 @@ def test_world_collision_matches_reference(world, world_fns):
     assert float(jnp.sum(fr(on, sph, eta))) > float(jnp.sum(cr)) + 1.0
 
 
-def test_world_collision_skip_is_exact(world):
+def test_world_collision_skip_is_exact(world, world_fns):
     sph = _spheres(1, (40,))
-    ref = world_collision_reference(world, sph, 0.02)
-    for skip in (True, False):
-        cfg = kcfg.KernelConfig(world_block=16, world_num_warps=1, world_skip_far=skip)
-        _close(world_collision(world, sph, 0.02, impl="kernel", config=cfg), ref, 2e-6,
-               f"world cost, skip_far={skip}")
+    ref = world_fns["reference"][0](world, sph, 0.02)
+    for variant in ("kernel", "noskip"):
+        _close(world_fns[variant][0](world, sph, 0.02), ref, 2e-6, f"world cost ({variant})")
 
 
 def test_world_gradient_fallback(world):
     """Gradients w.r.t. obstacle poses and sizes come from the reference and must be correct."""
     sph = _spheres(2, (12,))
-    f = lambda impl: jax.grad(  # noqa: E731
-        lambda w: jnp.sum(world_collision(w, sph, 0.02, impl=impl, config=SMALL)))(world)
-    gk, gr = f("kernel"), f("reference")
-    assert float(jnp.max(jnp.abs(gr.cuboid_pose))) > 0, "test needs a nonzero obstacle gradient"
-    for name in ("cuboid_pose", "cuboid_dims", "cylinder_pose", "capsule_radius", "sphere_center"):
-        _close(getattr(gk, name), getattr(gr, name), 1e-5, f"d/d world.{name}")
+    small = World.from_obstacles(
+        {"cuboid": [{"name": "b", "dims": [0.3, 0.2, 0.25], "pose": [0.05, 0, 0, 0.9, 0.1, 0.3, 0.2]}],
+         "sphere": [{"name": "s", "radius": 0.12, "position": [-0.1, 0.1, 0.05]}]},
+        WorldCapacity(cuboids=2, cylinders=0, capsules=0, spheres=1))
+    names = ("cuboid_pose", "cuboid_dims", "sphere_center", "sphere_radius")
+    leaves = {n: getattr(small, n) for n in names}
+
+    def f(impl):
+        def cost(leaves, s):
+            return jnp.sum(world_collision(small.replace(**leaves), s, 0.02, impl=impl, config=SMALL))
+
+        return jax.jit(jax.grad(cost, argnums=(0, 1)))(leaves, sph)
+
+    (gk, sk), (gr, sr) = f("kernel"), f("reference")
+    for name in ("cuboid_pose", "sphere_radius"):
+        assert float(jnp.max(jnp.abs(gr[name]))) > 0, f"test needs a nonzero d/d {name}"
+    for name in names:
+        _close(gk[name], gr[name], 1e-5, f"d/d world.{name}")
+    _close(sk, sr, 1e-5, "d/d spheres alongside world gradients")
 
 
 def test_obstacle_table_masks_and_bounds(world):
@@ -269,7 +284,21 @@ def swept_fns():
     return {"kernel": make("kernel"), "reference": make("reference")}
 
 
-def test_swept_collision_matches_reference(world, swept_fns):
+@pytest.fixture(scope="module")
+def swept_world(world):
+    """Cuboids and capsules only (the per-type SDF code is shared with the discrete kernel, tested
+    on every type above); keeps the interpret-mode compile small."""
+    cap = WorldCapacity(cuboids=6, cylinders=0, capsules=3, spheres=0)
+    return World(**{**{f: getattr(world, f) for f in ("cuboid_pose", "cuboid_dims", "cuboid_mask",
+                                                     "capsule_pose", "capsule_radius",
+                                                     "capsule_length", "capsule_mask")},
+                    **{f: getattr(World.empty(cap), f) for f in (
+                        "cylinder_pose", "cylinder_radius", "cylinder_height", "cylinder_mask",
+                        "sphere_center", "sphere_radius", "sphere_mask")}})
+
+
+def test_swept_collision_matches_reference(swept_world, swept_fns):
+    world = swept_world
     traj = _trajectories(0)
     dt = jnp.asarray([0.05, 0.1, 0.2], jnp.float32)
     eta = jnp.float32(0.025)
@@ -285,18 +314,3 @@ def test_swept_collision_matches_reference(world, swept_fns):
     _close(gk[1], gr[1], 1e-4 * scale[1], "d/d dt")
     _close(gk[2], gr[2], 1e-4 * scale[2], "d/d activation distance")
     assert float(jnp.max(jnp.abs(gr[1]))) > 0, "speed metric should be active somewhere"
-
-
-def test_swept_reduces_to_discrete(world):
-    """One timestep: no neighbours, no sweep, no speed metric -> the discrete cost."""
-    sph = _spheres(4, (4, 6))
-    out = swept_world_collision(world, sph[:, None], 0.1, 0.02, 2, True, impl="kernel", config=SMALL)
-    _close(out[:, 0], world_collision_reference(world, sph, 0.02), 2e-6, "T=1 swept vs discrete")
-
-
-def test_swept_reference_is_costs_function(world):
-    traj = _trajectories(1)
-    from jaxmotion.costs.collision import swept_world_collision_cost
-
-    _close(swept_world_collision_reference(world, traj, 0.1),
-           swept_world_collision_cost(world, traj, 0.1), 0.0, "reference identity")

@@ -28,7 +28,7 @@ from jaxmotion.optim import (CONVERGED, MAX_ITERATIONS, NONFINITE, GradientDesce
 
 
 @pytest.fixture(scope="module", autouse=True)
-def x64():
+def _float64_for_this_module():
     previous = jax.config.jax_enable_x64
     jax.config.update("jax_enable_x64", True)
     yield

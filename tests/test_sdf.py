@@ -67,7 +67,8 @@ def _mesh(kind, size):
         return trimesh.creation.box(extents=size), 1e-9
     if kind == "cylinder":
         n = 128  # polygon sagitta r (1 - cos(pi / n))
-        return trimesh.creation.cylinder(radius=size[0], height=size[1], sections=n), 1.2 * size[0] * (1 - np.cos(np.pi / n)) + 1e-9
+        tol = 1.2 * size[0] * (1 - np.cos(np.pi / n)) + 1e-9
+        return trimesh.creation.cylinder(radius=size[0], height=size[1], sections=n), tol
     if kind == "capsule":
         return trimesh.creation.capsule(height=size[1], radius=size[0], count=[64, 64]), 2e-3 * size[0]
     return trimesh.creation.icosphere(subdivisions=4, radius=size[0]), 1.5e-3 * size[0]
@@ -204,7 +205,8 @@ def _special_points(name):
                [0.05, 0, 0.1], [-0.0, 0.0, 0.0], [1e-30, 0, 0]]
         return np.array(pts, float), [np.array([r, L])]
     r = 0.1
-    return np.array([[0, 0, 0], [r, 0, 0], [0, 0, -r], [2 * r, 0, 0], [1e-30, 0, 0], [-0.0, 0, 0]], float), [np.array([r])]
+    pts = [[0, 0, 0], [r, 0, 0], [0, 0, -r], [2 * r, 0, 0], [1e-30, 0, 0], [-0.0, 0, 0]]
+    return np.array(pts, float), [np.array([r])]
 
 
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])

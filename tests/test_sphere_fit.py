@@ -33,15 +33,15 @@ def primitive_fits():
     side = np.abs(cyl.face_normals[:, 2]) < 0.5
     tube = trimesh.Trimesh(cyl.vertices, cyl.faces[side])
     return {
-        "box": (box, fit_spheres(box, 6, n_surface_samples=2000, seed=3)),
-        "capsule": (capsule, fit_spheres(capsule, 4, n_surface_samples=2000, seed=3)),
-        "tube": (tube, fit_spheres(tube, 5, n_surface_samples=2000, seed=3)),
+        "box": (box, fit_spheres(box, 6, n_surface_samples=2000, n_starts=1, seed=3)),
+        "capsule": (capsule, fit_spheres(capsule, 4, n_surface_samples=2000, n_starts=1, seed=3)),
+        "tube": (tube, fit_spheres(tube, 5, n_surface_samples=2000, n_starts=1, seed=3)),
     }
 
 
 # over-volume bounds: a box's corners and an open tube's rims force spheres well outside; a capsule
 # is almost a chain of spheres
-@pytest.mark.parametrize("name, max_over", [("box", 1.3), ("capsule", 0.5), ("tube", 0.8)])
+@pytest.mark.parametrize("name, max_over", [("box", 1.2), ("capsule", 0.4), ("tube", 0.5)])
 def test_fit_covers_primitive(primitive_fits, name, max_over):
     mesh, fit = primitive_fits[name]
     assert isinstance(fit, SphereFit)
@@ -57,8 +57,17 @@ def test_fit_uses_requested_count_and_centres_inside(primitive_fits):
     for name, n in (("box", 6), ("capsule", 4), ("tube", 5)):
         mesh, fit = primitive_fits[name]
         assert len(fit.radii) == n, name
+        # candidate centres include the surface voxel layer (48 voxels along the longest side)
         solid = mesh if mesh.is_watertight else mesh.convex_hull
-        assert np.all(solid.contains(fit.centers)), name
+        depth = trimesh.proximity.signed_distance(solid, fit.centers)  # > 0 inside
+        assert np.all(depth > -np.sqrt(3) / 2 * mesh.extents.max() / 48), (name, depth)
+
+
+def test_fit_of_a_thin_plate():
+    """Thinner than a voxel: no interior candidates, surface-centred spheres still cover it."""
+    plate = trimesh.creation.box((0.1, 0.1, 0.001))
+    fit = fit_spheres(plate, 4, n_surface_samples=1000, max_candidates=400, n_starts=1)
+    assert fit.coverage >= 0.99 and _reference_coverage(plate, fit.centers, fit.radii) >= 0.99
 
 
 def test_fit_of_a_sphere_is_the_sphere():
@@ -71,7 +80,7 @@ def test_fit_of_a_sphere_is_the_sphere():
 
 def test_fit_is_deterministic(primitive_fits):
     mesh, fit = primitive_fits["capsule"]
-    again = fit_spheres(mesh, 4, n_surface_samples=2000, seed=3)
+    again = fit_spheres(mesh, 4, n_surface_samples=2000, n_starts=1, seed=3)
     np.testing.assert_array_equal(fit.centers, again.centers)
     np.testing.assert_array_equal(fit.radii, again.radii)
     assert (fit.coverage, fit.over_volume) == (again.coverage, again.over_volume)
@@ -114,6 +123,20 @@ def test_quality_matches_analytic_volumes(watertight):
     cov, _ = sphere_fit_quality(cube, [[a, 0, 0]], [a - TOL], 40000, n_volume_samples=1000)
     face_area = (6 if watertight else 5) * (2 * a) ** 2
     np.testing.assert_allclose(cov, np.pi * a**2 / face_area, atol=0.006)
+
+
+def test_quality_of_an_open_mesh_matches_the_closed_one():
+    """A closed mesh with one triangle removed takes the filled-voxel inside test: volumes and
+    over-volumes match the exact (ray-parity) ones of the closed mesh."""
+    closed = trimesh.creation.capsule(height=0.12, radius=0.04)
+    holed = trimesh.Trimesh(closed.vertices, closed.faces[1:])
+    assert closed.is_watertight and not holed.is_watertight
+    c = np.array([[0.0, 0.0, -0.05], [0.0, 0.01, 0.0], [0.02, 0.0, 0.06]])
+    r = np.array([0.045, 0.05, 0.035])
+    q_closed = sphere_fit_quality(closed, c, r, 5000, n_volume_samples=40000, seed=2)
+    q_holed = sphere_fit_quality(holed, c, r, 5000, n_volume_samples=40000, seed=2)
+    assert abs(q_closed[0] - q_holed[0]) < 0.01
+    np.testing.assert_allclose(q_holed[1], q_closed[1], rtol=0.01)
 
 
 def test_quality_coverage_matches_reference_sampler():

@@ -1,7 +1,6 @@
 """World pytree, builders (MotionBenchMaker JSON and robometrics forms), scene files, capacity."""
 
 import json
-import os
 from pathlib import Path
 
 import jax
@@ -19,15 +18,22 @@ Q = [0.8521017127688338, 0.0, 0.0, -0.5233762232815127]
 # MotionBenchMaker JSON, bookshelf_small problem 1 (panda_mbm.json), verbatim
 MBM_BOOKSHELF_1 = {
     "cuboid": [
-        {"name": "shelf_bottom", "dims": [1.2, 1, 0.04], "pose": [0.5896088862799895, -1.012333107355894, 0.2179866994332423, *Q]},
-        {"name": "shelf_top", "dims": [1.2, 1, 0.04], "pose": [0.5896088862799895, -1.012333107355894, 0.5179866994332424, *Q]},
-        {"name": "side_left", "dims": [1.2, 0.04, 0.34], "pose": [0.1436391099993291, -1.238410436259474, 0.3679866994332422, *Q]},
-        {"name": "side_right", "dims": [1.2, 0.04, 0.34], "pose": [1.03557866256065, -0.7862557784523139, 0.3679866994332422, *Q]},
+        {"name": "shelf_bottom", "dims": [1.2, 1, 0.04],
+         "pose": [0.5896088862799895, -1.012333107355894, 0.2179866994332423, *Q]},
+        {"name": "shelf_top", "dims": [1.2, 1, 0.04],
+         "pose": [0.5896088862799895, -1.012333107355894, 0.5179866994332424, *Q]},
+        {"name": "side_left", "dims": [1.2, 0.04, 0.34],
+         "pose": [0.1436391099993291, -1.238410436259474, 0.3679866994332422, *Q]},
+        {"name": "side_right", "dims": [1.2, 0.04, 0.34],
+         "pose": [1.03557866256065, -0.7862557784523139, 0.3679866994332422, *Q]},
     ],
     "cylinder": [
-        {"name": "Can1", "height": 0.14, "radius": 0.03, "pose": [0.2477726773362563, -1.073506349336661, 0.2979866994332424, *Q]},
-        {"name": "Can2", "height": 0.14, "radius": 0.03, "pose": [0.7393954056403611, -0.6000555361353568, 0.2979866994332424, *Q]},
-        {"name": "Can3", "height": 0.14, "radius": 0.03, "pose": [0.1560952268922272, -0.6715198999901434, 0.2979866994332424, *Q]},
+        {"name": "Can1", "height": 0.14, "radius": 0.03,
+         "pose": [0.2477726773362563, -1.073506349336661, 0.2979866994332424, *Q]},
+        {"name": "Can2", "height": 0.14, "radius": 0.03,
+         "pose": [0.7393954056403611, -0.6000555361353568, 0.2979866994332424, *Q]},
+        {"name": "Can3", "height": 0.14, "radius": 0.03,
+         "pose": [0.1560952268922272, -0.6715198999901434, 0.2979866994332424, *Q]},
     ],
     "sphere": [],
 }
@@ -77,7 +83,8 @@ def test_mbm_json_and_robometrics_forms_build_the_same_obstacles():
     assert rm.counts() == {"cuboid": 5, "cylinder": 3, "capsule": 0, "sphere": 0}
     assert int(mbm.n_obstacles) == 7 and int(rm.n_obstacles) == 8
     assert mbm.names["cuboid"] == ("shelf_bottom", "shelf_top", "side_left", "side_right")
-    assert rm.names["cuboid"][-1] == "cube_robot_stand" and rm.names["cylinder"] == ("cylinder0", "cylinder1", "cylinder2")
+    assert rm.names["cuboid"][-1] == "cube_robot_stand"
+    assert rm.names["cylinder"] == ("cylinder0", "cylinder1", "cylinder2")
     np.testing.assert_allclose(mbm.cuboid_pose[:4], rm.cuboid_pose[:4])
     np.testing.assert_allclose(mbm.cuboid_dims[:4], rm.cuboid_dims[:4])
     np.testing.assert_allclose(mbm.cylinder_pose[:3], rm.cylinder_pose[:3])
@@ -142,7 +149,7 @@ P7 = [0, 0, 0, 1, 0, 0, 0]
     ({"cuboid": [{"name": "a", "dims": ["x", 1, 1], "pose": P7}]}, r"cuboid 'a'.dims must be 3 numbers"),
     ({"cuboid": [{"dims": [1, 1, 1], "pose": [0, 0, float("nan"), 1, 0, 0, 0]}]}, r"cuboid 'cuboid0'.pose .*finite"),
     ({"cylinder": {"c": {"radius": 0.1, "pose": P7}}}, r"cylinder 'c': missing \['height'\]"),
-    ({"cylinder": {"c": {"radius": -0.1, "height": 1, "pose": P7}}}, r"cylinder 'c'.radius must be a finite number >= 0"),
+    ({"cylinder": {"c": {"radius": -0.1, "height": 1, "pose": P7}}}, r"cylinder 'c'.radius must be a finite number"),
     ({"sphere": {"s": {"radius": 0.1}}}, "exactly one of pose or position"),
     ({"capsule": {"k": {"radius": 0.1, "base": [0, 0, 0]}}}, "either"),
     ({"cuboid": {"a": {"dims": [1, 1, 1], "pose": P7}}, "sphere": {"a": {"radius": 1, "position": [0, 0, 0]}}},
@@ -256,7 +263,8 @@ def test_capsule_base_tip_form_equals_centred_form():
     q = Rotation.random(random_state=rng).as_quat()
     pose = [0.3, -0.2, 0.5, q[3], q[0], q[1], q[2]]
     base, tip = np.array([0.1, 0.0, -0.2]), np.array([-0.1, 0.3, 0.1])
-    a = World.from_obstacles({"capsule": {"k": {"radius": 0.05, "base": base.tolist(), "tip": tip.tolist(), "pose": pose}}})
+    spec = {"radius": 0.05, "base": base.tolist(), "tip": tip.tolist(), "pose": pose}
+    a = World.from_obstacles({"capsule": {"k": spec}})
     rot = Rotation.from_quat(q)
     b_w, t_w = rot.apply(base) + pose[:3], rot.apply(tip) + pose[:3]
     pts = rng.uniform(-0.5, 1.0, (200, 3))

@@ -102,11 +102,11 @@ class OMPLPeer:
         t = (np.arange(1, n + 1, dtype=np.float64) / n)[:, None]
         return bool(np.all(self._check(a + t * (b - a))))
 
-    def warmup(self, world) -> None:
-        """Compile the checker for this world's capacity and every bucket size."""
+    def warmup(self, world, all_buckets: bool = True) -> None:
+        """Compile the checker for this world's capacity (every bucket size, or only size 1)."""
         self.world = jax.device_put(world, self.cpu)
         self.states_checked = 0
-        for b in _BUCKETS:
+        for b in _BUCKETS if all_buckets else _BUCKETS[:1]:
             self._check(np.repeat(((self.lower + self.upper) / 2)[None], b, axis=0))
 
     def plan(self, world, start, goal, time_limit: float = 10.0, seed: int = 0) -> dict:

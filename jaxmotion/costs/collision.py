@@ -30,9 +30,50 @@ _SDF = {
 }
 
 
+def _size_partials(kind, gx, gy, gz):
+    """d(distance)/d(size arguments) from the outward direction (growing a primitive brings its
+    surface closer by the direction's component along that size)."""
+    if kind == "cuboid":  # half extents
+        return -jnp.abs(gx), -jnp.abs(gy), -jnp.abs(gz)
+    if kind == "cylinder":  # radius, half height
+        return -_sdf.safe_norm(jnp.stack([gx, gy], -1)), -jnp.abs(gz)
+    if kind == "capsule":  # radius, half length
+        return -jnp.ones_like(gx), -jnp.abs(gz)
+    return (-jnp.ones_like(gx),)  # sphere radius
+
+
+def _with_analytic_jvp(kind):
+    """The component SDF of `kind` with its analytic derivative as a custom JVP.
+
+    The value is the plain component function; the derivative w.r.t. the local point is the
+    analytic direction (what the kernels use), and w.r.t. the sizes `_size_partials`. This keeps
+    reference and kernel gradients identical and the backward pass small.
+    """
+    value_fn, grad_fn = _SDF[kind]
+
+    @jax.custom_jvp
+    def f(x, y, z, *params):
+        return value_fn(x, y, z, *params)
+
+    @f.defjvp
+    def f_jvp(primals, tangents):
+        x, y, z, *params = primals
+        tx, ty, tz, *tparams = tangents
+        d, gx, gy, gz = grad_fn(x, y, z, *params)
+        dt = gx * tx + gy * ty + gz * tz
+        for dp, tp in zip(_size_partials(kind, gx, gy, gz), tparams):
+            dt = dt + dp * tp
+        return d, dt
+
+    return f
+
+
+_SDF_AD = {kind: _with_analytic_jvp(kind) for kind in _SDF}
+
+
 def sdf_params(world: World, kind: str) -> tuple[jax.Array, ...]:
-    """The size arguments of the component SDF of `kind`, each (N_kind,): half extents / radius,
-    half height / radius, half length / radius."""
+    """The size arguments of the component SDF of `kind`, each (N_kind,): cuboid (hx, hy, hz) half
+    extents; cylinder (radius, half height); capsule (radius, half length); sphere (radius,)."""
     if kind == "cuboid":
         h = 0.5 * world.cuboid_dims
         return h[..., 0], h[..., 1], h[..., 2]
@@ -92,7 +133,7 @@ def obstacle_sdf(world: World, points, paired: bool = False, frames=None) -> jax
     points = _check_points(world, points, paired)
     out = []
     for kind, R, t, mask, x, y, z in _per_type_points(world, points, paired, frames):
-        d = _SDF[kind][0](*_to_local(R, t, x, y, z), *sdf_params(world, kind))
+        d = _SDF_AD[kind](*_to_local(R, t, x, y, z), *sdf_params(world, kind))
         out.append(jnp.where(mask, d, FAR_DISTANCE))
     return jnp.concatenate(out, axis=-1)
 
@@ -232,7 +273,8 @@ def swept_world_collision_cost(world: World, spheres_traj, dt, activation_distan
     t_idx = np.arange(T)
     nbr_idx = np.stack([np.maximum(t_idx - 1, 0), np.minimum(t_idx + 1, T - 1)])  # (2, T) static
     has_nbr = np.stack([t_idx > 0, t_idx < T - 1]).reshape((2,) + (1,) * (c.ndim - 3) + (T, 1))
-    seg = jax.lax.stop_gradient(jnp.stack([c[..., nbr_idx[0], :, :], c[..., nbr_idx[1], :, :]]) - c)  # (2, ..., T, S, 3)
+    nbr = jnp.stack([c[..., nbr_idx[0], :, :], c[..., nbr_idx[1], :, :]])
+    seg = jax.lax.stop_gradient(nbr - c)  # (2, ..., T, S, 3)
     length = _sdf.safe_norm(seg)
     # swept only where the inflated spheres at t and at the neighbour do not overlap
     sweep = active & (length > 2.0 * r1) & has_nbr  # (2, ..., T, S)

@@ -58,3 +58,24 @@ def cspace_distance(q, q_ref, weight=1.0):
     """Weighted squared joint-space distance, (..., dof) -> (...)."""
     d = (q - q_ref) * weight
     return jnp.sum(d * d, axis=-1)
+
+
+def pose_cost_rt(R, t, goal_R, goal_t, position_weight, rotation_weight, position_scale=100.0):
+    """Pose cost on rotation matrices (no quaternion in the gradient path), (..., 3, 3), (..., 3).
+
+    Position: the seed's log-cosh per component (quadratic within ~1 / position_scale m, linear
+    beyond). Rotation: 3 - trace(R_goal^T R) = 2 (1 - cos theta), quadratic near the goal and
+    monotone in the angle up to pi (a sin-based error vector would vanish again at pi).
+    """
+    dp = (t - goal_t) * position_scale
+    pos = jnp.sum(log_cosh(dp), -1) / position_scale ** 2
+    rot = 3.0 - jnp.sum(R * goal_R, axis=(-2, -1))
+    return position_weight * pos + rotation_weight * rot
+
+
+def pose_errors_rt(R, t, goal_R, goal_t):
+    """Position error (m) and geodesic angle (rad) from rotation matrices, (...)."""
+    dp = t - goal_t
+    pos = jnp.sqrt(jnp.sum(dp * dp, axis=-1) + 1e-30)
+    c = 0.5 * (jnp.sum(R * goal_R, axis=(-2, -1)) - 1.0)
+    return pos, jnp.arccos(jnp.clip(c, -1.0, 1.0))

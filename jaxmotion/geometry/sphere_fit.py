@@ -1,17 +1,21 @@
 """Approximate a mesh by a few spheres that cover its surface (host-side, numpy + trimesh).
 
 The method follows the seed's sphere-fitting appendix (cuRobo's `VOXEL_VOLUME_SAMPLE_SURFACE`):
-candidate spheres come from the interior voxels of a filled voxelisation (radius = distance to the
-surface) and from surface samples pushed inwards by a radius (these reach thin parts that no interior
-voxel sees). Where cuRobo then keeps the candidates farthest from the centroid, we choose them to cover
-the surface:
+candidate spheres come from the voxels of a filled voxelisation (radius = distance to the surface)
+and from surface samples pushed inwards by a depth (these reach parts too thin for a voxel). Where
+cuRobo then keeps the candidates farthest from the centroid, we choose them to cover the surface with
+little volume outside the mesh:
 
 1. greedy set cover of dense surface samples, where a candidate covers the samples within its radius
-   plus a slack; when every sample is covered the slack is halved, so all `n_spheres` are used;
-2. each chosen sphere is enlarged just enough that the required fraction of samples lies inside some
-   sphere, then a shrink pass takes back what other spheres already cover;
-3. steps 1-2 run for a few slack values and the fit with the least volume outside the mesh wins.
+   plus a slack; when every sample is covered the slack is halved, so all `n_spheres` are used. A
+   few slacks give a few starts;
+2. a fit's radii are the candidates' enlarged just enough that the required fraction of samples lies
+   in some sphere, then shrunk back where other spheres already cover; its score is the volume of
+   the sphere union outside the mesh (Monte Carlo);
+3. the best starts are refined by coordinate descent on the centres (move one sphere to a nearby
+   candidate or by a small step while the score drops); the best refined fit wins.
 
+Coverage and over-volume of the result are measured on fresh samples (`sphere_fit_quality`).
 Everything is seeded, so a fit is reproducible. Units are those of the mesh (metres for robots).
 """
 
@@ -30,7 +34,6 @@ _SLACKS = (0.05, 0.1, 0.2, 0.35, 0.55)
 _SEARCH_POINTS = 1500  # Monte Carlo points per sphere when scoring fits during the search
 _NEIGHBOURS = 12  # nearby candidate centres tried per sphere and sweep of the local search
 _SWEEPS = 4
-_OUTSIDE_POINTS = 40_000  # box points (outside ones kept) scoring single spheres in the Lloyd step
 _MAX_SHELL_SAMPLES = 400_000  # surface samples that decide points in surface voxels (open meshes)
 
 
@@ -67,6 +70,7 @@ def fit_spheres(
     max_candidates: int = 2000,
     tolerance: float = 1e-3,
     n_quality_samples: int = 20000,
+    n_starts: int = 2,
     seed: int = 0,
 ) -> SphereFit:
     """Fit `n_spheres` spheres to `mesh` so that they cover its surface.
@@ -82,6 +86,8 @@ def fit_spheres(
         tolerance: distance (mesh units) within which a sample counts as covered in the reported
             coverage; the fit itself covers with zero tolerance.
         n_quality_samples: surface samples for the reported coverage (a fresh, independent draw).
+        n_starts: greedy starting points refined by the local search (the best by score); the
+            search is the costly part, and the result is the best of the refined starts.
         seed: seeds every random draw.
 
     Returns:
@@ -115,23 +121,20 @@ def fit_spheres(
         r = _enlarge(d, r0, n_keep)
         return _outside_volume(c, r, unit, solid.grid_contains), r
 
+    # starts: greedy covers at a few slacks (fractions of the largest inscribed radius); the best
+    # `n_starts` of them by score are refined by the local search
     scale = float(radii.max())
-    # points outside the solid in its bounding box grown by the largest inscribed radius, for the
-    # per-sphere outside volumes of the Lloyd step
-    lo, hi = mesh.bounds[0] - scale, mesh.bounds[1] + scale
-    box = np.random.default_rng([seed, 8]).uniform(lo, hi, (_OUTSIDE_POINTS, 3))
-    outside_pts = box[~solid.grid_contains(box)]
-    weight = float(np.prod(hi - lo)) / _OUTSIDE_POINTS
-    best = None
+    starts = []
     for slack in _SLACKS:
-        chosen = _greedy_cover(dist, radii, n_spheres, slack * scale)[0]
-        chosen = _lloyd(dist, radii, centers, chosen, n_keep, outside_pts, weight)
-        out = score(centers[chosen], radii[chosen], dist[chosen])[0]
+        chosen = _greedy_cover(dist, radii, n_spheres, slack * scale)
+        starts.append((score(centers[chosen], radii[chosen], dist[chosen])[0], len(starts), chosen))
+    best = None
+    for _, _, chosen in sorted(starts)[:max(1, n_starts)]:
+        c, r, out = _local_search(centers[chosen], radii[chosen], dist[chosen], score,
+                                  (centers, radii, dist), samples, tree, solid)
         if best is None or out < best[0]:
-            best = (out, chosen)
-    chosen = best[1]
-    c, r = _local_search(centers[chosen], radii[chosen], dist[chosen], score, (centers, radii, dist),
-                         samples, tree, solid, seed)
+            best = (out, c, r)
+    _, c, r = best
     coverage, over_volume = _quality(mesh, solid, c, r, n_quality_samples, 4 * n_quality_samples,
                                      tolerance, np.random.default_rng([seed, 1 << 20]))
     return SphereFit(centers=c, radii=r, coverage=coverage, over_volume=over_volume)
@@ -271,9 +274,9 @@ class _Solid:
             solid.volume = float((grid & ~shell).sum() + frac * len(cells)) * pitch**3
         else:
             hull = ConvexHull(mesh.vertices)
-            solid = cls(mesh, grid, shell, origin, pitch, "hull", float(hull.volume), hull_eq=hull.equations)
-            solid.occ = _hull_grid(hull.equations, origin, pitch, grid.shape)
-            return solid
+            occ = _hull_grid(hull.equations, origin, pitch, grid.shape)
+            return cls(mesh, grid | occ, shell, origin, pitch, "hull", float(hull.volume),
+                       hull_eq=hull.equations, occ=occ)
         # voxels strictly inside the filled surface are inside; surface voxels by their centre
         occ = grid & ~shell
         cells = np.argwhere(shell)
@@ -343,7 +346,10 @@ def _even_subset(n: int, k: int) -> np.ndarray:
 
 def _candidates(solid: _Solid, samples, normals, tree: cKDTree, max_candidates: int):
     """Candidate spheres (centres (C, 3), radii (C,)); radius = distance to the nearest surface sample."""
-    grid = solid.occ  # has an empty border layer, so the EDT sees the outside everywhere
+    # all filled voxels, the surface layer included (as cuRobo's voxel fit): on most iiwa links this
+    # pool gave up to 30% less over-volume than strictly interior centres. The grid's border layer is
+    # empty, so the EDT sees the outside everywhere
+    grid = solid.grid
     edt = ndimage.distance_transform_edt(grid)
     # medial (ridge) voxels hold the biggest inscribed spheres; a strided subset fills in the rest
     ridge = grid & (edt >= ndimage.maximum_filter(edt, size=3))
@@ -353,7 +359,7 @@ def _candidates(solid: _Solid, samples, normals, tree: cKDTree, max_candidates: 
     idx = np.concatenate([ridge_idx[_even_subset(len(ridge_idx), half // 2)],
                           all_idx[_even_subset(len(all_idx), half - half // 2)]])
     idx = np.unique(idx, axis=0)
-    interior = solid.origin + idx * solid.pitch  # centres inside the solid (see `_Solid.occ`)
+    interior = solid.origin + idx * solid.pitch
 
     # surface samples pushed inwards along the normal by a few depths; normals of an open or
     # inconsistently wound mesh may point inwards, so the opposite side is tried too
@@ -375,23 +381,18 @@ def _candidates(solid: _Solid, samples, normals, tree: cKDTree, max_candidates: 
     return centers[keep], radii[keep]
 
 
-def _greedy_cover(dist: np.ndarray, radii: np.ndarray, n: int, slack: float) -> tuple[np.ndarray, int]:
-    """Up to n candidates, each covering the most still-uncovered samples within radius + slack; once
-    all samples are covered the slack halves (down to zero), so that every pick still helps.
-
-    Returns (indices, number of samples covered at the given slack).
-    """
+def _greedy_cover(dist: np.ndarray, radii: np.ndarray, n: int, slack: float) -> np.ndarray:
+    """Indices of up to n candidates: each pick covers the most still-uncovered samples within
+    radius + slack; once all samples are covered the slack halves (down to zero), so that every pick
+    still helps."""
     chosen: list[int] = []
     uncovered = np.ones(dist.shape[1], dtype=bool)
     cover = dist <= (radii + slack)[:, None]
-    covered_at_slack = None
     for _ in range(min(n, len(radii))):
         gains = cover.astype(np.float32) @ uncovered.astype(np.float32)
         gains[chosen] = -1
         halvings = 0
         while gains.max() <= 0 and halvings < 30:
-            if covered_at_slack is None:
-                covered_at_slack = dist.shape[1]
             slack = 0.0 if halvings == 29 else 0.5 * slack
             halvings += 1
             cover = dist <= (radii + slack)[:, None]
@@ -404,52 +405,7 @@ def _greedy_cover(dist: np.ndarray, radii: np.ndarray, n: int, slack: float) -> 
         best = int(np.argmax(gains))
         chosen.append(best)
         uncovered &= ~cover[best]
-    if covered_at_slack is None:
-        covered_at_slack = int(dist.shape[1] - uncovered.sum())
-    return np.asarray(chosen, dtype=np.int64), covered_at_slack
-
-
-def _cover_slack(dist: np.ndarray, radii: np.ndarray, n: int, n_keep: int, steps: int = 12) -> float:
-    """The least slack (bisection) at which the greedy cover reaches n_keep samples with n spheres."""
-    lo, hi = 0.0, float(radii.max())
-    while _greedy_cover(dist, radii, n, hi)[1] < n_keep and hi < 1e3 * float(dist.max()):
-        lo, hi = hi, 2.0 * hi
-    for _ in range(steps):
-        mid = 0.5 * (lo + hi)
-        if _greedy_cover(dist, radii, n, mid)[1] >= n_keep:
-            hi = mid
-        else:
-            lo = mid
-    return hi
-
-
-def _lloyd(dist, radii, centers, chosen, n_keep: int, outside_pts, weight: float, iters: int = 20):
-    """Alternate (a) giving each sample to the chosen sphere that needs to grow least to reach it,
-    leaving out the samples hardest to reach (all but n_keep), and (b) moving each sphere to the
-    candidate whose ball reaching all its samples has the least volume outside the solid (`weight`
-    times the number of `outside_pts` in it; overlaps are ignored here)."""
-    chosen = chosen.copy()
-    reach = radii[chosen].astype(np.float64)  # current radius of each chosen sphere
-    out_tree = cKDTree(outside_pts)
-    for _ in range(iters):
-        need = dist[chosen] - reach[:, None]
-        owner = np.argmin(need, axis=0)
-        if n_keep < len(owner):
-            drop = np.argpartition(need[owner, np.arange(len(owner))], n_keep - 1)[n_keep:]
-            owner[drop] = -1
-        previous = chosen.copy()
-        for j in range(len(chosen)):
-            mine = owner == j
-            if not mine.any():
-                continue
-            rho = dist[:, mine].max(axis=1).astype(np.float64)
-            cost = weight * out_tree.query_ball_point(centers, rho, return_length=True).astype(np.float64)
-            cost[np.delete(chosen, j)] = np.inf
-            chosen[j] = int(np.argmin(cost))
-            reach[j] = rho[chosen[j]]
-        if np.array_equal(chosen, previous):
-            break
-    return chosen
+    return np.asarray(chosen, dtype=np.int64)
 
 
 def _enlarge(dist: np.ndarray, radii: np.ndarray, n_keep: int) -> np.ndarray:
@@ -483,10 +439,10 @@ def _enlarge(dist: np.ndarray, radii: np.ndarray, n_keep: int) -> np.ndarray:
     return r
 
 
-def _local_search(c, r0, d, score, cands, samples, tree: cKDTree, solid: _Solid, seed: int):
+def _local_search(c, r0, d, score, cands, samples, tree: cKDTree, solid: _Solid):
     """Coordinate descent on the sphere centres: move one sphere at a time to a nearby candidate or by
     a small step along an axis, keeping a move when it lowers the score (outside volume at the
-    required coverage). Returns (centres (k, 3), radii (k,))."""
+    required coverage). Returns (centres (k, 3), radii (k,), score)."""
     cand_c, cand_r, cand_d = cands
     c, r0, d = c.copy(), r0.copy(), d.copy()
     best, r = score(c, r0, d)
@@ -514,13 +470,17 @@ def _local_search(c, r0, d, score, cands, samples, tree: cKDTree, solid: _Solid,
                     c, r0, d = c2, r2, d2
         if not improved:
             break
-    return c, r
+    return c, r, best
 
 
 def _outside_volume(centers, radii, unit: np.ndarray, contains) -> float:
-    """Volume of the union of spheres outside the solid, on the unit-ball points `unit` (m, 3) placed in
-    every sphere (the estimator of `_union_volume`, with point-sphere distances expanded so that only
-    (m, k, k) numbers are formed)."""
+    """Volume of the union of spheres (k,) outside the solid, Monte Carlo on the unit-ball points
+    `unit` (m, 3) placed in every sphere.
+
+    A point of sphere i counts only if no sphere j < i holds it, so each point of the union is
+    counted by exactly one sphere: unbiased, and no bounding box is needed. Point-sphere distances
+    are expanded so that only (m, k, k) numbers are formed.
+    """
     k = len(radii)
     delta = centers[:, None, :] - centers[None, :, :]  # [i, j] = c_i - c_j
     proj = (unit @ delta.reshape(-1, 3).T).reshape(len(unit), k, k)
@@ -541,29 +501,10 @@ def _ball_points(rng: np.random.Generator, k: int) -> np.ndarray:
     return d * rng.random((k, 1)) ** (1.0 / 3.0)
 
 
-def _union_volume(centers, radii, contains, n_points: int, rng: np.random.Generator) -> tuple[float, float]:
-    """(volume of the union of spheres, volume of the union outside the solid), Monte Carlo.
-
-    Points drawn uniformly in sphere i count only if no sphere j < i holds them (each point of the
-    union is then counted by exactly one sphere): an unbiased estimator that needs no bounding box.
-    """
-    k = max(64, n_points // len(radii))
-    pts = (centers[:, None, :] + radii[:, None, None] * _ball_points(rng, len(radii) * k).reshape(-1, k, 3))
-    pts = pts.reshape(-1, 3)
-    owner = np.repeat(np.arange(len(radii)), k)
-    inside = np.linalg.norm(pts[:, None, :] - centers[None], axis=-1) <= radii[None]
-    first = np.argmax(inside, axis=1) == owner
-    outside = ~contains(pts)
-    vol = 4.0 / 3.0 * np.pi * radii**3
-    union = float(np.sum(vol * first.reshape(-1, k).mean(axis=1)))
-    out = float(np.sum(vol * (first & outside).reshape(-1, k).mean(axis=1)))
-    return union, out
-
-
 def _quality(mesh, solid: _Solid, centers, radii, n_samples: int, n_volume: int, tol: float, rng):
     pts, _ = _sample_surface(mesh, n_samples, rng)
     covered = np.zeros(len(pts), dtype=bool)
     for c, r in zip(centers, radii):  # a loop over spheres keeps memory at O(n_samples)
         covered |= np.linalg.norm(pts - c, axis=1) <= r + tol
-    _, out = _union_volume(centers, radii, solid.contains, n_volume, rng)
-    return float(covered.mean()), out / solid.volume
+    unit = _ball_points(rng, max(64, n_volume // len(radii)))
+    return float(covered.mean()), _outside_volume(centers, radii, unit, solid.contains) / solid.volume

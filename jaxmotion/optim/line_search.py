@@ -215,9 +215,6 @@ def trial_products(trials: Trials, x: jax.Array, grad: jax.Array, lower=None, up
     right = jnp.concatenate([left, flat(trials.grad)[:, None],
                              jnp.broadcast_to(shared[None], (k,) + shared.shape)], axis=1)
     # multiply + sum (not a dot): one reduction fusion over n on GPU
-    import os
-    if os.environ.get("LS_EINSUM"):
-        return jnp.einsum("kan,kbn->kab", left, right)
     return jnp.sum(left[:, :, None, :] * right[:, None, :, :], axis=-1)
 
 

@@ -11,12 +11,16 @@ Algorithm (every set is processed in parallel; no Python loop per node or edge):
 2. Rounds r = 0..R-1, a `lax.while_loop` that stops once a goal is reached:
    - add n_r collision-free samples from the informed ellipse around start and goal (transverse
      diameter c_max = (c_max0 + r c_max_growth) |goal - start|, a `uniform_fraction` uniform in
-     the limits); they were drawn as `oversample x n_r` candidates and checked one step earlier;
+     the limits, a `local_fraction` Gaussian around random nodes of the start's and the goals'
+     components, which grows the trees out of pockets such as shelves and cages); they were
+     drawn as `oversample x n_r` candidates and checked one step earlier;
    - connect each to its k_r nearest nodes by parallel steering: each neighbour is steered toward
      the new node (at most `steer_range`); all edges are discretised at `resolution` and checked
      in one packed call; a blocked edge keeps its valid prefix, whose end becomes a node (the
-     graph grows toward the sample as an RRT extension would);
-   - warm-started Bellman-Ford from the start.
+     graph grows toward the sample as an RRT extension would). With `connect_terminals` the
+     nearest node of the start's component and of the goals' component are steered toward the
+     sample too, so both trees grow every round (RRTConnect's idea, n samples at a time);
+   - warm-started Bellman-Ford from the start and from the goals (one loop, two channels).
    Between rounds the sample count and k grow by `sample_growth` / `k_growth` (static schedule:
    one loop body at the largest round's shapes, masked) and c_max by `c_max_growth` (traced).
 3. The graph's shortest path is shortcut (all-pairs vertex shortcut, then random partial
@@ -73,20 +77,26 @@ class GraphPlannerConfig:
     k: int = static_field(default=8)  # neighbours per new node in round 0
     k_growth: float = static_field(default=0.1)
     max_waypoints: int = static_field(default=32)  # path capacity (graph path and output)
-    steer_budget: int = static_field(default=16)  # checked states per graph edge, on average
-    heuristic_budget: int = static_field(default=256)  # checked states per heuristic edge
+    steer_budget: int = static_field(default=48)  # cap: checked states per graph edge, on average
+    heuristic_budget: int = static_field(default=256)  # cap: checked states per heuristic edge
     shortcut: bool = static_field(default=True)  # run the shortcut passes
     shortcut_iters: int = static_field(default=8)  # random partial-shortcut passes
     shortcut_candidates: int = static_field(default=32)  # parallel candidates per pass
-    post_budget: int = static_field(default=2048)  # checked states per post-processing pass
+    post_budget: int = static_field(default=8192)  # cap: checked states per post-processing pass
+    check_chunk: int = static_field(default=4096)  # states per validity call; a check loops over
+    #   chunks only as far as its states go, so the caps above cost nothing when unused
     bf_max_iters: int = static_field(default=64)  # Bellman-Ford loop bound (x4 relaxations)
     keep_prefix: bool = static_field(default=True)  # blocked edges' valid prefixes become nodes
+    connect_terminals: bool = static_field(default=True)  # also steer from the start's and the
+    #   goals' components (nearest member) toward every sample: bidirectional growth, as RRTConnect
     # --- traced tunables
     resolution: float = 0.05  # rad, max L2 distance between checked states of an edge
     steer_range: float = 2.0  # rad, longest graph edge; a farther sample is approached this far
     c_max: float = 1.25  # initial ellipse transverse diameter / |goal - start|
     c_max_growth: float = 0.25  # added to c_max after every failed round
     uniform_fraction: float = 0.1  # share of samples drawn uniformly in the joint limits
+    local_fraction: float = 0.25  # share drawn near the start's / goals' components (Gaussian)
+    local_sigma: float = 0.5  # rad, std of those local samples around a random component node
     min_prefix_length: float = 0.1  # rad, shorter valid prefixes add no node
 
     def round_schedule(self) -> tuple[tuple[int, int], ...]:
@@ -103,15 +113,20 @@ class GraphPlannerConfig:
         sched = self.round_schedule()
         return (max(n for n, _ in sched), max(k for _, k in sched)) if sched else (0, 0)
 
+    def edges_per_sample(self) -> int:
+        """Edge slots per sample: k_max neighbours (+ 2 terminal-component connections)."""
+        return self.max_round()[1] + (2 if self.connect_terminals else 0)
+
     def node_capacity(self, n_goals: int = 1) -> int:
-        """Node slots: start, goals, retract, then per round n_max samples + n_max k_max prefixes."""
-        n, k = self.max_round()
-        return 2 + n_goals + self.rounds * (n + n * k)
+        """Node slots: start, goals, retract, then per round n_max samples and one prefix node per
+        edge slot."""
+        n, _ = self.max_round()
+        return 2 + n_goals + self.rounds * n * (1 + self.edges_per_sample())
 
     def edge_capacity(self, n_goals: int = 1) -> int:
-        """Edge slots: 2 G + 1 heuristic edges, then n_max k_max per round."""
-        n, k = self.max_round()
-        return 1 + 2 * n_goals + self.rounds * n * k
+        """Edge slots: 2 G + 1 heuristic edges, then n_max edges_per_sample per round."""
+        n, _ = self.max_round()
+        return 1 + 2 * n_goals + self.rounds * n * self.edges_per_sample()
 
 
 @pytree_dataclass
@@ -150,6 +165,7 @@ class GraphState:
     weight: jax.Array  # (E,)
     edge_on: jax.Array  # (E,) bool
     dist: jax.Array  # (N,) shortest distance from the start
+    dist_goal: jax.Array  # (N,) shortest distance from the nearest valid goal
     x_next: jax.Array  # (n_max, dof) checked samples for the coming round
     x_next_ok: jax.Array  # (n_max,) bool
     start_ok: jax.Array  # () bool
@@ -172,6 +188,26 @@ def _householder_to(a: jax.Array) -> jax.Array:
     safe = vv > 1e-12
     H = jnp.eye(dof, dtype=a.dtype) - 2.0 * jnp.outer(v, v) / jnp.where(safe, vv, 1.0)
     return jnp.where(safe, H, jnp.eye(dof, dtype=a.dtype))
+
+
+def sample_local(key, m: int, nodes, comp_start, comp_goal) -> tuple:
+    """(m, dof) centres: random members of the start's component (even i) or the goals' (odd i).
+
+    A component with no member falls back to the other; with neither, centre 0 (unused). Returns
+    (centres, has_centre (m,)).
+    """
+    k_s, k_g = jax.random.split(key)
+    picks = []
+    for k, comp in ((k_s, comp_start), (k_g, comp_goal)):
+        cum = jnp.cumsum(comp.astype(jnp.int32))
+        u = jax.random.uniform(k, (m,)) * cum[-1]
+        picks.append((jnp.minimum(jnp.searchsorted(cum, u, side="right"), nodes.shape[0] - 1),
+                      cum[-1] > 0))
+    (i_s, has_s), (i_g, has_g) = picks
+    odd = (jnp.arange(m) % 2) == 1
+    use_g = (odd & has_g) | ~has_s
+    idx = jnp.where(use_g, i_g, i_s)
+    return nodes[idx], jnp.broadcast_to(has_s | has_g, (m,))
 
 
 def sample_informed(key, m: int, lower, upper, start, goals, goal_order, n_goals_valid, c_factor,
@@ -210,15 +246,16 @@ class _Layout:
         self.G = n_goals
         self.schedule = cfg.round_schedule()
         self.n_max, self.k_max = cfg.max_round()
+        self.k_tot = cfg.edges_per_sample() if cfg.rounds else 0  # edges per sample
         self.m = self.n_max * cfg.oversample  # candidates per round
         self.n_fixed = n_goals + 2  # start, goals, retract
         self.n_heur = 2 * n_goals + 1
-        self.n_steer = max(self.n_max * self.k_max, self.n_heur)  # steering slots per check
+        self.edge_stride = self.n_max * self.k_tot  # edge slots per round
+        self.n_steer = max(self.edge_stride, self.n_heur)  # steering slots per check
         self.n_points = self.n_fixed + self.m  # point slots per check
-        self.budget = self.n_points + max(self.n_max * self.k_max * cfg.steer_budget,
+        self.budget = self.n_points + max(self.edge_stride * cfg.steer_budget,
                                           self.n_heur * cfg.heuristic_budget)
-        self.node_stride = self.n_max + self.n_max * self.k_max
-        self.edge_stride = self.n_max * self.k_max
+        self.node_stride = self.n_max + self.edge_stride
         self.n_cap = cfg.node_capacity(n_goals)
         self.e_cap = cfg.edge_capacity(n_goals)
 
@@ -251,6 +288,7 @@ def init_state(lower, upper, start, goal, retract, config: GraphPlannerConfig, k
         dst=jnp.zeros((L.e_cap,), jnp.int32), weight=jnp.zeros((L.e_cap,), dtype),
         edge_on=jnp.zeros((L.e_cap,), bool),
         dist=jnp.full((L.n_cap,), jnp.inf, dtype).at[0].set(0.0),
+        dist_goal=jnp.full((L.n_cap,), jnp.inf, dtype),
         x_next=jnp.zeros((L.n_max, dof), dtype), x_next_ok=jnp.zeros((L.n_max,), bool),
         start_ok=jnp.asarray(False), goal_ok=jnp.zeros((n_goals,), bool), t=jnp.int32(0),
         done=jnp.asarray(False), key=key)
@@ -266,7 +304,7 @@ def _pad_rows(x, n, value=0):
 def step_state(valid_fn: ValidFn, state: GraphState, config: GraphPlannerConfig) -> GraphState:
     """One loop iteration: the heuristics (t = 0) or sampling round t - 1, then Bellman-Ford.
 
-    Exactly one call of `valid_fn` (on `_Layout.budget` states).
+    Exactly one call site of `valid_fn` (chunks of `check_chunk` states, up to `_Layout.budget`).
     """
     cfg, st = config, state
     G, dof = st.goals.shape
@@ -281,10 +319,16 @@ def step_state(valid_fn: ValidFn, state: GraphState, config: GraphPlannerConfig)
     h_src = jnp.concatenate([jnp.zeros((G + 1,), jnp.int32), jnp.full((G,), r_node, jnp.int32)])
     h_dst = jnp.concatenate([goal_nodes, jnp.full((1,), r_node, jnp.int32), goal_nodes])
 
-    def candidates(r, goal_order, n_goals_valid):
+    def candidates(r, goal_order, n_goals_valid, nodes, comp_start, comp_goal):
+        """Candidates of round r: informed ellipse / uniform, a local_fraction near components."""
+        k_e, k_l, k_n, k_m = jax.random.split(jax.random.fold_in(k_round, r), 4)
         c_factor = cfg.c_max + r.astype(st.start.dtype) * cfg.c_max_growth
-        return sample_informed(jax.random.fold_in(k_round, r), L.m, st.lower, st.upper, st.start,
-                               st.goals, goal_order, n_goals_valid, c_factor, cfg.uniform_fraction)
+        x = sample_informed(k_e, L.m, st.lower, st.upper, st.start, st.goals, goal_order,
+                            n_goals_valid, c_factor, cfg.uniform_fraction)
+        centre, has = sample_local(k_l, L.m, nodes, comp_start, comp_goal)
+        local = centre + cfg.local_sigma * jax.random.normal(k_n, centre.shape, centre.dtype)
+        use = has & (jax.random.uniform(k_m, (L.m,)) < cfg.local_fraction)
+        return jnp.where(use[:, None], jnp.clip(local, st.lower, st.upper), x)
 
     def goal_order_of(ok):
         return jnp.argsort(~ok, stable=True).astype(jnp.int32), jnp.sum(ok).astype(jnp.int32)
@@ -292,7 +336,11 @@ def step_state(valid_fn: ValidFn, state: GraphState, config: GraphPlannerConfig)
     # ---- builders: (nodes, node_on, a, b, active, aux) with identical shapes
     def build_heuristics(_):
         order, n_ok = goal_order_of(st.goal_mask)
-        cand = candidates(jnp.int32(0), order, n_ok)
+        is_start = jnp.arange(L.n_cap) == 0
+        is_goal = (jnp.arange(L.n_cap) >= 1) & (jnp.arange(L.n_cap) <= G)
+        is_goal = is_goal & jnp.concatenate([jnp.zeros((1,), bool), st.goal_mask,
+                                             jnp.zeros((L.n_cap - 1 - G,), bool)])
+        cand = candidates(jnp.int32(0), order, n_ok, st.nodes, is_start, is_goal)
         fixed = st.nodes[:L.n_fixed]
         pts = jnp.concatenate([fixed, cand])
         a_s = _pad_rows(st.nodes[h_src], L.n_steer)
@@ -314,20 +362,32 @@ def step_state(valid_fn: ValidFn, state: GraphState, config: GraphPlannerConfig)
         own = jnp.arange(L.n_cap)[None, :] == (s_base + jnp.arange(L.n_max))[:, None]
         d2 = jnp.where(node_on[None, :] & ~own, d2, jnp.inf)
         neg, nbr = jax.lax.top_k(-d2, L.k_max)
-        on = st.x_next_ok[:, None] & jnp.isfinite(neg) & (jnp.arange(L.k_max) < k_tab[r])[None]
+        on = jnp.isfinite(neg) & (jnp.arange(L.k_max) < k_tab[r])[None]
+        if cfg.connect_terminals:  # nearest node of the start's and of the goals' component
+            extra, extra_on = [], []
+            for comp in (jnp.isfinite(st.dist), jnp.isfinite(st.dist_goal)):
+                dc = jnp.where(comp[None, :] & node_on[None, :], d2, jnp.inf)
+                j = jnp.argmin(dc, axis=1).astype(jnp.int32)
+                dup = jnp.any((nbr == j[:, None]) & on, axis=1)
+                extra.append(j)
+                extra_on.append(jnp.isfinite(jnp.min(dc, axis=1)) & ~dup)
+            nbr = jnp.concatenate([nbr, jnp.stack(extra, 1)], axis=1)
+            on = jnp.concatenate([on, jnp.stack(extra_on, 1)], axis=1)
+        on = on & st.x_next_ok[:, None]
         nbr = nbr.reshape(-1).astype(jnp.int32)
         # steer every neighbour toward its sample, at most steer_range far
         a = nodes[nbr]
-        b = jnp.repeat(st.x_next, L.k_max, axis=0)
+        b = jnp.repeat(st.x_next, L.k_tot, axis=0)
         length = _norm(b - a)
         capped = length > cfg.steer_range
         scale = jnp.where(capped, cfg.steer_range / jnp.where(capped, length, 1.0), 1.0)
         b = a + scale[:, None] * (b - a)
         order, n_ok = goal_order_of(st.goal_ok)
-        cand = candidates(r + 1, order, n_ok)
+        cand = candidates(r + 1, order, n_ok, nodes, jnp.isfinite(st.dist) & node_on,
+                          jnp.isfinite(st.dist_goal) & node_on)
         pts = jnp.concatenate([st.nodes[:L.n_fixed], cand])
         pts_on = jnp.arange(L.n_points) >= L.n_fixed
-        x_idx = jnp.repeat(s_base + jnp.arange(L.n_max, dtype=jnp.int32), L.k_max)
+        x_idx = jnp.repeat(s_base + jnp.arange(L.n_max, dtype=jnp.int32), L.k_tot)
         aux = dict(nbr=_pad_rows(nbr, L.n_steer), x_idx=_pad_rows(x_idx, L.n_steer),
                    capped=_pad_rows(capped, L.n_steer, False))
         return (nodes, node_on, jnp.concatenate([pts, _pad_rows(a, L.n_steer)]),
@@ -340,7 +400,8 @@ def step_state(valid_fn: ValidFn, state: GraphState, config: GraphPlannerConfig)
     else:
         nodes, node_on, a, b, active, aux = build_heuristics(None)
 
-    res = check_edges(valid, a, b, active, cfg.resolution, L.budget, short_first=True)
+    res = check_edges(valid, a, b, active, cfg.resolution, L.budget, short_first=True,
+                      chunk=cfg.check_chunk)
     ok_all = res.valid
     pt_ok = ok_all[:L.n_points]
     s_res = jax.tree_util.tree_map(lambda x: x[L.n_points:], res)
@@ -393,18 +454,21 @@ def step_state(valid_fn: ValidFn, state: GraphState, config: GraphPlannerConfig)
         new = jax.lax.cond(setup, use_heuristics, use_round, None)
     else:
         new = use_heuristics(None)
-    dist = bellman_ford(st.dist, new["src"], new["dst"], new["weight"], new["edge_on"],
-                        cfg.bf_max_iters)
+    goal_src = jnp.full((L.n_cap,), jnp.inf, st.dist.dtype).at[goal_nodes].set(
+        jnp.where(new["goal_ok"], 0.0, jnp.inf))
+    d2 = jnp.stack([st.dist, jnp.minimum(st.dist_goal, goal_src)], axis=1)
+    d2 = bellman_ford(d2, new["src"], new["dst"], new["weight"], new["edge_on"], cfg.bf_max_iters)
+    dist, dist_goal = d2[:, 0], d2[:, 1]
     reached = jnp.any(new["goal_ok"] & jnp.isfinite(dist[goal_nodes]))
     t = st.t + 1
     done = reached | ~new["start_ok"] | ~jnp.any(new["goal_ok"]) | (t > cfg.rounds)
-    return st.replace(dist=dist, t=t, done=done, **new)
+    return st.replace(dist=dist, dist_goal=dist_goal, t=t, done=done, **new)
 
 
 def finish_state(valid_fn: ValidFn, state: GraphState, config: GraphPlannerConfig) -> GraphResult:
     """Graph path of the best reached goal, shortcut passes, re-validation, padded result.
 
-    Exactly one call of `valid_fn` (inside the post-processing scan, `post_budget` states).
+    Exactly one call site of `valid_fn` (inside the post-processing scan).
     """
     cfg, st = config, state
     G, dof = st.goals.shape
@@ -439,7 +503,7 @@ def finish_state(valid_fn: ValidFn, state: GraphState, config: GraphPlannerConfi
             return jnp.where(kind == 0, v, jnp.where(kind == 1, r, p))
 
         e = check_edges(valid, pick(va, ra, pa), pick(vb, rb, pb), pick(von, ron, pon),
-                        cfg.resolution, cfg.post_budget, short_first=True)
+                        cfg.resolution, cfg.post_budget, short_first=True, chunk=cfg.check_chunk)
         vw, vh = vertex_apply(wp, h, e.valid[:n_pairs])
         rw, rh = random_apply(wp, h, cand, e.valid[:3 * cfg.shortcut_candidates])
         path_ok = jnp.all(jnp.where(pon, e.valid[:W], True))
@@ -501,6 +565,6 @@ def status_name(code) -> str:
 
 
 __all__ = ["GraphPlannerConfig", "GraphResult", "GraphState", "plan_path_core", "init_state",
-           "step_state", "finish_state", "sample_informed", "status_name", "SUCCESS",
+           "step_state", "finish_state", "sample_informed", "sample_local", "status_name", "SUCCESS",
            "START_COLLISION", "START_LIMITS", "START_NONFINITE", "GOAL_INVALID", "NO_PATH",
            "PATH_INVALID"]

@@ -44,17 +44,20 @@ def bellman_ford(dist: jax.Array, src: jax.Array, dst: jax.Array, weight: jax.Ar
     """Single-source shortest distances on an undirected graph, warm-started from `dist`.
 
     Args:
-      dist: (N,) upper bounds on the distances (inf where unknown, 0 at the source).
+      dist: (N,) upper bounds on the distances (inf where unknown, 0 at the source), or (N, C)
+        for C sources (or source sets) at once.
       src, dst: (E,) int32 edge endpoints; weight: (E,) >= 0; active: (E,) bool.
       max_iters: while-loop bound; each iteration does `unroll` relaxations.
 
     Returns:
-      (N,) distances (with HOP_PENALTY per edge) after convergence or max_iters iterations.
+      distances like `dist` (with HOP_PENALTY per edge) after convergence or max_iters iterations.
     """
     u = jnp.concatenate([src, dst])
     v = jnp.concatenate([dst, src])
     w = jnp.concatenate([weight, weight]) + HOP_PENALTY
     act = jnp.concatenate([active, active])
+    if dist.ndim == 2:  # several sources relaxed together
+        w, act = w[:, None], act[:, None]
     inf = jnp.asarray(jnp.inf, dist.dtype)
 
     def body(carry):

@@ -5,11 +5,12 @@ q_j = a + (j / n) (b - a), j = 1..n (j = 0 too with `check_start`), are checked,
 checked states are at most `resolution` apart (L2 norm in c-space, radians for revolute joints).
 
 Edges have different lengths, so the states of all edges are packed into one flat buffer of a
-static size (`budget`): edge e owns a contiguous run of n_e (+1) slots, a flat slot finds its edge from
-a running max over marks at the runs' first slots. One call of the validity function then covers every edge, and
-the work is proportional to the total checked length instead of `n_edges x longest edge`. Edges
-that do not fit the budget are reported unchecked (callers treat them as invalid); `short_first`
-packs short edges first so a budget overflow drops the long ones.
+static size (`budget`): edge e owns a contiguous run of n_e (+1) slots, and a flat slot finds its
+edge from a running max over marks at the runs' first slots. One call site of the validity
+function covers every edge, and the work is proportional to the total checked length instead of
+`n_edges x longest edge`; with `chunk` the buffer is walked `chunk` states at a time and only as
+far as it is filled. Edges that do not fit the budget are reported unchecked (callers treat them
+as invalid); `short_first` packs short edges first so an overflow drops the long ones.
 
 The first colliding index of every edge comes from a scatter-min over its states, which gives the
 "valid prefix" the graph planner keeps when an edge is blocked.
@@ -50,17 +51,22 @@ def edge_steps(a: jax.Array, b: jax.Array, resolution) -> jax.Array:
 
 
 def check_edges(valid_fn: ValidFn, a: jax.Array, b: jax.Array, active: jax.Array, resolution,
-                budget: int, check_start: bool = False, short_first: bool = False) -> EdgeCheck:
-    """Check edges a[e] -> b[e] at `resolution` with one call of `valid_fn` on `budget` states.
+                budget: int, check_start: bool = False, short_first: bool = False,
+                chunk: int | None = None) -> EdgeCheck:
+    """Check edges a[e] -> b[e] at `resolution`, all packed into one buffer of `budget` states.
 
     Args:
       valid_fn: (M, dof) -> (M,) bool, True where collision-free; pure and jittable.
       a, b: (E, dof) edge endpoints.
       active: (E,) bool, inactive edges use no budget and come back unchecked.
       resolution: max L2 distance between consecutive checked states.
-      budget: static number of states checked in total (the packed buffer's size).
+      budget: static capacity in states (edges past it come back unchecked).
       check_start: also check the state at j = 0 (the start of each edge).
       short_first: pack edges by increasing step count, so an overflow drops the longest.
+      chunk: None: one `valid_fn` call on all `budget` states. An int: a while-loop calls
+        `valid_fn` on `chunk` states at a time and stops after the last used state, so the cost
+        follows the states actually needed and `budget` can be a generous cap (still one call
+        site for the compiler).
 
     Returns:
       EdgeCheck with per-edge first invalid index, step count and checked flag.
@@ -80,23 +86,35 @@ def check_edges(valid_fn: ValidFn, a: jax.Array, b: jax.Array, active: jax.Array
     cum = jnp.cumsum(count_o)
     total = cum[-1] if n_edges else jnp.int32(0)
 
-    t = jnp.arange(budget, dtype=jnp.int32)
-    # slot -> packed edge: mark each non-empty run's first slot with its index, running max fills
-    # the run (cheaper to compile and run than a searchsorted)
+    chunk = budget if chunk is None or chunk >= budget else int(chunk)
+    n_chunks = -(-budget // chunk)
+    size = n_chunks * chunk
+    # slot -> packed edge: mark each non-empty run's first slot with its index, a running max
+    # fills the run (cheaper to compile and run than a searchsorted)
     offset = cum - count_o
-    mark_at = jnp.where(count_o > 0, offset, budget)
-    marks = jnp.zeros((budget,), jnp.int32).at[mark_at].max(
+    mark_at = jnp.where(count_o > 0, offset, size)
+    marks = jnp.zeros((size,), jnp.int32).at[mark_at].max(
         jnp.arange(n_edges, dtype=jnp.int32), mode="drop")
-    slot_edge = jax.lax.cummax(marks)
-    in_use = t < total
-    edge = order[slot_edge]
-    j = t - (cum[slot_edge] - count_o[slot_edge]) + j0
-    s = (j.astype(a.dtype) / n[edge].astype(a.dtype))[:, None]
-    q = a[edge] + s * (b[edge] - a[edge])
-    ok = valid_fn(q)
+    slot_edge_all = jax.lax.cummax(marks)
     big = jnp.iinfo(jnp.int32).max
-    bad = jnp.where(in_use & ~ok, j, big)
-    first = jnp.full((n_edges,), big, jnp.int32).at[edge].min(bad)
+
+    def run(c, first):
+        t = c * chunk + jnp.arange(chunk, dtype=jnp.int32)
+        slot_edge = jax.lax.dynamic_slice(slot_edge_all, (c * chunk,), (chunk,))
+        edge = order[slot_edge]
+        j = t - offset[slot_edge] + j0
+        s = (j.astype(a.dtype) / n[edge].astype(a.dtype))[:, None]
+        ok = valid_fn(a[edge] + s * (b[edge] - a[edge]))
+        bad = jnp.where((t < total) & ~ok, j, big)
+        return first.at[edge].min(bad)
+
+    first = jnp.full((n_edges,), big, jnp.int32)
+    if n_chunks == 1:
+        first = run(jnp.int32(0), first)
+    else:
+        used = (total + chunk - 1) // chunk
+        _, first = jax.lax.while_loop(lambda c: c[0] < used, lambda c: (c[0] + 1, run(c[0], c[1])),
+                                      (jnp.int32(0), first))
     first = jnp.minimum(first, n + 1)
     checked = jnp.zeros((n_edges,), bool).at[order].set(fits) & active
     return EdgeCheck(first_invalid=first, n_steps=n, checked=checked)

@@ -19,10 +19,11 @@ from jaxmotion import status as st
 from jaxmotion._pytree import pytree_dataclass
 from jaxmotion.costs.collision import self_collision_distance, sphere_world_distance, world_collision_cost
 from jaxmotion.costs.collision import self_collision_cost
-from jaxmotion.costs.pose import bound_cost, cspace_distance, pose_cost, pose_errors
+from jaxmotion.costs.pose import bound_cost, cspace_distance, pose_cost_rt, pose_errors_rt
+from jaxmotion.geometry.rotation import quat_normalize, quat_to_matrix
 from jaxmotion.optim import LBFGSConfig, ParticleConfig, lbfgs_minimize, particle_minimize
 from jaxmotion.planning.sampling import sample_configurations
-from jaxmotion.robot.kinematics import forward_kinematics
+from jaxmotion.robot.kinematics import tool_frames_and_spheres
 from jaxmotion.robot.model import Robot
 from jaxmotion.world.world import World
 
@@ -73,22 +74,27 @@ class IKResult:
     seed_success: jax.Array
 
 
+def goal_frames(goals):
+    """Pose goals (..., 7) -> rotation matrices (..., 3, 3) and positions (..., 3)."""
+    return quat_to_matrix(quat_normalize(goals[..., 3:7])), goals[..., :3]
+
+
 def _goal_terms(robot: Robot, q, goals, cfg: IKConfig):
-    """q (dof,), goals (G, n_tools, 7) -> pose cost per goal (G,), pos/rot errors per goal (G,)."""
-    tools = forward_kinematics(robot, q).tool_poses  # (n_tools, 7)
-    c = pose_cost(tools[None], goals, cfg.position_weight, cfg.rotation_weight).sum(-1)
-    pe, re = pose_errors(tools[None], goals)
-    return c, pe.max(-1), re.max(-1)
+    """q (dof,), goals (G, n_tools, 7) -> pose cost per goal (G,), pos/rot errors per goal (G,), spheres."""
+    R, t, spheres = tool_frames_and_spheres(robot, q)  # (n_tools, 3, 3), (n_tools, 3)
+    gR, gt = goal_frames(goals)
+    c = pose_cost_rt(R[None], t[None], gR, gt, cfg.position_weight, cfg.rotation_weight).sum(-1)
+    pe, re = pose_errors_rt(R[None], t[None], gR, gt)
+    return c, pe.max(-1), re.max(-1), spheres
 
 
 def _ik_cost(q, robot: Robot, world: Optional[World], goals, retract, cfg: IKConfig):
-    c, _, _ = _goal_terms(robot, q, goals, cfg)
+    c, _, _, spheres = _goal_terms(robot, q, goals, cfg)
     cost = jnp.min(c)  # a goal set pulls each seed to its nearest goal
     cost = cost + cfg.limit_weight * bound_cost(q, robot.lower, robot.upper)
     if cfg.retract_weight:
         cost = cost + cfg.retract_weight * cspace_distance(q, retract)
     if world is not None:
-        spheres = forward_kinematics(robot, q).spheres
         cost = cost + cfg.world_collision_weight * jnp.sum(
             world_collision_cost(world, spheres, cfg.activation_distance))
         cost = cost + cfg.self_collision_weight * self_collision_cost(
@@ -98,14 +104,13 @@ def _ik_cost(q, robot: Robot, world: Optional[World], goals, retract, cfg: IKCon
 
 def _evaluate(robot: Robot, world: Optional[World], q, goals, cfg: IKConfig):
     """Per seed: success flags, errors, goal index, status."""
-    _, pe, re = _goal_terms(robot, q, goals, cfg)
+    _, pe, re, spheres = _goal_terms(robot, q, goals, cfg)
     g = jnp.argmin(pe / cfg.position_tolerance + re / cfg.rotation_tolerance)
     pe, re = pe[g], re[g]
     reached = (pe <= cfg.position_tolerance) & (re <= cfg.rotation_tolerance)
     in_limits = jnp.all((q >= robot.lower - 1e-6) & (q <= robot.upper + 1e-6))
     free = jnp.array(True)
     if world is not None:
-        spheres = forward_kinematics(robot, q).spheres
         d_world = jnp.min(sphere_world_distance(world, spheres))
         d_self = self_collision_distance(spheres, robot.self_collision_pairs, robot.self_collision_buffer)
         free = (d_world >= cfg.collision_margin) & (d_self >= 0.0)

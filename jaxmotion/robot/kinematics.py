@@ -193,3 +193,11 @@ def tool_poses(robot: Robot, q) -> jax.Array:
     R, t = link_frames(robot, q)
     tools = list(robot.tool_links)
     return jnp.concatenate([t[..., tools, :], matrix_to_quat(R[..., tools, :, :])], axis=-1)
+
+
+def tool_frames_and_spheres(robot: Robot, q):
+    """One FK pass for the costs: tool rotations (..., n_tools, 3, 3), translations (..., n_tools, 3)
+    and spheres (..., n_spheres, 4). No quaternion conversion, so gradients stay cheap to compile."""
+    R, t = link_frames(robot, q)
+    tools = list(robot.tool_links)
+    return R[..., tools, :, :], t[..., tools, :], _spheres_from_frames(robot, R, t)

@@ -52,7 +52,8 @@ def _resolve(path_or_name: str | Path) -> Path:
     p = Path(path_or_name)
     if p.is_file():
         return p
-    for cand in (SCENES_DIR / f"{path_or_name}.yml", SCENES_DIR / f"{path_or_name}.yaml", SCENES_DIR / str(path_or_name)):
+    for cand in (SCENES_DIR / f"{path_or_name}.yml", SCENES_DIR / f"{path_or_name}.yaml",
+                 SCENES_DIR / str(path_or_name)):
         if cand.is_file():
             return cand
     raise FileNotFoundError(f"no scene {str(path_or_name)!r}: not a file and not a bundled scene "

@@ -7,8 +7,9 @@ are harmless twice over: masked out, and parked far away with zero size.
 
 Obstacle order, wherever obstacles are stacked into one axis (`obstacle_sdf`, kernels):
 `PRIMITIVE_TYPES` order, i.e. all cuboid slots, then cylinders, capsules, spheres. A new type
-(meshes, voxel distance fields) adds its own fields, a capacity entry, an entry in
-`PRIMITIVE_TYPES`/`_SPECS` and a distance function in `jaxmotion.costs.collision`.
+(meshes, voxel distance fields) adds its own padded fields and mask, a `WorldCapacity` entry, its
+parsing (`_REQUIRED`, `_ALLOWED`, `_parse_entry`), a `local_transforms` entry and a distance
+function in `jaxmotion.costs.collision`; the costs iterate over types and need no other change.
 
 Obstacle names are host-side metadata, not part of the pytree: builders attach them as a plain
 attribute (`world.names`), `World.replace` keeps them, and a World rebuilt by a JAX transform
@@ -26,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxmotion._pytree import pytree_dataclass
-from jaxmotion.geometry.rotation import quat_normalize, quat_to_matrix, np_quat_to_matrix, np_matrix_to_quat
+from jaxmotion.geometry.rotation import np_matrix_to_quat, np_quat_to_matrix, quat_normalize, quat_to_matrix
 
 PRIMITIVE_TYPES = ("cuboid", "cylinder", "capsule", "sphere")
 
@@ -35,7 +36,7 @@ PAD_POSITION = 1.0e3
 # distance reported where there is no valid obstacle (empty world, masked slot): large, finite
 FAR_DISTANCE = 1.0e4
 
-_IDENTITY_POSE = (PAD_POSITION, PAD_POSITION, PAD_POSITION, 1.0, 0.0, 0.0, 0.0)
+_PAD_POSE = (PAD_POSITION, PAD_POSITION, PAD_POSITION, 1.0, 0.0, 0.0, 0.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -70,7 +71,9 @@ class World:
     """Obstacles in the robot's base frame; poses [x, y, z, qw, qx, qy, qz].
 
     Shapes: Nc cuboid, Ny cylinder, Nk capsule and Ns sphere slots (`WorldCapacity`).
-    All fields are leaves: vmap over stacked worlds, differentiate w.r.t. poses and sizes.
+    All fields are leaves: vmap over stacked worlds, differentiate w.r.t. poses and sizes (the
+    masks are bool, so `jax.grad` w.r.t. a whole World needs `allow_int=True`, or differentiate
+    w.r.t. the arrays you need and `world.replace(...)` them in).
     """
 
     cuboid_pose: jax.Array  # (Nc, 7)
@@ -184,9 +187,13 @@ class World:
         raise KeyError(f"no obstacle named {name!r} in this world; names: {known}")
 
     def set_pose(self, name: str, pose) -> "World":
-        """A copy with obstacle `name` moved to `pose` (7 numbers; spheres: centre from the first 3)."""
+        """A copy with obstacle `name` moved to `pose` (3 or 7 numbers; spheres use the position).
+
+        Host side (names are not traced); inside jit, `replace` the pose arrays instead, e.g.
+        `world.replace(cuboid_pose=world.cuboid_pose.at[i].set(p))`.
+        """
         kind, i = self.find(name)
-        pose = jnp.asarray(pose, dtype=self.cuboid_pose.dtype)
+        pose = jnp.asarray(_pose(np.asarray(pose, dtype=np.float64), f"pose of {name!r}"), dtype=self.cuboid_pose.dtype)
         if kind == "sphere":
             return self.replace(sphere_center=self.sphere_center.at[i].set(pose[:3]))
         field = f"{kind}_pose"
@@ -419,7 +426,7 @@ def world_from_parsed(parsed: Mapping[str, list], capacity: WorldCapacity, dtype
 
 def _empty_numpy(cap: WorldCapacity) -> dict[str, np.ndarray]:
     def poses(n):
-        return np.tile(np.asarray(_IDENTITY_POSE), (n, 1))
+        return np.tile(np.asarray(_PAD_POSE), (n, 1))
 
     return {
         "cuboid_pose": poses(cap.cuboids), "cuboid_dims": np.zeros((cap.cuboids, 3)),
@@ -444,26 +451,23 @@ def _world_from_numpy(arrays: dict[str, np.ndarray], dtype, names) -> World:
 
 def world_to_obstacles(world: World) -> dict[str, dict[str, dict]]:
     """Host-side inverse of `from_obstacles` (valid slots only, name -> spec form)."""
+    a = {f.name: np.asarray(getattr(world, f.name)) for f in dataclasses.fields(world)}
     out = {}
-    names = world.names
     for kind in PRIMITIVE_TYPES:
-        mask = np.asarray(world.mask(kind))
-        kind_names = list(names.get(kind, ()))
+        kind_names = list(world.names.get(kind, ()))
         entries = {}
-        used = 0
-        for i in np.flatnonzero(mask):
+        for i in np.flatnonzero(a[f"{kind}_mask"]):
             name = kind_names[i] if i < len(kind_names) else f"{kind}{i}"
-            used += 1
             if kind == "cuboid":
-                spec = {"dims": np.asarray(world.cuboid_dims[i]).tolist(), "pose": np.asarray(world.cuboid_pose[i]).tolist()}
+                spec = {"dims": a["cuboid_dims"][i].tolist(), "pose": a["cuboid_pose"][i].tolist()}
             elif kind == "cylinder":
-                spec = {"radius": float(world.cylinder_radius[i]), "height": float(world.cylinder_height[i]),
-                        "pose": np.asarray(world.cylinder_pose[i]).tolist()}
+                spec = {"radius": float(a["cylinder_radius"][i]), "height": float(a["cylinder_height"][i]),
+                        "pose": a["cylinder_pose"][i].tolist()}
             elif kind == "capsule":
-                spec = {"radius": float(world.capsule_radius[i]), "length": float(world.capsule_length[i]),
-                        "pose": np.asarray(world.capsule_pose[i]).tolist()}
+                spec = {"radius": float(a["capsule_radius"][i]), "length": float(a["capsule_length"][i]),
+                        "pose": a["capsule_pose"][i].tolist()}
             else:
-                spec = {"radius": float(world.sphere_radius[i]), "position": np.asarray(world.sphere_center[i]).tolist()}
+                spec = {"radius": float(a["sphere_radius"][i]), "position": a["sphere_center"][i].tolist()}
             entries[name] = spec
         if entries:
             out[kind] = entries

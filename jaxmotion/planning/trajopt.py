@@ -1,0 +1,215 @@
+"""Trajectory optimisation (the seed's Sec. 2 / App. A) with dt re-optimisation.
+
+Variables: T joint waypoints (T, dof) at a uniform dt; waypoint 0 is the start (held), and for a
+joint goal the last waypoint is the goal (held). Costs: terminal pose (log-cosh) or terminal joint
+goal, acceleration and jerk l2 on 5-point-stencil derivatives, position / velocity / acceleration /
+jerk bound costs, self-collision and swept world collision with the speed metric. All seeds are
+optimised in parallel (optional particle warm start + L-BFGS). Time discretisation: optimise at a
+large dt, retime to the limits, re-optimise at the new dt, retime exactly on the interpolated
+trajectory, interpolate to the output dt.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Optional
+
+import jax
+import jax.numpy as jnp
+
+from jaxmotion._pytree import pytree_dataclass
+from jaxmotion.costs.collision import (self_collision_cost, self_collision_distance, sphere_world_distance,
+                                       swept_world_collision_cost)
+from jaxmotion.costs.pose import bound_cost, pose_cost_rt, pose_errors_rt
+from jaxmotion.optim import LBFGSConfig, ParticleConfig, lbfgs_minimize, particle_minimize
+from jaxmotion.planning.trajectory import interpolate, interpolated_limit_ratio, limit_ratio, stencil_derivatives
+from jaxmotion.planning.ik import goal_frames
+from jaxmotion.robot.kinematics import tool_frames_and_spheres
+from jaxmotion.robot.model import Robot
+from jaxmotion.world.world import World
+
+
+@dataclasses.dataclass(frozen=True)
+class TrajOptConfig:
+    """Trajectory optimisation settings (frozen, hashable: a jit static argument)."""
+
+    horizon: int = 32
+    initial_dt: float = 0.15  # the large dt of the first optimisation (s)
+    min_dt: float = 0.01
+    max_dt: float = 1.0
+    output_dt: float = 0.025
+    max_output_steps: int = 400  # capacity of the interpolated trajectory (10 s at 0.025 s)
+    terminal_position_weight: float = 1000.0
+    terminal_rotation_weight: float = 500.0
+    joint_goal_weight: float = 1000.0
+    acceleration_weight: float = 1e-4
+    jerk_weight: float = 1e-7
+    bound_weight: float = 100.0
+    bound_activation: float = 0.1  # velocity / acceleration / jerk costs start at (1 - a) * limit
+    position_margin: float = 0.01  # rad kept from the position limits by the bound cost
+    self_collision_weight: float = 500.0
+    world_collision_weight: float = 500.0
+    activation_distance: float = 0.025
+    sweep_steps: int = 2
+    position_tolerance: float = 0.005
+    rotation_tolerance: float = 0.05
+    joint_tolerance: float = 1e-3
+    retime_margin: float = 1.02  # final dt = ratio * margin: limits are met with 2 % to spare
+    lbfgs: LBFGSConfig = LBFGSConfig(max_iterations=60, fixed_iterations=True, history=6,
+                                     gradient_tol=1e-9, cost_delta_tol=0.0,
+                                     line_search_scales=(0.01, 0.1, 0.3, 0.6, 1.0), step_clamp=0.2)
+    stages: int = 2  # optimise at initial_dt, then re-optimise at the retimed dt
+    particle: Optional[ParticleConfig] = None
+
+
+@pytree_dataclass
+class TrajOptResult:
+    """Per problem (seeds reduced to the chosen one).
+
+    success: () bool; q/qd/qdd/qddd: (max_output_steps, dof) interpolated at output_dt, holding the
+    final state after `length` samples; length: () valid samples; dt: () coarse dt after retiming;
+    coarse: (T, dof) optimised waypoints; motion_time: () s; position_error / rotation_error: ();
+    collision_free, within_limits: () bool (coarse waypoints); seed_index: ().
+    """
+
+    success: jax.Array
+    q: jax.Array
+    qd: jax.Array
+    qdd: jax.Array
+    qddd: jax.Array
+    length: jax.Array
+    dt: jax.Array
+    coarse: jax.Array
+    motion_time: jax.Array
+    position_error: jax.Array
+    rotation_error: jax.Array
+    joint_error: jax.Array
+    collision_free: jax.Array
+    within_limits: jax.Array
+    seed_index: jax.Array
+
+
+def _assemble(x, start, goal_q, joint_goal: bool):
+    traj = jnp.concatenate([start[None], x[1:]], axis=0)
+    if joint_goal:
+        traj = traj.at[-1].set(goal_q)
+    return traj
+
+
+def trajectory_cost(x, dt, robot: Robot, world: Optional[World], start, goal_pose, goal_q,
+                    cfg: TrajOptConfig, joint_goal: bool):
+    """Cost of one seed x (T, dof) at timestep dt."""
+    traj = _assemble(x, start, goal_q, joint_goal)
+    vel, acc, jerk = stencil_derivatives(traj, dt)
+    R, t, spheres = tool_frames_and_spheres(robot, traj)  # (T, n_tools, 3, 3), (T, n_tools, 3), (T, S, 4)
+    cost = 0.0
+    if joint_goal:
+        cost += cfg.joint_goal_weight * jnp.sum((traj[-1] - goal_q) ** 2)
+    else:
+        # goal_pose (G, n_tools, 7): a goal set pulls towards its nearest goal
+        gR, gt = goal_frames(goal_pose)
+        cost += jnp.min(jnp.sum(pose_cost_rt(R[-1][None], t[-1][None], gR, gt, cfg.terminal_position_weight,
+                                             cfg.terminal_rotation_weight), axis=-1))
+    cost += cfg.acceleration_weight * jnp.sum(acc * acc) + cfg.jerk_weight * jnp.sum(jerk * jerk)
+    a = 1.0 - cfg.bound_activation
+    vm, am, jm = robot.velocity_limit * a, robot.acceleration_limit * a, robot.jerk_limit * a
+    lim = (bound_cost(vel / vm, -1.0, 1.0) + bound_cost(acc / am, -1.0, 1.0) + bound_cost(jerk / jm, -1.0, 1.0))
+    lim += bound_cost(traj, robot.lower + cfg.position_margin, robot.upper - cfg.position_margin) * 100.0
+    cost += cfg.bound_weight * jnp.sum(lim)
+    cost += cfg.self_collision_weight * jnp.sum(self_collision_cost(spheres, robot.self_collision_pairs,
+                                                                    robot.self_collision_buffer))
+    if world is not None:
+        cost += cfg.world_collision_weight * jnp.sum(swept_world_collision_cost(
+            world, spheres, dt, cfg.activation_distance, sweep_steps=cfg.sweep_steps))
+    return cost
+
+
+def evaluate_trajectory(traj, dt, robot: Robot, world: Optional[World], goal_pose, goal_q,
+                        cfg: TrajOptConfig, joint_goal: bool):
+    """Feasibility of waypoints (T, dof): terminal errors, collision-free, within position limits."""
+    R, t, spheres = tool_frames_and_spheres(robot, traj)
+    gR, gt = goal_frames(goal_pose)
+    pe, re = pose_errors_rt(R[-1][None], t[-1][None], gR, gt)  # (G, n_tools)
+    pe, re = jnp.max(pe, -1), jnp.max(re, -1)
+    g = jnp.argmin(pe / cfg.position_tolerance + re / cfg.rotation_tolerance)
+    pe, re = pe[g], re[g]
+    je = jnp.max(jnp.abs(traj[-1] - goal_q))
+    reached = (je <= cfg.joint_tolerance) if joint_goal else (
+        (pe <= cfg.position_tolerance) & (re <= cfg.rotation_tolerance))
+    free = jnp.all(self_collision_distance(spheres, robot.self_collision_pairs,
+                                           robot.self_collision_buffer) >= 0.0)
+    if world is not None:
+        free &= jnp.all(sphere_world_distance(world, spheres) >= 0.0)
+    within = jnp.all((traj >= robot.lower - 1e-6) & (traj <= robot.upper + 1e-6))
+    return reached, free, within, pe, re, je
+
+
+def _optimize_seeds(seeds, dts, robot, world, start, goal_pose, goal_q, cfg, joint_goal, lbfgs_cfg, key):
+    def one(x0, dt, k):
+        fun = lambda x: trajectory_cost(x, dt, robot, world, start, goal_pose, goal_q, cfg, joint_goal)  # noqa
+        if cfg.particle is not None and cfg.particle.iterations > 0:
+            x0 = particle_minimize(fun, x0, k, config=cfg.particle, lower=robot.lower, upper=robot.upper).x
+        res = lbfgs_minimize(fun, x0, config=lbfgs_cfg, lower=robot.lower, upper=robot.upper)
+        x = jnp.where(jnp.all(jnp.isfinite(res.x)), res.x, x0)
+        return _assemble(x, start, goal_q, joint_goal)
+
+    keys = jax.random.split(key, seeds.shape[0])
+    return jax.vmap(one)(seeds, dts, keys)
+
+
+def optimize_trajectory(robot: Robot, world: Optional[World], start, seeds, goal_pose, goal_q, key,
+                        cfg: TrajOptConfig, joint_goal: bool) -> TrajOptResult:
+    """Optimise all seeds (N, T, dof) for one problem, with dt re-optimisation; pick the best.
+
+    goal_pose: (G, n_tools, 7) goal set (G = 1 for one pose; ignored for a joint goal); goal_q: (dof,) (ignored for a pose goal).
+    """
+    N = seeds.shape[0]
+    vmax, amax, jmax = robot.velocity_limit, robot.acceleration_limit, robot.jerk_limit
+    dt0 = jnp.full((N,), cfg.initial_dt, seeds.dtype)
+
+    # two stages with one traced body (half the program to compile): optimise at the large dt,
+    # retime each seed to its limits, then re-optimise at the new dt (jerk is in the cost)
+    def stage(i, carry):
+        traj, dt, _ = carry
+        traj = _optimize_seeds(traj, dt, robot, world, start, goal_pose, goal_q, cfg, joint_goal, cfg.lbfgs,
+                               jax.random.fold_in(key, i))
+        ratio = jax.vmap(lambda x, d: limit_ratio(x, d, vmax, amax, jmax))(traj, dt)
+        return traj, jnp.clip(dt * ratio, cfg.min_dt, cfg.max_dt), dt
+
+    traj2, _, dt1 = jax.lax.fori_loop(0, cfg.stages, stage, (seeds, dt0, dt0))
+    # final retime on the interpolated trajectory, exact up to the margin
+    n_out = cfg.max_output_steps
+    ratio2 = jax.vmap(lambda x, dt: interpolated_limit_ratio(x, dt, cfg.output_dt, n_out, vmax, amax, jmax))(
+        traj2, dt1)
+    dt2 = jnp.maximum(dt1 * ratio2 * cfg.retime_margin, cfg.min_dt)
+    reached, free, within, pe, re, je = jax.vmap(
+        lambda x, dt: evaluate_trajectory(x, dt, robot, world, goal_pose, goal_q, cfg, joint_goal))(traj2, dt2)
+    T = cfg.horizon
+    motion_time = (T - 1) * dt2
+    fits = motion_time <= (n_out - 1) * cfg.output_dt
+    ok = reached & free & within & fits & jnp.isfinite(dt2)
+    # the seed's blend of pose error, jerk and motion time, feasible seeds first
+    jerk = jax.vmap(lambda x, dt: jnp.max(jnp.abs(stencil_derivatives(x, dt)[2]) / jmax))(traj2, dt2)
+    err = (je / cfg.joint_tolerance) if joint_goal else (pe / cfg.position_tolerance + re / cfg.rotation_tolerance)
+    score = motion_time + 0.1 * jerk + 0.1 * err
+    score = jnp.where(ok, score, 1e6 + err + 1e3 * (~free))
+    score = jnp.where(jnp.isfinite(score), score, jnp.inf)
+    best = jnp.argmin(score)
+    x, dt = traj2[best], dt2[best]
+    q, qd, qdd, qddd, length = interpolate(x, dt, cfg.output_dt, n_out)
+    return TrajOptResult(success=ok[best], q=q, qd=qd, qdd=qdd, qddd=qddd, length=length, dt=dt, coarse=x,
+                         motion_time=motion_time[best], position_error=pe[best], rotation_error=re[best],
+                         joint_error=je[best], collision_free=free[best], within_limits=within[best],
+                         seed_index=best.astype(jnp.int32))
+
+
+def linear_seed(start, goal, T: int):
+    """Straight joint-space line (T, dof)."""
+    s = jnp.linspace(0.0, 1.0, T, dtype=start.dtype)[:, None]
+    return start + s * (goal - start)
+
+
+def via_seed(start, via, goal, T: int):
+    """Piecewise-linear start -> via -> goal (T, dof)."""
+    h = T // 2
+    return jnp.concatenate([linear_seed(start, via, h + 1)[:-1], linear_seed(via, goal, T - h)], axis=0)

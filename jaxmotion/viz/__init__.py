@@ -1,0 +1,5 @@
+"""Plots of trajectories."""
+
+from jaxmotion.viz.plot import plot_trajectory
+
+__all__ = ["plot_trajectory"]

@@ -1,0 +1,103 @@
+"""IK: round trips on random reachable poses, failure statuses, collision-free IK, goal sets, dual arm."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxmotion as jm
+from jaxmotion import status as st
+from jaxmotion.world import load_scene
+
+N_ROUND_TRIP = 1000
+CFG = jm.IKConfig(num_seeds=8)
+_TOOLS = jax.jit(lambda r, q: jm.forward_kinematics(r, q).tool_poses)
+
+
+@pytest.fixture(scope="module")
+def franka():
+    return jm.load_robot("franka_panda")
+
+
+@pytest.fixture(scope="module")
+def round_trip(franka):
+    rng = np.random.default_rng(0)
+    q = rng.uniform(np.asarray(franka.lower), np.asarray(franka.upper), (N_ROUND_TRIP, 7))
+    goals = np.asarray(_TOOLS(franka, jnp.asarray(q, jnp.float32))[:, 0])
+    goals[-2] = [3.0, 0.0, 0.5, 1, 0, 0, 0]  # two unreachable poses ride in the same batch
+    goals[-1] = [0.0, 0.0, -2.0, 0, 1, 0, 0]
+    res = jm.solve_ik(franka, jnp.asarray(goals), config=CFG, key=jax.random.PRNGKey(0))
+    return goals, res
+
+
+def test_round_trip_success_and_precision(franka, round_trip):
+    goals, res = round_trip
+    ok = np.asarray(res.success)[:-2]
+    assert ok.mean() >= 0.995, f"success {ok.mean():.4f}"
+    pe = np.asarray(res.position_error)[:-2][ok]
+    assert np.median(pe) <= 1e-5, f"median position error {np.median(pe) * 1e3:.4f} mm"
+    assert np.all(pe <= CFG.position_tolerance) and np.all(np.asarray(res.rotation_error)[:-2][ok] <= 0.05)
+    # independent check: FK of the returned q reaches the goal, within the limits
+    q = np.asarray(res.q)[:-2][ok]
+    reached = np.asarray(_TOOLS(franka, jnp.asarray(q))[:, 0, :3])
+    np.testing.assert_allclose(reached, goals[:-2][ok][:, :3], atol=CFG.position_tolerance)
+    assert np.all(q >= np.asarray(franka.lower) - 1e-6) and np.all(q <= np.asarray(franka.upper) + 1e-6)
+
+
+def test_unreachable_pose_reports_status_without_nan(round_trip):
+    _, res = round_trip
+    assert not np.any(np.asarray(res.success)[-2:])
+    assert np.all(np.asarray(res.status)[-2:] == st.POSE_NOT_REACHED)
+    assert np.all(np.isfinite(np.asarray(res.q))) and np.all(np.isfinite(np.asarray(res.position_error)))
+
+
+def test_deterministic_for_a_key(franka, round_trip):
+    goals, res = round_trip
+    again = jm.solve_ik(franka, jnp.asarray(goals), config=CFG, key=jax.random.PRNGKey(0))
+    np.testing.assert_array_equal(np.asarray(again.q), np.asarray(res.q))
+
+
+def test_bad_goals_are_clear_errors(franka):
+    with pytest.raises(ValueError, match="NaN"):
+        jm.solve_ik(franka, jnp.array([jnp.nan, 0, 0.5, 1, 0, 0, 0]), config=CFG)
+    with pytest.raises(ValueError, match="shape"):
+        jm.solve_ik(franka, jnp.zeros(6), config=CFG)
+
+
+@pytest.fixture(scope="module")
+def shelf():
+    return load_scene("mbm_bookshelf_small_0")
+
+
+def test_collision_free_ik_never_collides_and_goal_sets(franka, shelf):
+    rng = np.random.default_rng(1)
+    q = rng.uniform(np.asarray(franka.lower), np.asarray(franka.upper), (64, 7))
+    free = ~np.asarray(jax.jit(jm.in_collision)(franka, shelf, jnp.asarray(q, jnp.float32)))
+    q = q[free][:16]
+    goals = np.asarray(_TOOLS(franka, jnp.asarray(q, jnp.float32))[:, 0])
+    # goal sets of 2: a reachable collision-free pose and an unreachable one, in random order
+    far = np.tile([[3.0, 0, 0.5, 1, 0, 0, 0]], (len(goals), 1))
+    flip = rng.random(len(goals)) < 0.5
+    sets = np.where(flip[:, None, None], np.stack([far, goals], 1), np.stack([goals, far], 1))
+    res = jm.solve_ik(franka, jnp.asarray(sets), shelf, config=CFG, goal_set=True)
+    ok = np.asarray(res.success)
+    assert ok.mean() >= 0.8
+    hit = np.asarray(jax.jit(jm.in_collision)(franka, shelf, res.q))
+    assert not np.any(hit & ok), "a successful collision-free IK solution collides"
+    np.testing.assert_array_equal(np.asarray(res.goal_index)[ok], flip[ok].astype(int))
+    bad = ~ok
+    assert np.all(np.asarray(res.status)[bad] != st.SUCCESS)
+
+
+def test_dual_arm_two_tool_goals():
+    robot = jm.load_robot("dual_ur10e")
+    rng = np.random.default_rng(2)
+    q = rng.uniform(-1.0, 1.0, (8, 12)) + np.asarray(robot.retract)
+    q = np.clip(q, np.asarray(robot.lower), np.asarray(robot.upper))
+    goals = np.asarray(_TOOLS(robot, jnp.asarray(q, jnp.float32)))  # (8, 2, 7)
+    res = jm.solve_ik(robot, jnp.asarray(goals), config=jm.IKConfig(num_seeds=8))
+    assert res.q.shape == (8, 12)
+    assert np.asarray(res.success).mean() >= 0.75
+    got = np.asarray(_TOOLS(robot, res.q))
+    ok = np.asarray(res.success)
+    np.testing.assert_allclose(got[ok][..., :3], goals[ok][..., :3], atol=0.005)
