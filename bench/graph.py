@@ -70,8 +70,7 @@ _QUICK = False
 
 
 def _ompl_init(resolution: float, cache_dir: str, quick: bool):
-    flags = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
-    os.environ["XLA_FLAGS"] = flags + (" --xla_backend_optimization_level=0" if quick else "")
+    os.environ["XLA_FLAGS"] = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
     import jax
 
     jax.config.update("jax_platforms", "cpu")
@@ -94,7 +93,7 @@ def _ompl_solve(job):
     if getattr(_PEER, "_warm_cap", None) != cap:
         _PEER.warmup(world, all_buckets=not _QUICK)
         _PEER._warm_cap = cap
-    r = _PEER.plan(world, start, goal, time_limit=time_limit, seed=i)
+    r = _PEER.plan(world, start, goal, time_limit=time_limit)
     r.pop("path")
     return i, r
 
@@ -116,21 +115,20 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="CPU smoke run (tiny)")
     ap.add_argument("--limit", type=int, default=None, help="problems per scene")
-    ap.add_argument("--lanes", type=int, default=None, help="batched call: queries per iteration")
+    ap.add_argument("--lanes", type=int, default=128,
+                    help="batched call: queries advanced per iteration (0: all, plain vmap)")
     ap.add_argument("--no-ompl", action="store_true")
     ap.add_argument("--ompl-limit", type=int, default=None, help="OMPL: problems per scene")
     ap.add_argument("--ompl-workers", type=int, default=None)
-    ap.add_argument("--ompl-time-limit", type=float, default=10.0)
+    ap.add_argument("--ompl-time-limit", type=float, default=20.0)
     ap.add_argument("--no-cage-fix", action="store_true")
     ap.add_argument("--name", default="graph")
     args = ap.parse_args(argv)
-    if args.quick and "XLA_FLAGS" not in os.environ:  # CPU smoke run: compile fast, run slower
-        os.environ["XLA_FLAGS"] = "--xla_backend_optimization_level=0"
 
     import jax
     import jax.numpy as jnp
 
-    from bench._common import block, device_name, time_fn, write_table
+    from bench._common import block, time_fn, write_table
     from jaxmotion.costs.collision import in_collision
     from jaxmotion.planning.graph import plan_path, plan_path_batch
     from jaxmotion import status as jm_status
@@ -157,7 +155,7 @@ def main(argv=None):
                                     resolution=RESOLUTION)
     else:
         config = GraphPlannerConfig(resolution=RESOLUTION)
-    lanes = args.lanes
+    lanes = (args.lanes or None) if not args.quick else None
 
     # validity of start and goal under the model
     endpoints = jax.jit(jax.vmap(lambda w, q: in_collision(robot, w, q)))(

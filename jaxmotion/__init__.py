@@ -3,7 +3,11 @@
 Pure functions over pytrees: `jit`, `vmap` and `grad` them inside your own code.
 """
 
-from jaxmotion import status
+from jaxmotion._threads import grow_default_thread_stack
+
+grow_default_thread_stack()  # before jax starts its CPU backend threads (see _threads.py)
+
+from jaxmotion import status  # noqa: E402
 from jaxmotion.costs import (in_collision, self_collision_cost, sphere_world_distance, swept_world_collision_cost,
                              world_collision_cost)
 from jaxmotion.costs.pose import pose_cost, pose_errors

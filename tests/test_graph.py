@@ -397,9 +397,8 @@ def test_point_work_queue_matches_vmap(point_planner, point_results):
 # ----------------------------------------------------------------------------------------------
 # Franka Panda in MotionBenchMaker scenes
 
-FRANKA_CFG = GraphPlannerConfig(rounds=3, samples=24, k=6, max_waypoints=16, shortcut_iters=2,
-                                shortcut_candidates=8, post_budget=1024, steer_budget=12,
-                                heuristic_budget=200)
+FRANKA_CFG = GraphPlannerConfig(rounds=6, samples=32, k=8, max_waypoints=24, shortcut_iters=2,
+                                shortcut_candidates=8, post_budget=4096, check_chunk=2048)
 
 
 @pytest.fixture(scope="module")

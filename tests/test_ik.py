@@ -10,7 +10,7 @@ from jaxmotion import status as st
 from jaxmotion.world import load_scene
 
 N_ROUND_TRIP = 1000
-CFG = jm.IKConfig(num_seeds=8)
+CFG = jm.IKConfig(num_seeds=16)
 _TOOLS = jax.jit(lambda r, q: jm.forward_kinematics(r, q).tool_poses)
 
 
@@ -23,7 +23,7 @@ def franka():
 def round_trip(franka):
     rng = np.random.default_rng(0)
     q = rng.uniform(np.asarray(franka.lower), np.asarray(franka.upper), (N_ROUND_TRIP, 7))
-    goals = np.asarray(_TOOLS(franka, jnp.asarray(q, jnp.float32))[:, 0])
+    goals = np.array(_TOOLS(franka, jnp.asarray(q, jnp.float32))[:, 0])
     goals[-2] = [3.0, 0.0, 0.5, 1, 0, 0, 0]  # two unreachable poses ride in the same batch
     goals[-1] = [0.0, 0.0, -2.0, 0, 1, 0, 0]
     res = jm.solve_ik(franka, jnp.asarray(goals), config=CFG, key=jax.random.PRNGKey(0))

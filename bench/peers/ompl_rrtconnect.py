@@ -24,7 +24,6 @@ import math
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 try:
@@ -54,7 +53,7 @@ class OMPLPeer:
     """RRTConnect + simplifySolution with jaxmotion's collision check on the CPU."""
 
     def __init__(self, robot, resolution: float = 0.05, margin: float = 0.0,
-                 simplify: bool = True, log_level: str = "warn"):
+                 simplify: bool = True, log_level: str = "warn", seed: int = 1):
         if not AVAILABLE:
             raise RuntimeError(f"OMPL is not installed (pip install ompl==2.0.1): {IMPORT_ERROR}")
         self.cpu = jax.devices("cpu")[0]
@@ -67,6 +66,11 @@ class OMPLPeer:
         self.upper = np.asarray(robot.upper, np.float64)
         ou.setLogLevel({"warn": ou.LOG_WARN, "error": ou.LOG_ERROR, "none": ou.LOG_NONE,
                         "info": ou.LOG_INFO}[log_level])
+        if seed is not None:  # OMPL's seed is process-wide and settable only before first use
+            try:
+                ou.RNG.setSeed(int(seed))
+            except Exception:  # pragma: no cover - already seeded in this process
+                pass
         margin_ = self.margin
 
         @jax.jit
@@ -109,11 +113,10 @@ class OMPLPeer:
         for b in _BUCKETS if all_buckets else _BUCKETS[:1]:
             self._check(np.repeat(((self.lower + self.upper) / 2)[None], b, axis=0))
 
-    def plan(self, world, start, goal, time_limit: float = 10.0, seed: int = 0) -> dict:
+    def plan(self, world, start, goal, time_limit: float = 10.0) -> dict:
         """Plan start -> goal (joint configurations) in `world`; returns a result dict."""
         self.world = jax.device_put(world, self.cpu)
         self.validity_calls = self.motion_calls = self.states_checked = 0
-        ou.RNG.setSeed(int(seed) + 1)
         space = ob.RealVectorStateSpace(self.dof)
         bounds = ob.RealVectorBounds(self.dof)
         for i in range(self.dof):

@@ -7,7 +7,7 @@ live in one batched pytree and every iteration advances only `lanes` of them: th
 are not done yet, fewest iterations first, are gathered, stepped by the vmapped
 `graph_core.step_state`, and scattered back. Queries solved by the heuristics leave the queue
 after one step, so the work is proportional to the rounds actually needed. Post-processing
-(shortcuts, validation) is vmapped over all queries at the end; failed queries skip it.
+(shortcuts, validation) is vmapped over all queries at the end.
 
 Every query carries a context pytree (e.g. its World) that the validity function reads:
 `valid_fn(ctx, q: (M, dof)) -> (M,) bool`.

@@ -63,29 +63,31 @@ class GraphPlannerConfig:
     Static fields fix array shapes and loop bounds (changing them recompiles); the float fields
     are pytree leaves, so tuning them does not recompile.
 
-    Capacities follow from the round schedule: round r adds n_r samples, up to n_r k_r prefix
-    nodes and n_r k_r edges, n_r = round(samples (1 + sample_growth)^r), k_r = round(k (1 +
-    k_growth)^r). Every round runs one loop body at the largest round's shapes, masked to
-    (n_r, k_r); see `round_schedule`, `node_capacity`, `edge_capacity`.
+    Capacities follow from the round schedule: round r adds n_r samples and, per sample, k_r
+    neighbour edges (+ 2 terminal-component edges), each of which may add one prefix node;
+    n_r = round(samples (1 + sample_growth)^r), k_r = round(k (1 + k_growth)^r). Every round runs
+    one loop body at the largest round's shapes, masked to (n_r, k_r); see `round_schedule`,
+    `node_capacity`, `edge_capacity`. Checks are chunked (`check_chunk`), so the `*_budget` caps
+    bound memory, not work.
     """
 
     # --- static: shapes and loop bounds
-    rounds: int = static_field(default=6)  # sampling rounds after the heuristics
+    rounds: int = static_field(default=10)  # sampling rounds after the heuristics
     samples: int = static_field(default=32)  # new nodes in round 0
     sample_growth: float = static_field(default=0.1)  # n_{r+1} = n_r (1 + growth)
     oversample: int = static_field(default=4)  # candidates per kept sample (rejection sampling)
     k: int = static_field(default=8)  # neighbours per new node in round 0
-    k_growth: float = static_field(default=0.1)
+    k_growth: float = static_field(default=0.05)
     max_waypoints: int = static_field(default=32)  # path capacity (graph path and output)
     steer_budget: int = static_field(default=48)  # cap: checked states per graph edge, on average
     heuristic_budget: int = static_field(default=256)  # cap: checked states per heuristic edge
     shortcut: bool = static_field(default=True)  # run the shortcut passes
-    shortcut_iters: int = static_field(default=8)  # random partial-shortcut passes
-    shortcut_candidates: int = static_field(default=32)  # parallel candidates per pass
+    shortcut_iters: int = static_field(default=6)  # random partial-shortcut passes (sequential)
+    shortcut_candidates: int = static_field(default=48)  # parallel candidates per pass
     post_budget: int = static_field(default=8192)  # cap: checked states per post-processing pass
-    check_chunk: int = static_field(default=4096)  # states per validity call; a check loops over
+    check_chunk: int = static_field(default=8192)  # states per validity call; a check loops over
     #   chunks only as far as its states go, so the caps above cost nothing when unused
-    bf_max_iters: int = static_field(default=64)  # Bellman-Ford loop bound (x4 relaxations)
+    bf_max_iters: int = static_field(default=32)  # Bellman-Ford loop bound (x8 relaxations)
     keep_prefix: bool = static_field(default=True)  # blocked edges' valid prefixes become nodes
     connect_terminals: bool = static_field(default=True)  # also steer from the start's and the
     #   goals' components (nearest member) toward every sample: bidirectional growth, as RRTConnect

@@ -40,7 +40,7 @@ def _norm(x):
 
 
 def bellman_ford(dist: jax.Array, src: jax.Array, dst: jax.Array, weight: jax.Array,
-                 active: jax.Array, max_iters: int, unroll: int = 4) -> jax.Array:
+                 active: jax.Array, max_iters: int, unroll: int = 8) -> jax.Array:
     """Single-source shortest distances on an undirected graph, warm-started from `dist`.
 
     Args:

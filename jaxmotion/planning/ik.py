@@ -39,14 +39,15 @@ class IKConfig:
     position_tolerance: float = 0.005
     rotation_tolerance: float = 0.05
     position_weight: float = 1.0
-    rotation_weight: float = 0.5
+    rotation_weight: float = 0.1
+    position_scale: float = 30.0  # log-cosh of position error is quadratic within ~1 / scale m
     limit_weight: float = 100.0
     retract_weight: float = 0.0
     world_collision_weight: float = 50.0
     self_collision_weight: float = 50.0
     activation_distance: float = 0.01  # world collision cost starts this far from obstacles (m)
     collision_margin: float = 0.0  # a solution must clear obstacles by this much to succeed
-    lbfgs: LBFGSConfig = LBFGSConfig(max_iterations=80, fixed_iterations=True, history=6, gradient_tol=1e-10,
+    lbfgs: LBFGSConfig = LBFGSConfig(max_iterations=100, fixed_iterations=True, history=6, gradient_tol=1e-10,
                                      cost_delta_tol=0.0,
                                      line_search_scales=(0.01, 0.1, 0.3, 0.6, 1.0), step_clamp=0.3)
     particle: Optional[ParticleConfig] = ParticleConfig(num_particles=16, iterations=4, init_std=0.2,
@@ -83,7 +84,8 @@ def _goal_terms(robot: Robot, q, goals, cfg: IKConfig):
     """q (dof,), goals (G, n_tools, 7) -> pose cost per goal (G,), pos/rot errors per goal (G,), spheres."""
     R, t, spheres = tool_frames_and_spheres(robot, q)  # (n_tools, 3, 3), (n_tools, 3)
     gR, gt = goal_frames(goals)
-    c = pose_cost_rt(R[None], t[None], gR, gt, cfg.position_weight, cfg.rotation_weight).sum(-1)
+    c = pose_cost_rt(R[None], t[None], gR, gt, cfg.position_weight, cfg.rotation_weight,
+                     cfg.position_scale).sum(-1)
     pe, re = pose_errors_rt(R[None], t[None], gR, gt)
     return c, pe.max(-1), re.max(-1), spheres
 
