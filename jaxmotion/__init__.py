@@ -14,6 +14,7 @@ from jaxmotion.costs.pose import pose_cost, pose_errors
 from jaxmotion.geometry.sphere_fit import SphereFit, fit_spheres, sphere_fit_quality
 from jaxmotion.optim import (GradientDescentConfig, LBFGSConfig, OptResult, ParticleConfig,
                              gradient_descent_minimize, lbfgs_init, lbfgs_minimize, lbfgs_step, particle_minimize)
+from jaxmotion.planning.graph import GraphPlannerConfig, GraphResult, path_seeds, plan_path, plan_path_batch
 from jaxmotion.planning.ik import IKConfig, IKResult, solve_ik
 from jaxmotion.planning.motion_gen import GoalSet, JointGoal, MotionPlan, PlanConfig, plan, plan_batch
 from jaxmotion.planning.trajopt import TrajOptConfig, TrajOptResult, optimize_trajectory
@@ -33,6 +34,7 @@ __all__ = [
     "LBFGSConfig", "ParticleConfig", "GradientDescentConfig", "OptResult", "lbfgs_init", "lbfgs_step",
     "lbfgs_minimize", "particle_minimize", "gradient_descent_minimize",
     "IKConfig", "IKResult", "solve_ik",
+    "GraphPlannerConfig", "GraphResult", "plan_path", "plan_path_batch", "path_seeds",
     "TrajOptConfig", "TrajOptResult", "optimize_trajectory",
     "PlanConfig", "MotionPlan", "JointGoal", "GoalSet", "plan", "plan_batch",
     "status",

@@ -1,9 +1,11 @@
-"""Give new native threads (XLA's CPU executor and thread pools) large stacks.
+"""Give XLA's CPU compiler and executor large stacks.
 
-The CPU backend runs whole planning programs (nested while loops over large fused bodies) on its
-worker threads; with glibc's default 8 MiB thread stacks we saw nondeterministic segfaults there.
-`pthread_setattr_default_np` raises the default for threads created afterwards, so this runs when
-jaxmotion is imported, before jax starts its backend. Linux/glibc only; elsewhere a no-op.
+Compiling and running whole planning programs (nested while loops over large fused bodies) on the
+CPU recurses deeply; with the default 8 MiB stacks we saw segfaults, in the main thread (compile)
+and in worker threads (execution). At import, before jax starts its backend: raise the soft stack
+limit to the hard one (the main thread's stack may then grow on demand) and, through
+`pthread_setattr_default_np`, the default stack of threads created afterwards. Linux only;
+elsewhere a no-op.
 """
 
 from __future__ import annotations
@@ -18,6 +20,14 @@ _STACK_BYTES = int(os.environ.get("JAXMOTION_THREAD_STACK_MB", "512")) << 20
 def grow_default_thread_stack(size: int = _STACK_BYTES) -> bool:
     if not sys.platform.startswith("linux") or size <= 0:
         return False
+    try:
+        import resource
+
+        soft, hard = resource.getrlimit(resource.RLIMIT_STACK)
+        if soft != resource.RLIM_INFINITY and (hard == resource.RLIM_INFINITY or hard > soft):
+            resource.setrlimit(resource.RLIMIT_STACK, (hard, hard))
+    except (ImportError, ValueError, OSError):
+        pass
     try:
         libc = ctypes.CDLL(None)
         attr = ctypes.create_string_buffer(128)  # >= sizeof(pthread_attr_t) (56 on x86-64)
