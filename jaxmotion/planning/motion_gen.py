@@ -87,11 +87,11 @@ class MotionPlan:
             "dt": float(self.dt), "t": np.arange(n) * float(self.dt)}
 
 
-def _start_status(robot: Robot, world: Optional[World], start, cfg: PlanConfig):
-    finite = jnp.all(jnp.isfinite(start))
-    tol = cfg.start_limit_tolerance
-    in_limits = jnp.all((start >= robot.lower - tol) & (start <= robot.upper + tol))
-    spheres = forward_kinematics(robot, jnp.where(finite, start, robot.retract)).spheres
+def _config_status(robot: Robot, world: Optional[World], q, limit_tolerance: float):
+    """Status of a configuration as a start: finite, within limits (+ tolerance), collision-free."""
+    finite = jnp.all(jnp.isfinite(q))
+    in_limits = jnp.all((q >= robot.lower - limit_tolerance) & (q <= robot.upper + limit_tolerance))
+    spheres = forward_kinematics(robot, jnp.where(finite, q, robot.retract)).spheres
     free = self_collision_distance(spheres, robot.self_collision_pairs, robot.self_collision_buffer) >= 0.0
     if world is not None:
         free &= jnp.all(sphere_world_distance(world, spheres) >= 0.0)
@@ -100,22 +100,12 @@ def _start_status(robot: Robot, world: Optional[World], start, cfg: PlanConfig):
     return code.astype(jnp.int32)
 
 
-def _goal_q_status(robot: Robot, world: Optional[World], goal_q):
-    finite = jnp.all(jnp.isfinite(goal_q))
-    in_limits = jnp.all((goal_q >= robot.lower - 1e-6) & (goal_q <= robot.upper + 1e-6))
-    spheres = forward_kinematics(robot, jnp.where(finite, goal_q, robot.retract)).spheres
-    free = self_collision_distance(spheres, robot.self_collision_pairs, robot.self_collision_buffer) >= 0.0
-    if world is not None:
-        free &= jnp.all(sphere_world_distance(world, spheres) >= 0.0)
-    return finite & in_limits & free
-
-
 def _attempt(robot, world, start, goal_pose, goal_q, key, cfg: PlanConfig, joint_goal: bool):
     """One attempt: IK (pose goals) -> seeds -> trajopt. Returns (TrajOptResult, ik_ok, aimed goal q)."""
     k_ik, k_traj = jax.random.split(key)
     T = cfg.trajopt.horizon
     if joint_goal:
-        ik_ok = _goal_q_status(robot, world, goal_q)
+        ik_ok = _config_status(robot, world, goal_q, 1e-6) == st.SUCCESS
         targets = goal_q[None]
     else:
         q_all, ok, pe, re, g, status, best = _solve_one(robot, world, goal_pose, k_ik, jnp.zeros((0, robot.dof)),
@@ -136,7 +126,7 @@ def _attempt(robot, world, start, goal_pose, goal_q, key, cfg: PlanConfig, joint
 
 def _plan_one(robot: Robot, world: Optional[World], start, goal_pose, goal_q, key, cfg: PlanConfig,
               joint_goal: bool) -> MotionPlan:
-    start_code = _start_status(robot, world, start, cfg)
+    start_code = _config_status(robot, world, start, cfg.start_limit_tolerance)
     start_c = jnp.clip(jnp.where(jnp.isfinite(start), start, robot.retract), robot.lower, robot.upper)
     goal_ok = jnp.all(jnp.isfinite(goal_q)) if joint_goal else jnp.all(jnp.isfinite(goal_pose))
     goal_pose = jnp.where(jnp.isfinite(goal_pose), goal_pose, 0.0).at[..., 3].add(
