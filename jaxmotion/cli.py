@@ -18,6 +18,8 @@ def _load_problem(args):
 
     robot = jm.load_robot(args.robot)
     scene = read_scene(args.scene) if args.scene else None
+    if scene is not None:  # a one-off plan needs no spare slots: the smallest capacity is the fastest program
+        scene = read_scene(args.scene, capacity=jm.WorldCapacity(0, 0, 0, 0).fits(scene.world.counts()))
     world = scene.world if scene is not None else None
     problems = (scene.problems if scene is not None else None) or []
     if args.start is not None:
