@@ -3,9 +3,11 @@
 Pure functions over pytrees: `jit`, `vmap` and `grad` them inside your own code.
 """
 
-from jaxmotion._threads import grow_default_thread_stack
+from jaxmotion._threads import avoid_cpu_library_fusions, grow_default_thread_stack
 
-grow_default_thread_stack()  # before jax starts its CPU backend threads (see _threads.py)
+# before jax starts its CPU backend (see _threads.py)
+grow_default_thread_stack()
+avoid_cpu_library_fusions()
 
 from jaxmotion import status  # noqa: E402
 from jaxmotion.costs import (in_collision, self_collision_cost, sphere_world_distance, swept_world_collision_cost,

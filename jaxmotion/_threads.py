@@ -39,3 +39,17 @@ def grow_default_thread_stack(size: int = _STACK_BYTES) -> bool:
         return bool(ok)
     except (OSError, AttributeError):
         return False
+
+
+# XLA's CPU backend hands some dots / elementwise fusions to YNNPACK (slinky); in this session that
+# path segfaulted (in `slinky::internal::can_fuse`) while running the planning programs. Plain XLA
+# codegen is used instead. CPU-only flags: no effect on the GPU backend.
+_CPU_FLAGS = ("--xla_cpu_experimental_ynn_fusion_type=", "--xla_cpu_use_xnnpack=false")
+
+
+def avoid_cpu_library_fusions() -> None:
+    """Add the flags to XLA_FLAGS unless the user set them (read when jax starts its backends)."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    extra = [f for f in _CPU_FLAGS if f.split("=")[0] not in flags]
+    if extra:
+        os.environ["XLA_FLAGS"] = " ".join([flags] + extra).strip()
