@@ -2,7 +2,6 @@ import os
 
 # Tests run on the CPU (CI has no GPU); kernels run in interpret mode there.
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
 import jaxmotion  # noqa: E402,F401  (sets its XLA CPU flags and thread stacks before jax starts a backend)
 
 import contextlib
