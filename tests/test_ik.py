@@ -70,9 +70,6 @@ def shelf():
                                                                         spheres=2))
 
 
-@pytest.mark.skipif(jax.default_backend() == "cpu", reason=(
-    "XLA's CPU backend segfaults executing this program (collision-free goal-set IK, bookshelf scene); "
-    "root cause not found, see the session note; runs on a GPU"))
 def test_collision_free_ik_never_collides_and_goal_sets(franka, shelf):
     rng = np.random.default_rng(1)
     q = rng.uniform(np.asarray(franka.lower), np.asarray(franka.upper), (64, 7))
