@@ -17,8 +17,8 @@ import numpy as np
 
 from jaxmotion import status as st
 from jaxmotion._pytree import pytree_dataclass
-from jaxmotion.costs.collision import self_collision_distance, sphere_world_distance, world_collision_cost
-from jaxmotion.costs.collision import self_collision_cost
+from jaxmotion.costs.collision import (self_collision_cost, self_collision_distance, sphere_world_distance,
+                                       world_collision_cost)
 from jaxmotion.costs.pose import bound_cost, cspace_distance, pose_cost_rt, pose_errors_rt
 from jaxmotion.geometry.rotation import quat_normalize, quat_to_matrix
 from jaxmotion.optim import LBFGSConfig, ParticleConfig, lbfgs_minimize, particle_minimize

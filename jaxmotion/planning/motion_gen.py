@@ -7,7 +7,6 @@ problems (different starts, goals and worlds of one capacity) in one call.
 from __future__ import annotations
 
 import dataclasses
-import time
 from typing import Optional
 
 import jax

@@ -7,7 +7,6 @@ starts and ends at rest (the seed's implicit start/end state duplication).
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 
 _PAD = 3

@@ -12,7 +12,7 @@ from collections import defaultdict
 import numpy as np
 
 from jaxmotion._pytree import StaticArray
-from jaxmotion.robot.model import FIXED, PRISMATIC, REVOLUTE, Robot, as_float_array
+from jaxmotion.robot.model import FIXED, Robot, as_float_array
 
 
 class RobotLoadError(ValueError):
