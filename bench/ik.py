@@ -12,7 +12,6 @@ import argparse
 import dataclasses
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from bench._common import LiveRows, time_fn, write_table

@@ -222,15 +222,34 @@ def _val_job(job):
     return rid, r.as_dict()
 
 
-def _timeout(deadline: float):
-    return None if math.isinf(deadline) else max(deadline - time.perf_counter(), 1.0)
+def _pool_map(fn, jobs, workers: int, initializer, initargs, deadline: float, bar) -> dict:
+    """{key: value} of `fn(job) -> (key, value)` on `workers` spawned processes, in completion order,
+    until every job is done or the deadline passes (the rest are cancelled)."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    out = {}
+    ex = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"), initializer=initializer,
+                             initargs=initargs)
+    futs = [ex.submit(fn, j) for j in jobs]
+    timeout = None if math.isinf(deadline) else max(deadline - time.perf_counter(), 1.0)
+    try:
+        for f in as_completed(futs, timeout=timeout):
+            k, v = f.result()
+            out[k] = v
+            bar(len(out))
+    except TimeoutError:
+        bar.close()
+    finally:
+        ex.shutdown(wait=False, cancel_futures=True)
+    return out
 
 
 def run_validation(jobs, workers: int, opts: dict, deadline: float):
     """-> ({rid: result dict}, skipped count). In-process when workers <= 1."""
-    out = {}
     bar = Progress("validate", len(jobs))
     if workers <= 1:
+        out = {}
         _val_init(opts)
         for k, job in enumerate(jobs):
             if time.perf_counter() > deadline:
@@ -240,50 +259,18 @@ def run_validation(jobs, workers: int, opts: dict, deadline: float):
             out[rid] = r
             bar(k + 1)
         return out, 0
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-
-    ex = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_val_init,
-                             initargs=(opts,))
-    futs = [ex.submit(_val_job, j) for j in jobs]
-    skipped = 0
-    try:
-        for f in as_completed(futs, timeout=_timeout(deadline)):
-            rid, r = f.result()
-            out[rid] = r
-            bar(len(out))
-    except TimeoutError:
-        bar.close()
-        skipped = len(jobs) - len(out)
-    finally:
-        ex.shutdown(wait=False, cancel_futures=True)
-    return out, skipped
+    out = _pool_map(_val_job, jobs, workers, _val_init, (opts,), deadline, bar)
+    return out, len(jobs) - len(out)
 
 
 def run_ompl_peer(problems, idx, cap, workers, time_limit, deadline, quick):
     """OMPL RRTConnect + simplify on worker processes (bench.graph's workers); stops submitting at the deadline."""
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-
     from bench.graph import RESOLUTION, _ompl_init, _ompl_solve
 
     cache = os.path.join(os.environ.get("TMPDIR", "/tmp"), "jaxmotion_ompl_cache")
     jobs = [(i, problems[i]["obstacles"], cap, problems[i]["start"], problems[i]["goal"], time_limit) for i in idx]
-    out = {}
-    bar = Progress("ompl", len(jobs))
-    ex = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_ompl_init,
-                             initargs=(RESOLUTION, cache, quick))
-    futs = [ex.submit(_ompl_solve, j) for j in jobs]
-    try:
-        for f in as_completed(futs, timeout=_timeout(deadline)):
-            i, r = f.result()
-            out[i] = r
-            bar(len(out))
-    except TimeoutError:
-        bar.close()
-    finally:
-        ex.shutdown(wait=False, cancel_futures=True)
-    return out
+    return _pool_map(_ompl_solve, jobs, workers, _ompl_init, (RESOLUTION, cache, quick), deadline,
+                     Progress("ompl", len(jobs)))
 
 
 # ----------------------------------------------------------------------------- statistics / output

@@ -369,46 +369,45 @@ class MeshValidator:
         Returns (world_hit (N,) bool, self_hit (N,) bool, {k: [part-obstacle names]}, {k: [part-part
         names]}) - with stop_at_first the scan of each kind stops at its first hit (later entries False).
         """
-        N, P = Ro.shape[:2]
-        world_hit = np.zeros(N, bool)
-        self_hit = np.zeros(N, bool)
-        names: dict = {}
-        snames: dict = {}
+        N = Ro.shape[0]
+        world_hit, self_hit, names, snames = np.zeros(N, bool), np.zeros(N, bool), {}, {}
         if N == 0:
             return world_hit, self_hit, names, snames
         c, e = self._aabbs(Ro, to)
-        req = fcl.CollisionRequest()
         if world and len(self.world_objs):
+            W = len(self.world_objs)
             ov = np.all(np.abs(c[:, :, None] - self.world_c[None, None]) <= e[:, :, None] + self.world_e[None, None],
-                        axis=-1)  # (N, P, W)
-            for k in np.nonzero(ov.any(axis=(1, 2)))[0]:
-                placed = set()
-                for p, w in zip(*np.nonzero(ov[k])):
+                        axis=-1).reshape(N, -1)  # (N, P * W) candidate part-obstacle pairs
+            pairs = [((q // W,), self.objects[q // W], self.world_objs[q % W],
+                      f"{self.parts[q // W][3]}-{self.world_names[q % W]}") for q in range(ov.shape[1])]
+            world_hit, names = self._narrow_phase(Ro, to, ov, pairs, stop_at_first)
+        if self_collision and len(self._pi):
+            I, J = self._pi, self._pj
+            ov = np.all(np.abs(c[:, I] - c[:, J]) <= e[:, I] + e[:, J], axis=-1)  # (N, Q) candidate part pairs
+            pairs = [((i, j), self.objects[i], self.objects[j], f"{self.parts[i][3]}-{self.parts[j][3]}")
+                     for i, j in zip(I, J)]
+            self_hit, snames = self._narrow_phase(Ro, to, ov, pairs, stop_at_first)
+        return world_hit, self_hit, names, snames
+
+    def _narrow_phase(self, Ro, to, ov, pairs, stop_at_first):
+        """Mesh collision of the candidate pairs `ov` (N, Q) bool; `pairs[q]` = (robot parts to place,
+        fcl object a, fcl object b, name). Returns (hit (N,), {k: [names]})."""
+        req = fcl.CollisionRequest()
+        hit, names = np.zeros(ov.shape[0], bool), {}
+        for k in np.nonzero(ov.any(axis=1))[0]:
+            placed = set()
+            for q in np.nonzero(ov[k])[0]:
+                parts, a, b, name = pairs[q]
+                for p in parts:
                     if p not in placed:
                         self._place(Ro, to, k, p)
                         placed.add(p)
-                    if fcl.collide(self.objects[p], self.world_objs[w], req, fcl.CollisionResult()):
-                        world_hit[k] = True
-                        names.setdefault(k, []).append(f"{self.parts[p][3]}-{self.world_names[w]}")
-                if world_hit[k] and stop_at_first:
-                    break
-        if self_collision and len(self._pi):
-            I, J = self._pi, self._pj
-            ov = np.all(np.abs(c[:, I] - c[:, J]) <= e[:, I] + e[:, J], axis=-1)  # (N, Q)
-            for k in np.nonzero(ov.any(axis=1))[0]:
-                placed = set()
-                for q in np.nonzero(ov[k])[0]:
-                    i, j = I[q], J[q]
-                    for p in (i, j):
-                        if p not in placed:
-                            self._place(Ro, to, k, p)
-                            placed.add(p)
-                    if fcl.collide(self.objects[i], self.objects[j], req, fcl.CollisionResult()):
-                        self_hit[k] = True
-                        snames.setdefault(k, []).append(f"{self.parts[i][3]}-{self.parts[j][3]}")
-                if self_hit[k] and stop_at_first:
-                    break
-        return world_hit, self_hit, names, snames
+                if fcl.collide(a, b, req, fcl.CollisionResult()):
+                    hit[k] = True
+                    names.setdefault(k, []).append(name)
+            if hit[k] and stop_at_first:
+                break
+        return hit, names
 
     def _min_distance(self, Ro, to, ks) -> float:
         """Exact minimum mesh-obstacle distance over poses `ks` (AABB lower bounds prune the pairs)."""

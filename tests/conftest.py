@@ -4,8 +4,6 @@ import os
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 import jaxmotion  # noqa: E402,F401  (sets its XLA CPU flags and thread stacks before jax starts a backend)
 
-import contextlib
-
 import pytest
 
 

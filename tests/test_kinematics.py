@@ -1,7 +1,5 @@
 """Forward kinematics vs yourdfpy (URDF) and MuJoCo's C mj_kinematics (MJCF); gradients vs FD."""
 
-import textwrap
-
 import jax
 import jax.numpy as jnp
 import numpy as np

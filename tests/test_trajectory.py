@@ -34,7 +34,7 @@ def test_hold_ends_is_at_rest_in_stencil_terms():
     np.testing.assert_allclose(np.asarray(g[HOLD + 1:-HOLD - 1]), np.asarray(q[HOLD + 1:-HOLD - 1]))
 
 
-def test_interpolation_uses_the_stencil_at_every_knot():
+def test_interpolation_uses_the_stencil_at_every_moving_knot():
     dt, k = 0.1, 4
     h = hold_ends(_smooth_path())
     T = h.shape[0]
@@ -43,8 +43,13 @@ def test_interpolation_uses_the_stencil_at_every_knot():
     v, a, _ = stencil_derivatives(h, dt)
     knots = np.arange(T - 1) * k  # the last knot's sample is the final (held, zeroed) state
     np.testing.assert_allclose(np.asarray(q)[knots], np.asarray(h)[:-1], atol=1e-5)
-    np.testing.assert_allclose(np.asarray(qd)[knots], np.asarray(v)[:-1], atol=1e-3)
-    np.testing.assert_allclose(np.asarray(qdd)[knots], np.asarray(a)[:-1], atol=1e-2)
+    moving = knots[HOLD + 1:T - 1 - HOLD]
+    np.testing.assert_allclose(np.asarray(qd)[moving], np.asarray(v)[HOLD + 1:T - 1 - HOLD], atol=1e-3)
+    np.testing.assert_allclose(np.asarray(qdd)[moving], np.asarray(a)[HOLD + 1:T - 1 - HOLD], atol=1e-2)
+    # held knots rest: the output stands still until knot HOLD and from knot T-1-HOLD on
+    np.testing.assert_allclose(np.asarray(q)[:HOLD * k + 1], np.asarray(h)[:1].repeat(HOLD * k + 1, 0), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(q)[(T - 1 - HOLD) * k:int(n)], np.asarray(h)[-1:].repeat(HOLD * k + 1, 0),
+                               atol=1e-6)
     np.testing.assert_allclose(np.asarray(q)[int(n) - 1], np.asarray(h)[-1], atol=1e-5)
     # the interpolated jerk near the ends stays below the interior's (no spike from a forced rest) ...
     def end_and_interior(traj):
@@ -57,6 +62,22 @@ def test_interpolation_uses_the_stencil_at_every_knot():
     # ... while the same path without held ends, forced to rest by the interpolation, spikes there
     ends, interior = end_and_interior(_smooth_path())
     assert ends > 3 * interior, (ends, interior)
+
+
+def test_interpolation_never_passes_held_ends():
+    """A goal (or start) on a joint limit: the output stays on its side of it (the stencil's backward
+    velocity at the held knots used to carry it 2e-5..5e-3 rad past, on a smooth / a linear path)."""
+    T, dt, k = 24, 0.1, 100
+    s = np.linspace(0, 1, T - 2 * HOLD)
+    for path in (10 * s ** 3 - 15 * s ** 4 + 6 * s ** 5, s, np.sin(np.pi * s / 2)):
+        h = jnp.asarray(np.concatenate([np.zeros(HOLD), path, np.ones(HOLD)])[:, None], jnp.float32)
+        q = np.asarray(interpolate(h, dt, dt / k, (T - 1) * k + 1)[0])
+        assert q.min() >= 0.0 and q.max() <= 1.0, (q.min(), q.max() - 1.0)
+    # the rule is per joint and needs exact equality: a trajectory without held ends keeps its
+    # stencil derivatives at knots 1..HOLD
+    q2 = _smooth_path()
+    qd = np.asarray(interpolate(q2, dt, dt, T)[1])
+    np.testing.assert_allclose(qd[1:HOLD + 1], np.asarray(stencil_derivatives(q2, dt)[0])[1:HOLD + 1], atol=1e-3)
 
 
 def test_interpolated_retime_is_exact():

@@ -30,9 +30,9 @@ from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from jaxmotion.planning.ik import IKConfig, IKResult, _ik_inputs, _solve_batch_jit
-from jaxmotion.planning.motion_gen import MotionPlan, PlanConfig, _plan_batch_jit, _split_goal
+from jaxmotion.planning.motion_gen import MotionPlan, PlanConfig, _batch_inputs, _plan_batch_jit
 from jaxmotion.robot.model import Robot
-from jaxmotion.world.world import World, stack_worlds
+from jaxmotion.world.world import World
 
 BATCH_AXIS = "batch"
 
@@ -253,21 +253,11 @@ def plan_batch_sharded(robot: Robot, world, start, goal, config: PlanConfig = Pl
     """
     _check_partition(partition)
     mesh = _resolve_mesh(devices, mesh)
-    start = jnp.asarray(start, jnp.float32)
-    robot.check_q(start)
-    gp, gq, joint_goal, _ = _split_goal(robot, goal)
-    B = start.reshape(-1, robot.dof).shape[0]
-    if gp.shape[0] != B:
-        raise ValueError(f"start has {B} problems but goal has {gp.shape[0]}")
-    if isinstance(world, (list, tuple)):
-        world = stack_worlds(world)
-    batched_world = world is not None and world.cuboid_pose.ndim == 3
-    if batched_world and world.cuboid_pose.shape[0] != B:
-        raise ValueError(f"start has {B} problems but the batched world has {world.cuboid_pose.shape[0]}")
-    key = jax.random.PRNGKey(0) if key is None else key
+    start, gp, gq, joint_goal, world, batched_world, key = _batch_inputs(robot, world, start, goal, key)
+    B = start.shape[0]
     lay = _Layout(mesh, B, process_local)
     keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(lay.offset + jnp.arange(B))
-    starts, gp, gq, keys = lay.shard((start.reshape(B, robot.dof), gp, gq, keys))
+    starts, gp, gq, keys = lay.shard((start, gp, gq, keys))
     world = lay.shard(world) if batched_world else lay.replicate(world)
     if partition == "shard_map":
         fn = _plan_shard_map(mesh, config, joint_goal, batched_world, world is not None)

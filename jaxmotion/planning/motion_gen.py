@@ -290,19 +290,27 @@ def plan_batch(robot: Robot, world, start, goal, config: PlanConfig = PlanConfig
     Returns:
         MotionPlan with leading axis B.
     """
+    start, gp, gq, joint_goal, world, batched_world, key = _batch_inputs(robot, world, start, goal, key)
+    keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(start.shape[0]))
+    return _plan_batch_jit(robot, world, start, gp, gq, keys, config, joint_goal, batched_world)
+
+
+def _batch_inputs(robot: Robot, world, start, goal, key):
+    """Checked `plan_batch` inputs (shared with `plan_batch_sharded`): start (B, dof), goal poses and
+    joints, whether the goal is a JointGoal, the world (a list stacked), whether it is batched, key."""
     start = jnp.asarray(start, jnp.float32)
     robot.check_q(start)
-    gp, gq, joint_goal, batch = _split_goal(robot, goal)
+    gp, gq, joint_goal, _ = _split_goal(robot, goal)
     B = start.reshape(-1, robot.dof).shape[0]
     if gp.shape[0] != B:
         raise ValueError(f"start has {B} problems but goal has {gp.shape[0]}")
     if isinstance(world, (list, tuple)):
         world = stack_worlds(world)
     batched_world = world is not None and world.cuboid_pose.ndim == 3
+    if batched_world and world.cuboid_pose.shape[0] != B:
+        raise ValueError(f"start has {B} problems but the batched world has {world.cuboid_pose.shape[0]}")
     key = jax.random.PRNGKey(0) if key is None else key
-    keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(B))
-    return _plan_batch_jit(robot, world, start.reshape(B, robot.dof), gp, gq, keys, config, joint_goal,
-                           batched_world)
+    return start.reshape(B, robot.dof), gp, gq, joint_goal, world, batched_world, key
 
 
 def _as_batch_of_one(goal):

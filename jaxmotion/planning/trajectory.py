@@ -7,9 +7,12 @@ starts and ends at rest (the seed's implicit start/end state duplication).
 With that padding the stencils give zero velocity and acceleration at the first knot only when
 the first HOLD + 1 = 3 waypoints are equal (v0 ~ -q2 + 8 q1 - 7 q0, a0 ~ -q2 + 16 q1 - 15 q0), and
 likewise at the end. Trajectory optimisation therefore holds them (`hold_ends`), so the at-rest
-boundary the optimiser sees is the one the quintic interpolation imposes: the interpolant's knot
-derivatives are the stencil's everywhere, and its jerk near the ends is bounded like the interior
-instead of spiking where a moving first segment would be forced to start from rest.
+boundary the optimiser sees is the one the quintic interpolation imposes, and the interpolant's jerk
+near the ends is bounded like the interior instead of spiking where a moving first segment would be
+forced to start from rest. The interpolant's knot derivatives are the stencil's except at the held
+knots, where they are zero: there the stencil points backward (at knot T-1-HOLD, v = (q[T-5] -
+q[T-1]) / (12 dt)), so the interpolant would pass the end point and come back - past a joint limit
+when the goal (or start) sits on it.
 """
 
 from __future__ import annotations
@@ -82,21 +85,30 @@ def _quintic_coeffs(p0, v0, a0, p1, v1, a1, h):
     return c0, c1, c2, c3, c4, c5
 
 
+def _knot_derivatives(q, dt):
+    """The interpolant's knot velocities and accelerations (T, dof): the stencil's, zero at both ends
+    and at held knots (within HOLD of an end and equal to it, per joint)."""
+    T = q.shape[0]
+    v, a, _ = stencil_derivatives(q, dt)
+    i = jnp.arange(T)[:, None]
+    rest = ((i <= HOLD) & (q == q[0])) | ((i >= T - 1 - HOLD) & (q == q[-1]))
+    rest = rest.at[0].set(True).at[-1].set(True)
+    return jnp.where(rest, 0.0, v), jnp.where(rest, 0.0, a)
+
+
 def interpolate(q, dt, out_dt, n_out: int):
     """Quintic-Hermite interpolation of a coarse trajectory to `n_out` samples at `out_dt`.
 
-    Knot velocities / accelerations come from the stencils, forced to zero at both ends, so the
-    output starts and ends at rest (position, velocity and acceleration continuous). For a
-    trajectory whose ends are held (`hold_ends` / `held`, as trajopt's are) the stencil values there
-    are already zero, so the knot derivatives are the stencil's everywhere. Samples past the end
-    hold the final state.
+    Knot velocities / accelerations come from the stencils, forced to zero at both ends and at the
+    held knots (within HOLD of an end and equal to it, per joint), so the output starts and ends at
+    rest (position, velocity and acceleration continuous) and never passes its end points: a
+    trajectory whose ends are held (`hold_ends` / `held`, as trajopt's are) rests there and then
+    moves off without first stepping back. Samples past the end hold the final state.
 
     Returns q, qd, qdd, qddd (n_out, dof) and the number of valid samples.
     """
     T = q.shape[0]
-    v, a, _ = stencil_derivatives(q, dt)
-    v = v.at[0].set(0.0).at[-1].set(0.0)
-    a = a.at[0].set(0.0).at[-1].set(0.0)
+    v, a = _knot_derivatives(q, dt)
     duration = (T - 1) * dt
     t = jnp.arange(n_out, dtype=q.dtype) * out_dt
     t = jnp.minimum(t, duration)
@@ -114,9 +126,30 @@ def interpolate(q, dt, out_dt, n_out: int):
 
 
 def interpolated_limit_ratio(q, dt, out_dt, n_out, vmax, amax, jmax):
-    """Like `limit_ratio` but on the analytic derivatives of the interpolated trajectory."""
-    _, v, a, j, _ = interpolate(q, dt, out_dt, n_out)
-    rv = jnp.max(jnp.abs(v) / vmax)
-    ra = jnp.sqrt(jnp.max(jnp.abs(a) / amax))
-    rj = jnp.cbrt(jnp.max(jnp.abs(j) / jmax))
+    """Like `limit_ratio` but on the interpolated trajectory: velocity at the output samples and the
+    knots, acceleration and jerk at their exact maxima on every segment (jerk is quadratic per segment:
+    its ends and vertex; acceleration is cubic: its ends and the jerk's roots), so that a trajectory
+    retimed by this ratio meets the acceleration and jerk limits between samples too."""
+    _, v, _, _, _ = interpolate(q, dt, out_dt, n_out)
+    kv, ka = _knot_derivatives(q, dt)
+    _, _, c2, c3, c4, c5 = _quintic_coeffs(q[:-1], kv[:-1], ka[:-1], q[1:], kv[1:], ka[1:], dt)  # (T-1, dof)
+    # jerk 6 c3 + 24 c4 t + 60 c5 t^2 on [0, dt]: ends and vertex
+    safe = lambda x: jnp.where(jnp.abs(x) > 1e-30, x, 1e-30)  # noqa: E731
+    tv = jnp.clip(-c4 / (5 * safe(c5)), 0.0, dt)
+    jerk = lambda t: 6 * c3 + t * (24 * c4 + t * 60 * c5)  # noqa: E731
+    jm = jnp.maximum(jnp.maximum(jnp.abs(jerk(0.0)), jnp.abs(jerk(dt))), jnp.abs(jerk(tv)))
+    # acceleration 2 c2 + 6 c3 t + 12 c4 t^2 + 20 c5 t^3: ends and the real roots of the jerk in [0, dt]
+    acc = lambda t: 2 * c2 + t * (6 * c3 + t * (12 * c4 + t * 20 * c5))  # noqa: E731
+    A, Bq, C = 60 * c5, 24 * c4, 6 * c3
+    disc = jnp.maximum(Bq * Bq - 4 * A * C, 0.0)
+    sq = jnp.sqrt(disc)
+    lin = jnp.abs(A) <= 1e-12 * (jnp.abs(Bq) + jnp.abs(C) + 1e-30)
+    r1 = jnp.where(lin, -C / safe(Bq), (-Bq + sq) / (2 * safe(A)))
+    r2 = jnp.where(lin, -C / safe(Bq), (-Bq - sq) / (2 * safe(A)))
+    am = jnp.maximum(jnp.abs(acc(0.0)), jnp.abs(acc(dt)))
+    for r in (r1, r2):
+        am = jnp.maximum(am, jnp.abs(acc(jnp.clip(r, 0.0, dt))))
+    rv = jnp.maximum(jnp.max(jnp.abs(v) / vmax), jnp.max(jnp.abs(kv) / vmax))
+    ra = jnp.sqrt(jnp.max(am / amax))
+    rj = jnp.cbrt(jnp.max(jm / jmax))
     return jnp.maximum(jnp.maximum(rv, ra), rj)
