@@ -17,7 +17,8 @@ RESULTS = Path(__file__).resolve().parent / "results"
 def device_name() -> str:
     d = jax.devices()[0]
     kind = getattr(d, "device_kind", d.platform)
-    return f"{d.platform}:{kind} x{jax.device_count()} (jax {jax.__version__})"
+    flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split() if f.startswith("--xla_gpu"))
+    return f"{d.platform}:{kind} x{jax.device_count()} (jax {jax.__version__})" + (f", XLA_FLAGS {flags}" if flags else "")
 
 
 def commit() -> str:

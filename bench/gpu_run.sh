@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Run benchmarks on the GPU machine, each under its own time limit, logs and result tables to $OUT.
 # Usage (device run, after `source bench/device_prelude.sh`): bash bench/gpu_run.sh "kinematics:90" "ik:150 --x"
-# Each argument is "<module>:<seconds> [args...]" for `python -m bench.<module>`.
+# Each argument is "[VAR=value ]<module>:<seconds> [args...]" for `python -m bench.<module>`.
 # The device brings back only a few files, so the benchmarks write into a scratch folder and, after
 # each module, everything they wrote is packed into $OUT/results_<tag>.tgz (tag: $GPU_RUN_TAG).
 set -u
@@ -10,13 +10,23 @@ RAW="${TMPDIR:-/tmp}/bench_raw"; mkdir -p "$RAW"
 TAG="${GPU_RUN_TAG:-run}"
 export JAXMOTION_COMMIT="${JAXMOTION_COMMIT:-$(cat bench/.commit 2>/dev/null || echo unknown)}"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader >> "$OUT/log.txt" 2>&1
+# XLA's GPU compile of programs with many tiny dots (FK) spends minutes autotuning and compiling a
+# Triton GEMM per dot; use cuBLAS without autotuning unless GPU_XLA_FLAGS says otherwise (checked first:
+# an unknown flag would abort every benchmark)
+GPU_XLA_FLAGS="${GPU_XLA_FLAGS---xla_gpu_autotune_level=0 --xla_gpu_enable_triton_gemm=false}"
+if [ -n "$GPU_XLA_FLAGS" ] && XLA_FLAGS="${XLA_FLAGS:-} $GPU_XLA_FLAGS" python -c "import jax, jax.numpy as jnp; (jnp.ones((64, 3, 3)) @ jnp.ones((3, 3))).block_until_ready()" >> "$OUT/log.txt" 2>&1; then
+  export XLA_FLAGS="${XLA_FLAGS:-} $GPU_XLA_FLAGS"
+fi
+echo "XLA_FLAGS=${XLA_FLAGS:-}" >> "$OUT/log.txt"
 for spec in "$@"; do
+  envs=()
+  while [[ "$spec" =~ ^[A-Z_]+=[^\ ]+\  ]]; do envs+=("${spec%% *}"); spec="${spec#* }"; done
   head="${spec%% *}"; rest=""; [ "$head" != "$spec" ] && rest="${spec#* }"
   mod="${head%%:*}"; secs="${head##*:}"
-  echo "=== bench.$mod ($secs s) $rest $(date -u +%T)" | tee -a "$OUT/log.txt"
+  echo "=== bench.$mod ($secs s) ${envs[*]:-} $rest $(date -u +%T)" | tee -a "$OUT/log.txt"
   t0=$(date +%s)
   # shellcheck disable=SC2086
-  OUT="$RAW" timeout --signal=INT --kill-after=10 "$secs" python -m "bench.$mod" $rest >> "$OUT/log.txt" 2>&1
+  env "${envs[@]}" OUT="$RAW" timeout --signal=INT --kill-after=10 "$secs" python -m "bench.$mod" $rest >> "$OUT/log.txt" 2>&1
   echo "=== bench.$mod rc=$? in $(( $(date +%s) - t0 )) s" | tee -a "$OUT/log.txt"
   tar czf "$OUT/results_$TAG.tgz" -C "$RAW" . 2>/dev/null
 done

@@ -194,6 +194,95 @@ def main(argv=None):
     b_rounds = np.asarray(rb.rounds)
     print(f"batch: compile {compile_batch:.1f}s, {tb['median']*1e3:.1f} ms", flush=True)
 
+    def tables(ompl, ompl_note):
+        """Write the table (again): first without OMPL, so that a run stopped during it keeps the rest."""
+        s_succ = np.array([s["success"] for s in single])
+        s_time = np.array([s["time"] for s in single])
+        s_len = np.array([s["length"] for s in single])
+        s_glen = np.array([s["graph_length"] for s in single])
+        o_idx = sorted(ompl)
+        o_succ = np.array([ompl[i]["success"] for i in o_idx], bool)
+        o_time = np.array([ompl[i]["time"] for i in o_idx])
+        o_len = np.array([ompl[i]["length"] for i in o_idx])
+        both = [i for k, i in enumerate(o_idx) if o_succ[k] and s_succ[i]]
+
+        def pct(mask, sel=None):
+            mask = np.asarray(mask, bool)
+            sel = np.ones_like(mask) if sel is None else np.asarray(sel, bool)
+            return f"{100.0 * mask[sel].mean():.1f}% ({int(mask[sel].sum())}/{int(sel.sum())})" if sel.sum() else "-"
+
+        def ms(x):
+            return float(np.asarray(x) * 1e3)
+
+        header = ["planner", "problems", "success (valid)", "success (all)", "time / problem median (ms)",
+                  "mean (ms)", "p90 (ms)", "path length mean (rad)", "length on common (rad)"]
+        rows = []
+        rows.append(["jaxmotion plan_path (one query per call)", n, pct(s_succ, valid), pct(s_succ),
+                     ms(np.median(s_time)), ms(s_time.mean()), ms(np.percentile(s_time, 90)),
+                     float(s_len[s_succ].mean()) if s_succ.any() else "-",
+                     float(np.mean([s_len[i] for i in both])) if both else "-"])
+        rows.append([f"jaxmotion plan_path_batch (all {n} in one call, lanes={lanes})", n,
+                     pct(b_success, valid), pct(b_success), f"{ms(tb['median']):.1f} per call",
+                     ms(tb["median"] / n), "-", float(b_length[b_success].mean()) if b_success.any() else "-",
+                     "-"])
+        if ompl:
+            valid_o = valid[o_idx]
+            rows.append(["OMPL RRTConnect + simplify (CPU, 1 core per problem)", len(o_idx),
+                         pct(o_succ, valid_o), pct(o_succ), ms(np.median(o_time)), ms(o_time.mean()),
+                         ms(np.percentile(o_time, 90)),
+                         float(o_len[o_succ].mean()) if o_succ.any() else "-",
+                         float(np.mean([ompl[i]["length"] for i in both])) if both else "-"])
+        rows.append(["cuRobo graph planner (published, not run here)", "-", "-", "-", "16-20", "-", "-", "-", "-"])
+        rows.append(["VAMP RRTConnect (published, 1 CPU core, not run here)", "-", "-", "-", "0.035", "-", "-",
+                     "-", "-"])
+
+        # per-scene breakdown
+        lines = ["## Per scene", "",
+                 "| scene | valid | plan_path success | median ms | mean length | batch success | "
+                 "OMPL success | OMPL median ms | OMPL mean length |", "|---|---|---|---|---|---|---|---|---|"]
+        for sc in dict.fromkeys(scenes):
+            sel = np.array([x == sc for x in scenes])
+            osel = [i for i in o_idx if scenes[i] == sc]
+            o_ok = [ompl[i]["success"] for i in osel]
+            lines.append(
+                f"| {sc} | {int(valid[sel].sum())}/{int(sel.sum())} | {pct(s_succ, sel)} | "
+                f"{ms(np.median(s_time[sel])):.2f} | {s_len[sel & s_succ].mean() if (sel & s_succ).any() else float('nan'):.3f} | "
+                f"{pct(b_success, sel)} | "
+                + (f"{100 * np.mean(o_ok):.0f}% | {ms(np.median([ompl[i]['time'] for i in osel])):.0f} | "
+                   f"{np.mean([ompl[i]['length'] for i in osel if ompl[i]['success']]) if any(o_ok) else float('nan'):.3f} |"
+                   if osel else "- | - | - |"))
+        statuses = {jm_status.name(k): int(v) for k, v in
+                    zip(*np.unique([s["status"] for s in single], return_counts=True))}
+        rounds = np.array([s["rounds"] for s in single])
+        shortcut_gain = float(np.mean(1 - s_len[s_succ] / np.maximum(s_glen[s_succ], 1e-9))) if s_succ.any() else 0.0
+        lines += ["", "## Planner internals", "",
+                  f"- statuses (plan_path): {statuses}",
+                  f"- rounds used (plan_path): 0 (heuristics) {int((rounds == 0).sum())}, "
+                  + ", ".join(f"{r}: {int((rounds == r).sum())}" for r in range(1, config.rounds + 1)),
+                  f"- rounds used (batch): mean {b_rounds.mean():.2f}",
+                  f"- shortcutting shortens the graph path by {100 * shortcut_gain:.1f}% on average",
+                  f"- compile: plan_path {compile_single:.1f} s, plan_path_batch {compile_batch:.1f} s (first call)",
+                  f"- batch call timing: median {ms(tb['median']):.1f} ms, p10 {ms(tb['p10']):.1f}, p90 {ms(tb['p90']):.1f} "
+                  f"over {tb['n']} calls"]
+        if ompl:
+            vc = np.array([ompl[i]["validity_calls"] for i in o_idx])
+            st = np.array([ompl[i]["states_checked"] for i in o_idx])
+            ps = np.array([ompl[i]["plan_time"] for i in o_idx])
+            lines += [f"- OMPL: median plan {ms(np.median(ps)):.0f} ms + simplify "
+                      f"{ms(np.median([ompl[i]['simplify_time'] for i in o_idx])):.0f} ms; median "
+                      f"{int(np.median(vc))} state-validity calls and {int(np.median(st))} states checked per "
+                      f"problem (the JAX-on-CPU checker costs tens of us per call, so OMPL's times here are "
+                      f"dominated by it; VAMP's vectorised checker is ~1000x cheaper per state)"]
+        notes = (f"Franka Panda, 61 spheres + self-collision, {n} MotionBenchMaker problems "
+                 f"({int(valid.sum())} valid under this model), joint goals, resolution {RESOLUTION} rad "
+                 f"(L2) for steering and OMPL's motion validator. Cage scene: Cube1 shrunk 4 cm per edge "
+                 f"{'(off)' if args.no_cage_fix else '(on)'}. Planner config: {config}. {ompl_note}")
+        write_table(args.name, "Parallel geometric planner on MotionBenchMaker (Panda, joint goals)", header,
+                    rows, notes=notes, extra_sections="\n".join(lines))
+
+
+    tables({}, "OMPL: not run (yet) when this table was written.")
+
     # ---- OMPL
     ompl = {}
     ompl_note = ""
@@ -216,91 +305,7 @@ def main(argv=None):
         else:
             ompl_note = f"OMPL not available here ({IMPORT_ERROR}); peer rows left out."
 
-    # ---- tables
-    s_succ = np.array([s["success"] for s in single])
-    s_time = np.array([s["time"] for s in single])
-    s_len = np.array([s["length"] for s in single])
-    s_glen = np.array([s["graph_length"] for s in single])
-    o_idx = sorted(ompl)
-    o_succ = np.array([ompl[i]["success"] for i in o_idx], bool)
-    o_time = np.array([ompl[i]["time"] for i in o_idx])
-    o_len = np.array([ompl[i]["length"] for i in o_idx])
-    both = [i for k, i in enumerate(o_idx) if o_succ[k] and s_succ[i]]
-
-    def pct(mask, sel=None):
-        mask = np.asarray(mask, bool)
-        sel = np.ones_like(mask) if sel is None else np.asarray(sel, bool)
-        return f"{100.0 * mask[sel].mean():.1f}% ({int(mask[sel].sum())}/{int(sel.sum())})" if sel.sum() else "-"
-
-    def ms(x):
-        return float(np.asarray(x) * 1e3)
-
-    header = ["planner", "problems", "success (valid)", "success (all)", "time / problem median (ms)",
-              "mean (ms)", "p90 (ms)", "path length mean (rad)", "length on common (rad)"]
-    rows = []
-    rows.append(["jaxmotion plan_path (one query per call)", n, pct(s_succ, valid), pct(s_succ),
-                 ms(np.median(s_time)), ms(s_time.mean()), ms(np.percentile(s_time, 90)),
-                 float(s_len[s_succ].mean()) if s_succ.any() else "-",
-                 float(np.mean([s_len[i] for i in both])) if both else "-"])
-    rows.append([f"jaxmotion plan_path_batch (all {n} in one call, lanes={lanes})", n,
-                 pct(b_success, valid), pct(b_success), f"{ms(tb['median']):.1f} per call",
-                 ms(tb["median"] / n), "-", float(b_length[b_success].mean()) if b_success.any() else "-",
-                 "-"])
-    if ompl:
-        valid_o = valid[o_idx]
-        rows.append(["OMPL RRTConnect + simplify (CPU, 1 core per problem)", len(o_idx),
-                     pct(o_succ, valid_o), pct(o_succ), ms(np.median(o_time)), ms(o_time.mean()),
-                     ms(np.percentile(o_time, 90)),
-                     float(o_len[o_succ].mean()) if o_succ.any() else "-",
-                     float(np.mean([ompl[i]["length"] for i in both])) if both else "-"])
-    rows.append(["cuRobo graph planner (published, not run here)", "-", "-", "-", "16-20", "-", "-", "-", "-"])
-    rows.append(["VAMP RRTConnect (published, 1 CPU core, not run here)", "-", "-", "-", "0.035", "-", "-",
-                 "-", "-"])
-
-    # per-scene breakdown
-    lines = ["## Per scene", "",
-             "| scene | valid | plan_path success | median ms | mean length | batch success | "
-             "OMPL success | OMPL median ms | OMPL mean length |", "|---|---|---|---|---|---|---|---|---|"]
-    for sc in dict.fromkeys(scenes):
-        sel = np.array([x == sc for x in scenes])
-        osel = [i for i in o_idx if scenes[i] == sc]
-        o_ok = [ompl[i]["success"] for i in osel]
-        lines.append(
-            f"| {sc} | {int(valid[sel].sum())}/{int(sel.sum())} | {pct(s_succ, sel)} | "
-            f"{ms(np.median(s_time[sel])):.2f} | {s_len[sel & s_succ].mean() if (sel & s_succ).any() else float('nan'):.3f} | "
-            f"{pct(b_success, sel)} | "
-            + (f"{100 * np.mean(o_ok):.0f}% | {ms(np.median([ompl[i]['time'] for i in osel])):.0f} | "
-               f"{np.mean([ompl[i]['length'] for i in osel if ompl[i]['success']]) if any(o_ok) else float('nan'):.3f} |"
-               if osel else "- | - | - |"))
-    statuses = {jm_status.name(k): int(v) for k, v in
-                zip(*np.unique([s["status"] for s in single], return_counts=True))}
-    rounds = np.array([s["rounds"] for s in single])
-    shortcut_gain = float(np.mean(1 - s_len[s_succ] / np.maximum(s_glen[s_succ], 1e-9))) if s_succ.any() else 0.0
-    lines += ["", "## Planner internals", "",
-              f"- statuses (plan_path): {statuses}",
-              f"- rounds used (plan_path): 0 (heuristics) {int((rounds == 0).sum())}, "
-              + ", ".join(f"{r}: {int((rounds == r).sum())}" for r in range(1, config.rounds + 1)),
-              f"- rounds used (batch): mean {b_rounds.mean():.2f}",
-              f"- shortcutting shortens the graph path by {100 * shortcut_gain:.1f}% on average",
-              f"- compile: plan_path {compile_single:.1f} s, plan_path_batch {compile_batch:.1f} s (first call)",
-              f"- batch call timing: median {ms(tb['median']):.1f} ms, p10 {ms(tb['p10']):.1f}, p90 {ms(tb['p90']):.1f} "
-              f"over {tb['n']} calls"]
-    if ompl:
-        vc = np.array([ompl[i]["validity_calls"] for i in o_idx])
-        st = np.array([ompl[i]["states_checked"] for i in o_idx])
-        ps = np.array([ompl[i]["plan_time"] for i in o_idx])
-        lines += [f"- OMPL: median plan {ms(np.median(ps)):.0f} ms + simplify "
-                  f"{ms(np.median([ompl[i]['simplify_time'] for i in o_idx])):.0f} ms; median "
-                  f"{int(np.median(vc))} state-validity calls and {int(np.median(st))} states checked per "
-                  f"problem (the JAX-on-CPU checker costs tens of us per call, so OMPL's times here are "
-                  f"dominated by it; VAMP's vectorised checker is ~1000x cheaper per state)"]
-    notes = (f"Franka Panda, 61 spheres + self-collision, {n} MotionBenchMaker problems "
-             f"({int(valid.sum())} valid under this model), joint goals, resolution {RESOLUTION} rad "
-             f"(L2) for steering and OMPL's motion validator. Cage scene: Cube1 shrunk 4 cm per edge "
-             f"{'(off)' if args.no_cage_fix else '(on)'}. Planner config: {config}. {ompl_note}")
-    write_table(args.name, "Parallel geometric planner on MotionBenchMaker (Panda, joint goals)", header,
-                rows, notes=notes, extra_sections="\n".join(lines))
-
+    tables(ompl, ompl_note)
 
 if __name__ == "__main__":
     main()

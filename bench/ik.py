@@ -25,16 +25,23 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="tiny CPU smoke run")
     ap.add_argument("--cpu", action="store_true", help="CPU run (batch <= 100) with the pinocchio peer; ik_cpu.md")
     ap.add_argument("--peer-problems", type=int, default=200)
+    ap.add_argument("--sizes", default=None, help="comma-separated batch sizes (default 1,10,100,1000,2000)")
+    ap.add_argument("--no-world", action="store_true", help="only the rows without a world")
+    ap.add_argument("--name", default=None, help="result name (default ik; ik_cpu on a CPU)")
     args = ap.parse_args(argv)
     robot = jm.load_robot("franka_panda")
     sizes = [1, 10] if args.quick else ([1, 10, 100] if args.cpu else [1, 10, 100, 1000, 2000])
+    if args.sizes:
+        sizes = [int(v) for v in args.sizes.split(",")]
     cfg = jm.IKConfig(num_seeds=8) if args.quick else jm.IKConfig()
     tools = jax.jit(lambda r, q: jm.forward_kinematics(r, q).tool_poses[:, 0])
-    name = "ik_cpu" if (args.quick or args.cpu) else "ik"
+    name = args.name or ("ik_cpu" if (args.quick or args.cpu) else "ik")
     rows = LiveRows(name, TITLE, HEADER, _notes(cfg))
     shelf = load_scene("mbm_bookshelf_small_0")
     runs = [("none", None, cfg, sizes), ("bookshelf_small", shelf, cfg, [n for n in sizes if n in (1, 10, 1000)])]
-    if not (args.quick or args.cpu):  # the Pallas collision kernels inside IK, same problems
+    if args.no_world:
+        runs = runs[:1]
+    elif not (args.quick or args.cpu):  # the Pallas collision kernels inside IK, same problems
         runs.append(("bookshelf_small, Pallas kernels", shelf, dataclasses.replace(cfg, collision_impl="kernel"),
                      [n for n in sizes if n == 1000]))
     for world_name, world, cfg, run_sizes in runs:
@@ -63,7 +70,9 @@ HEADER = ["world", "batch", "ms/batch", "solutions/s", "success %", "pos err med
 
 
 def _notes(cfg):
-    return (f"IKConfig: {cfg.num_seeds} seeds, {cfg.lbfgs.max_iterations} L-BFGS iterations, particle warm start; "
+    from jaxmotion.robot.kinematics import fk_layout
+
+    return (f"FK layout: {fk_layout()}. IKConfig: {cfg.num_seeds} seeds, {cfg.lbfgs.max_iterations} L-BFGS iterations, particle warm start; "
             "bookshelf rows: collision-free IK (targets from collision-free random configurations), success "
             "includes collision-free; 'Pallas kernels': the same with IKConfig(collision_impl='kernel').\n"
             "References (published, RTX 4090, PyRoki's benchmark, not measured here): batch 1000 "

@@ -98,7 +98,8 @@ NOTES = ("Targets (H100): 1M configurations <= 0.5 ms forward; batch 1000 >= 3x 
          "one configuration per call (forwardKinematics + updateFramePlacements); where it is not "
          "installed (the GPU image lacks it: its wheels exceed the device's upload limit) the row says "
          "so, and `python -m bench.kinematics --cpu` measures it beside jaxmotion on a CPU.\n"
-         "Layouts: 'dense' ((..., 3, 3) frames, the default everywhere); 'elementwise' (one array per "
+         "Layouts: 'dense' ((..., 3, 3) frames and dots, the default everywhere); 'linkwise' (the same "
+         "frames, products as multiply-adds, an optimization barrier per link); 'elementwise' (one array per "
          "frame entry) is timed only with --elementwise: on an H100 its compile did not finish within "
          "75 s in an earlier run (XLA duplicates producers along the unrolled chain).")
 
@@ -110,6 +111,7 @@ def main(argv=None):
                     help="CPU run: jaxmotion (dense layout) and pinocchio on this machine, no MJX "
                          "(its kinematics compile takes minutes on the CPU); writes kinematics_cpu.md")
     ap.add_argument("--elementwise", action="store_true", help="also time the elementwise FK layout")
+    ap.add_argument("--layouts", default="dense,linkwise", help="FK layouts timed at every size")
     args = ap.parse_args(argv)
     on_cpu = args.quick or args.cpu
     if args.quick:
@@ -120,7 +122,7 @@ def main(argv=None):
         sizes, mjx_sizes = [1, 100, 1000, 10_000, 100_000, 1_000_000], [1, 1000, 100_000]
     name = "kinematics_cpu" if on_cpu else "kinematics"
     rows = LiveRows(name, TITLE, HEADER, NOTES)
-    _jaxmotion_rows(sizes, ["dense"], rows)
+    _jaxmotion_rows(sizes, args.layouts.split(","), rows)
     if mjx_sizes:
         _mjx_rows(mjx_sizes, rows)
     else:

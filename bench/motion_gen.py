@@ -201,7 +201,7 @@ _VAL_OPTS: dict = {}
 
 def _val_init(opts: dict):
     os.environ["JAX_PLATFORMS"] = "cpu"  # never touch the accelerator from a worker
-    os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
+    os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")  # one thread per worker
     import jax
 
     jax.config.update("jax_platforms", "cpu")  # also when jax was imported before (spawned from the CLI)

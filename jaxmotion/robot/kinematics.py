@@ -13,7 +13,13 @@ The chain is unrolled over links at trace time. Two layouts of the same maths:
   printed nothing in 170 s, and the trajopt cost built on it ran at ~7 ms per L-BFGS iteration
   (bench/results/h100_2026-12-13_run.log). Kept for experiments.
 
-`JAXMOTION_FK_LAYOUT=elementwise|dense` overrides the choice.
+- "linkwise": (..., 3, 3) frames like "dense", but the 3x3 products written as three broadcast
+  multiply-adds (no dots: on a GPU each tiny batched dot is a kernel launch of its own, and the
+  dense layout's ~4 per joint made batch-1 FK cost ~310 us on an H200), with an
+  `optimization_barrier` after every link so that XLA fuses each link into one loop instead of
+  duplicating the chain into its consumers (what stalls the elementwise layout's compile).
+
+`JAXMOTION_FK_LAYOUT=elementwise|dense|linkwise` overrides the choice.
 """
 
 from __future__ import annotations
@@ -37,11 +43,14 @@ class Kinematics:
     spheres: jax.Array  # (..., n_spheres, 4) centre xyz + radius
 
 
+LAYOUTS = ("dense", "elementwise", "linkwise")
+
+
 def fk_layout() -> str:
     env = os.environ.get("JAXMOTION_FK_LAYOUT")
     if env:
-        if env not in ("elementwise", "dense"):
-            raise ValueError(f"JAXMOTION_FK_LAYOUT must be 'elementwise' or 'dense', got {env!r}")
+        if env not in LAYOUTS:
+            raise ValueError(f"JAXMOTION_FK_LAYOUT must be one of {LAYOUTS}, got {env!r}")
         return env
     return "dense"
 
@@ -136,14 +145,55 @@ def _frames_dense(robot: Robot, q):
     return jnp.stack(Rs, -3), jnp.stack(ts, -2)
 
 
+# ---------------- linkwise layout ----------------
+
+def _mm3(A, B):
+    """A (..., 3, 3) @ B (..., 3, 3) as broadcast multiply-adds (no dot)."""
+    return A[..., :, 0:1] * B[..., 0:1, :] + A[..., :, 1:2] * B[..., 1:2, :] + A[..., :, 2:3] * B[..., 2:3, :]
+
+
+def _mv3(A, v):
+    """A (..., 3, 3) @ v (3,) as multiply-adds."""
+    return A[..., :, 0] * v[0] + A[..., :, 1] * v[1] + A[..., :, 2] * v[2]
+
+
+def _frames_linkwise(robot: Robot, q):
+    batch = q.shape[:-1]
+    O = robot.joint_origin_rot.astype(q.dtype)
+    P = robot.joint_origin_pos.astype(q.dtype)
+    A = robot.joint_axis.astype(q.dtype)
+    Rs = [jnp.broadcast_to(jnp.eye(3, dtype=q.dtype), batch + (3, 3))]
+    ts = [jnp.zeros(batch + (3,), q.dtype)]
+    for i in range(1, robot.n_links):
+        p = robot.parent[i]
+        Ri = _mm3(Rs[p], O[i])
+        ti = ts[p] + _mv3(Rs[p], P[i])
+        jt = robot.joint_type[i]
+        if jt != FIXED:
+            theta = _joint_value(robot, q, i)[..., None]
+            if jt == REVOLUTE:
+                K = _cross_matrix(A[i])
+                s, c = jnp.sin(theta)[..., None], jnp.cos(theta)[..., None]
+                Ri = Ri + s * _mm3(Ri, K) + (1.0 - c) * _mm3(Ri, K @ K)
+            elif jt == PRISMATIC:
+                ti = ti + _mv3(Ri, A[i]) * theta
+        Ri, ti = jax.lax.optimization_barrier((Ri, ti))
+        Rs.append(Ri)
+        ts.append(ti)
+    return jnp.stack(Rs, -3), jnp.stack(ts, -2)
+
+
 def link_frames(robot: Robot, q):
     """Rotation (..., n_links, 3, 3) and translation (..., n_links, 3) of every link."""
     robot.check_q(q)
     q = jnp.asarray(q)
     if not jnp.issubdtype(q.dtype, jnp.floating):
         q = q.astype(jnp.float32)
-    if fk_layout() == "dense":
+    layout = fk_layout()
+    if layout == "dense":
         return _frames_dense(robot, q)
+    if layout == "linkwise":
+        return _frames_linkwise(robot, q)
     return _frames_elementwise(robot, q)
 
 
