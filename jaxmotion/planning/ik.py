@@ -53,8 +53,10 @@ class IKConfig:
     particle: Optional[ParticleConfig] = ParticleConfig(num_particles=16, iterations=4, init_std=0.2,
                                                         beta=0.05)
     return_seeds: bool = False
-    # collision costs: "reference" (jnp), "kernel" (Pallas) or "auto" (kernel on GPU); see costs/backend.py
-    collision_impl: str = "reference"
+    # collision costs: "auto" (the Pallas kernels on a GPU where they measured faster: world and swept
+    # terms, self-collision from 8192 configurations; the jnp reference elsewhere), "kernel" or
+    # "reference"; see costs/backend.py and bench/results/collision.md
+    collision_impl: str = "auto"
 
     def __post_init__(self):
         check_impl(self.collision_impl)

@@ -63,8 +63,10 @@ class TrajOptConfig:
                                      line_search_scales=(0.01, 0.1, 0.3, 0.6, 1.0), step_clamp=0.2)
     stages: int = 2  # optimise at initial_dt, then re-optimise at the retimed dt
     particle: Optional[ParticleConfig] = None
-    # collision costs: "reference" (jnp), "kernel" (Pallas) or "auto" (kernel on GPU); see costs/backend.py
-    collision_impl: str = "reference"
+    # collision costs: "auto" (the Pallas kernels on a GPU where they measured faster: world and swept
+    # terms, self-collision from 8192 configurations; the jnp reference elsewhere), "kernel" or
+    # "reference"; see costs/backend.py and bench/results/collision.md
+    collision_impl: str = "auto"
 
     def __post_init__(self):
         check_impl(self.collision_impl)
