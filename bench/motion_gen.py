@@ -125,12 +125,12 @@ def plan_config(name: str):
         cfg = jm.PlanConfig(
             ik=jm.IKConfig(num_seeds=8, lbfgs=lb(max_iterations=60, fixed_iterations=True, history=6, gradient_tol=1e-10,
                                                  cost_delta_tol=0.0, step_clamp=0.3)),
-            trajopt=jm.TrajOptConfig(horizon=24, lbfgs=lb(max_iterations=40, fixed_iterations=True, history=6,
-                                                          gradient_tol=1e-9, cost_delta_tol=0.0,
-                                                          line_search_scales=(0.01, 0.1, 0.3, 0.6, 1.0), step_clamp=0.2)),
+            trajopt=jm.TrajOptConfig(horizon=24, sweep_steps=1, lbfgs=lb(
+                max_iterations=30, fixed_iterations=True, history=6, gradient_tol=1e-9, cost_delta_tol=0.0,
+                line_search_scales=(0.01, 0.1, 0.3, 0.6, 1.0), step_clamp=0.2)),
             max_attempts=2, num_goal_seeds=2)
         return cfg, ("CPU-sized PlanConfig (tests/test_motion_gen.py's: 8 IK seeds x 60 L-BFGS iterations, "
-                     "horizon 24, 40 trajopt iterations, 2 goal seeds, 2 attempts)")
+                     "horizon 24, 30 trajopt iterations, 1 swept sample per direction, 2 goal seeds, 2 attempts)")
     raise SystemExit(f"unknown --config {name!r} (default, cpu)")
 
 

@@ -115,6 +115,29 @@ def test_gradients_match_finite_differences(x64):
     np.testing.assert_allclose(jf, jr, atol=1e-9)
 
 
+@pytest.mark.parametrize("layout", ["linkwise"])
+def test_other_fk_layouts_match_dense(layout, monkeypatch):
+    """The GPU-oriented layouts compute the same FK and gradients as the default (dense) one, under
+    jit + vmap; the chosen layout is read at trace time."""
+    robot = jm.load_robot("dual_ur10e")  # two branches from one base: parents are not always i - 1
+    q = jnp.asarray(_random_q(robot, 16, seed=11), jnp.float32)
+    w = jnp.asarray(np.random.default_rng(12).normal(size=(robot.sphere_radii.shape[0], 4)), jnp.float32)
+
+    def run():
+        f = lambda q: jnp.sum(jm.forward_kinematics(robot, q).spheres * w)  # noqa: E731
+        k = jax.jit(lambda q: jm.forward_kinematics(robot, q))(q)
+        return k, jax.jit(jax.vmap(jax.grad(f)))(q)
+
+    ref = run()
+    monkeypatch.setenv("JAXMOTION_FK_LAYOUT", layout)
+    out = run()
+    for a, b in zip(jax.tree_util.tree_leaves(ref), jax.tree_util.tree_leaves(out)):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), atol=2e-5)
+    monkeypatch.setenv("JAXMOTION_FK_LAYOUT", "sparse")
+    with pytest.raises(ValueError, match="JAXMOTION_FK_LAYOUT"):
+        jm.forward_kinematics(robot, q)
+
+
 def test_gradients_wrt_robot_leaves():
     robot = jm.load_robot("franka_panda")
     q = robot.retract

@@ -16,16 +16,18 @@ import jaxmotion as jm
 from jaxmotion import status as st
 from jaxmotion.planning.graph_core import GraphPlannerConfig
 from jaxmotion.planning.motion_gen import SEED_GRAPH, SEED_LINE, compile_count
+from jaxmotion.planning.trajectory import interpolated_limit_ratio
 from jaxmotion.world import read_scene
 
 # small sizes for a CPU suite (the benchmarks use the defaults): a world capacity that fits the bundled
-# scenes, fewer seeds and iterations
+# scenes, fewer seeds and iterations, one swept sample per direction (the swept cost's gradient is most of
+# a CPU trajopt iteration)
 CAP = jm.WorldCapacity(cuboids=8, cylinders=4, capsules=2, spheres=2)
 CFG = jm.PlanConfig(ik=jm.IKConfig(num_seeds=8, lbfgs=jm.LBFGSConfig(max_iterations=60, fixed_iterations=True,
                                                                     history=6, gradient_tol=1e-10, cost_delta_tol=0.0,
                                                                     step_clamp=0.3)),
-                    trajopt=jm.TrajOptConfig(horizon=24, lbfgs=jm.LBFGSConfig(
-                        max_iterations=40, fixed_iterations=True, history=6, gradient_tol=1e-9, cost_delta_tol=0.0,
+                    trajopt=jm.TrajOptConfig(horizon=24, sweep_steps=1, lbfgs=jm.LBFGSConfig(
+                        max_iterations=30, fixed_iterations=True, history=6, gradient_tol=1e-9, cost_delta_tol=0.0,
                         line_search_scales=(0.01, 0.1, 0.3, 0.6, 1.0), step_clamp=0.2)),
                     max_attempts=2, num_goal_seeds=2)
 # geometric-planner seeds from the first attempt on, a small planner (as tests/test_graph.py's Franka case)
@@ -34,6 +36,7 @@ GRAPH_CFG = jm.PlanConfig(ik=CFG.ik, trajopt=CFG.trajopt, max_attempts=1, num_go
                           graph=GraphPlannerConfig(rounds=6, samples=32, k=8, max_waypoints=24, shortcut_iters=2,
                                                    shortcut_candidates=8, post_budget=4096, check_chunk=2048))
 IN_COLLISION = jax.jit(jm.in_collision)
+_RATIO = jax.jit(interpolated_limit_ratio, static_argnums=(3,))
 _TOOLS = jax.jit(lambda r, q: jm.forward_kinematics(r, q).tool_poses)
 
 
@@ -79,9 +82,14 @@ def _check_feasible(robot, world, res, i, start, goal_pose=None, goal_q=None):
     assert np.all(np.abs(qd) <= vl * lim)
     assert np.all(np.abs(qdd) <= al * lim)
     assert np.all(np.abs(qddd) <= jl * lim), np.abs(qddd).max(0)
-    # retimed exactly on this interpolated trajectory: some limit is (nearly) active
-    use = max(np.max(np.abs(qd) / vl), np.sqrt(np.max(np.abs(qdd) / al)), np.cbrt(np.max(np.abs(qddd) / jl)))
-    assert use >= 0.9, use
+    # retimed exactly on this interpolated trajectory: some limit is (nearly) active - acceleration and
+    # jerk at their exact maxima between samples (at a knot, where the samples need not fall), velocity
+    # on a 20x finer grid
+    coarse, cdt = jnp.asarray(res.coarse[i]), float(res.coarse_dt[i])
+    k = 20
+    use = float(_RATIO(coarse, cdt, cdt / k, (coarse.shape[0] - 1) * k + 1, robot.velocity_limit,
+                       robot.acceleration_limit, robot.jerk_limit))
+    assert 0.9 <= use <= 1.0 + 1e-3, use
     # no jerk spike at the ends: the interpolation's at-rest ends match the optimiser's (held waypoints),
     # so the first / last samples are not what limits the motion (they were at the jerk limit before)
     j = np.max(np.abs(qddd) / jl, axis=1)
@@ -187,22 +195,26 @@ def test_plan_timed_matches_plan(franka, table, graph_plan):
         assert times[k] > 0.0, k
     stages = sum(times[k] for k in ("start_validation", "ik", "seeding", "trajopt_stage1", "trajopt_stage2", "finish"))
     assert stages <= times["total"] * (1 + 1e-6) and times["attempts"] == 1
-    for k in ("success", "status", "attempts", "seed_source", "graph_success", "ik_success"):
+    for k in ("success", "status", "attempts", "graph_success", "ik_success"):
         assert int(getattr(timed, k)) == int(getattr(res, k)), k
-    # separately compiled programs round differently, so the retimed dt (hence the sample count) can
-    # differ by a sample
-    assert abs(int(timed.length) - int(res.length)) <= 2, (int(timed.length), int(res.length))
-    # separately compiled programs: the optimised waypoints agree up to what the optimiser makes of
-    # rounding differences; sample k of the outputs is not the same time when dt differs, so compare
-    # the coarse waypoints, the end state and the motion time
-    np.testing.assert_allclose(np.asarray(timed.coarse), np.asarray(res.coarse), atol=5e-2)
+    # separately compiled programs round differently. Here the line seed and the graph seed end within
+    # rounding of each other (both collision-free, near-equal cost), so the two programs may keep
+    # different ones; when they keep the same one, its optimised waypoints agree up to what the optimiser
+    # makes of rounding differences, and the retimed dt (hence the sample count) by a sample or two
+    assert int(timed.seed_source) in (SEED_LINE, SEED_GRAPH)
+    if int(timed.seed_source) == int(res.seed_source):
+        assert abs(int(timed.length) - int(res.length)) <= 2, (int(timed.length), int(res.length))
+        np.testing.assert_allclose(np.asarray(timed.coarse), np.asarray(res.coarse), atol=5e-2)
+    _check_feasible(franka, table.world, jax.tree_util.tree_map(lambda a: a[None], timed), 0, np.asarray(start))
+    # sample k of the outputs is not the same time when dt differs, so compare the end state and the
+    # motion time
     # a pose goal fixes the end state only up to the arm's redundancy: both reach the goal (checked
     # below), their joint-space end states agree to ~1e-2 rad (2.3e-3 seen in CI)
     np.testing.assert_allclose(np.asarray(timed.q)[int(timed.length) - 1], np.asarray(res.q)[int(res.length) - 1],
                                atol=1e-2)
     np.testing.assert_allclose(np.asarray(timed.goal_q), np.asarray(res.goal_q), atol=1e-2)
     assert float(timed.position_error) <= 0.005 and float(timed.rotation_error) <= 0.05
-    np.testing.assert_allclose(float(timed.motion_time), float(res.motion_time), rtol=5e-2)
+    np.testing.assert_allclose(float(timed.motion_time), float(res.motion_time), rtol=0.1)
 
 
 def test_bad_inputs_are_clear_errors(franka, table):

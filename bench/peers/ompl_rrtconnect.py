@@ -134,6 +134,11 @@ class OMPLPeer:
 
         validator = _Motion(si)
         si.setMotionValidator(validator)
+        # MotionBenchMaker endpoints sit on joint limits that float32 rounds inwards by up to ~1e-7:
+        # OMPL would skip them as out of bounds, so snap what is within 1e-5 of a bound onto it
+        start, goal = (np.where(np.abs(np.clip(x, self.lower, self.upper) - x) <= 1e-5,
+                                np.clip(x, self.lower, self.upper), x)
+                       for x in (np.asarray(start, np.float64), np.asarray(goal, np.float64)))
         s, g = space.allocState(), space.allocState()
         for i in range(self.dof):
             s[i] = float(start[i])

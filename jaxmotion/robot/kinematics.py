@@ -120,7 +120,9 @@ def _cross_matrix(a):
     return jnp.stack([jnp.stack([z, -a[2], a[1]]), jnp.stack([a[2], z, -a[0]]), jnp.stack([-a[1], a[0], z])])
 
 
-def _frames_dense(robot: Robot, q):
+def _frames_3x3(robot: Robot, q, mm, mv, barrier: bool):
+    """(..., 3, 3) frames along the chain; `mm(A, B)` / `mv(A, v)` are the 3x3 matrix-matrix /
+    matrix-vector products, `barrier` puts an optimization barrier after every link."""
     batch = q.shape[:-1]
     O = robot.joint_origin_rot.astype(q.dtype)
     P = robot.joint_origin_pos.astype(q.dtype)
@@ -129,20 +131,26 @@ def _frames_dense(robot: Robot, q):
     ts = [jnp.zeros(batch + (3,), q.dtype)]
     for i in range(1, robot.n_links):
         p = robot.parent[i]
-        Ri = Rs[p] @ O[i]
-        ti = ts[p] + Rs[p] @ P[i]
+        Ri = mm(Rs[p], O[i])
+        ti = ts[p] + mv(Rs[p], P[i])
         jt = robot.joint_type[i]
         if jt != FIXED:
             theta = _joint_value(robot, q, i)[..., None]
             if jt == REVOLUTE:
                 K = _cross_matrix(A[i])
                 s, c = jnp.sin(theta)[..., None], jnp.cos(theta)[..., None]
-                Ri = Ri + s * (Ri @ K) + (1.0 - c) * (Ri @ (K @ K))
+                Ri = Ri + s * mm(Ri, K) + (1.0 - c) * mm(Ri, K @ K)
             elif jt == PRISMATIC:
-                ti = ti + (Ri @ A[i]) * theta
+                ti = ti + mv(Ri, A[i]) * theta
+        if barrier:
+            Ri, ti = jax.lax.optimization_barrier((Ri, ti))
         Rs.append(Ri)
         ts.append(ti)
     return jnp.stack(Rs, -3), jnp.stack(ts, -2)
+
+
+def _frames_dense(robot: Robot, q):
+    return _frames_3x3(robot, q, jnp.matmul, jnp.matmul, barrier=False)
 
 
 # ---------------- linkwise layout ----------------
@@ -158,29 +166,7 @@ def _mv3(A, v):
 
 
 def _frames_linkwise(robot: Robot, q):
-    batch = q.shape[:-1]
-    O = robot.joint_origin_rot.astype(q.dtype)
-    P = robot.joint_origin_pos.astype(q.dtype)
-    A = robot.joint_axis.astype(q.dtype)
-    Rs = [jnp.broadcast_to(jnp.eye(3, dtype=q.dtype), batch + (3, 3))]
-    ts = [jnp.zeros(batch + (3,), q.dtype)]
-    for i in range(1, robot.n_links):
-        p = robot.parent[i]
-        Ri = _mm3(Rs[p], O[i])
-        ti = ts[p] + _mv3(Rs[p], P[i])
-        jt = robot.joint_type[i]
-        if jt != FIXED:
-            theta = _joint_value(robot, q, i)[..., None]
-            if jt == REVOLUTE:
-                K = _cross_matrix(A[i])
-                s, c = jnp.sin(theta)[..., None], jnp.cos(theta)[..., None]
-                Ri = Ri + s * _mm3(Ri, K) + (1.0 - c) * _mm3(Ri, K @ K)
-            elif jt == PRISMATIC:
-                ti = ti + _mv3(Ri, A[i]) * theta
-        Ri, ti = jax.lax.optimization_barrier((Ri, ti))
-        Rs.append(Ri)
-        ts.append(ti)
-    return jnp.stack(Rs, -3), jnp.stack(ts, -2)
+    return _frames_3x3(robot, q, _mm3, _mv3, barrier=True)
 
 
 def link_frames(robot: Robot, q):
