@@ -37,7 +37,11 @@ def main(argv=None):
     tools = jax.jit(lambda r, q: jm.forward_kinematics(r, q).tool_poses[:, 0])
     name = args.name or ("ik_cpu" if (args.quick or args.cpu) else "ik")
     rows = LiveRows(name, TITLE, HEADER, _notes(cfg))
-    shelf = load_scene("mbm_bookshelf_small_0")
+    # the scene's own obstacle counts as its capacity: the default capacity's empty slots would be most
+    # of the collision cost's work
+    counts = load_scene("mbm_bookshelf_small_0").counts()
+    shelf = load_scene("mbm_bookshelf_small_0", capacity=jm.WorldCapacity(
+        cuboids=counts["cuboid"], cylinders=counts["cylinder"], capsules=counts["capsule"], spheres=counts["sphere"]))
     runs = [("none", None, cfg, sizes), ("bookshelf_small", shelf, cfg, [n for n in sizes if n in (1, 10, 1000)])]
     if args.no_world:
         runs = runs[:1]
@@ -73,8 +77,8 @@ def _notes(cfg):
     from jaxmotion.robot.kinematics import fk_layout
 
     return (f"FK layout: {fk_layout()}. IKConfig: {cfg.num_seeds} seeds, {cfg.lbfgs.max_iterations} L-BFGS iterations, particle warm start; "
-            "bookshelf rows: collision-free IK (targets from collision-free random configurations), success "
-            "includes collision-free; 'Pallas kernels': the same with IKConfig(collision_impl='kernel').\n"
+            "bookshelf rows: collision-free IK in mbm_bookshelf_small_0 (world capacity = its obstacle counts; "
+            "targets from collision-free random configurations), success includes collision-free; 'Pallas kernels': the same with IKConfig(collision_impl='kernel').\n"
             "References (published, RTX 4090, PyRoki's benchmark, not measured here): batch 1000 "
             "PyRoki 14.2 ms, cuRobo 26.0 ms.\n"
             "Peer: pinocchio damped-least-squares IK with random restarts (TRAC-IK's recipe; pytracik "
