@@ -280,7 +280,6 @@ def main(argv=None):
         write_table(args.name, "Parallel geometric planner on MotionBenchMaker (Panda, joint goals)", header,
                     rows, notes=notes, extra_sections="\n".join(lines))
 
-
     tables({}, "OMPL: not run (yet) when this table was written.")
 
     # ---- OMPL
@@ -306,6 +305,7 @@ def main(argv=None):
             ompl_note = f"OMPL not available here ({IMPORT_ERROR}); peer rows left out."
 
     tables(ompl, ompl_note)
+
 
 if __name__ == "__main__":
     main()

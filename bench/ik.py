@@ -39,9 +39,8 @@ def main(argv=None):
     rows = LiveRows(name, TITLE, HEADER, _notes(cfg))
     # the scene's own obstacle counts as its capacity: the default capacity's empty slots would be most
     # of the collision cost's work
-    counts = load_scene("mbm_bookshelf_small_0").counts()
-    shelf = load_scene("mbm_bookshelf_small_0", capacity=jm.WorldCapacity(
-        cuboids=counts["cuboid"], cylinders=counts["cylinder"], capsules=counts["capsule"], spheres=counts["sphere"]))
+    shelf = load_scene("mbm_bookshelf_small_0", capacity=jm.WorldCapacity(0, 0, 0, 0).fits(
+        load_scene("mbm_bookshelf_small_0").counts()))
     runs = [("none", None, cfg, sizes), ("bookshelf_small", shelf, cfg, [n for n in sizes if n in (1, 10, 1000)])]
     if args.no_world:
         runs = runs[:1]

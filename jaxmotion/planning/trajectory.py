@@ -107,8 +107,12 @@ def interpolate(q, dt, out_dt, n_out: int):
 
     Returns q, qd, qdd, qddd (n_out, dof) and the number of valid samples.
     """
+    return _sample_quintic(q, *_knot_derivatives(q, dt), dt, out_dt, n_out)
+
+
+def _sample_quintic(q, v, a, dt, out_dt, n_out: int):
+    """The quintic Hermite through knots (q, v, a) at `dt`, sampled at `out_dt` (see `interpolate`)."""
     T = q.shape[0]
-    v, a = _knot_derivatives(q, dt)
     duration = (T - 1) * dt
     t = jnp.arange(n_out, dtype=q.dtype) * out_dt
     t = jnp.minimum(t, duration)
@@ -130,8 +134,8 @@ def interpolated_limit_ratio(q, dt, out_dt, n_out, vmax, amax, jmax):
     knots, acceleration and jerk at their exact maxima on every segment (jerk is quadratic per segment:
     its ends and vertex; acceleration is cubic: its ends and the jerk's roots), so that a trajectory
     retimed by this ratio meets the acceleration and jerk limits between samples too."""
-    _, v, _, _, _ = interpolate(q, dt, out_dt, n_out)
     kv, ka = _knot_derivatives(q, dt)
+    v = _sample_quintic(q, kv, ka, dt, out_dt, n_out)[1]
     _, _, c2, c3, c4, c5 = _quintic_coeffs(q[:-1], kv[:-1], ka[:-1], q[1:], kv[1:], ka[1:], dt)  # (T-1, dof)
     # jerk 6 c3 + 24 c4 t + 60 c5 t^2 on [0, dt]: ends and vertex
     safe = lambda x: jnp.where(jnp.abs(x) > 1e-30, x, 1e-30)  # noqa: E731

@@ -1,23 +1,23 @@
 """Batched, differentiable forward kinematics.
 
-The chain is unrolled over links at trace time. Two layouts of the same maths:
+The chain is unrolled over links at trace time. Three layouts of the same maths:
 
 - "dense" (the default): frames are (..., 3, 3) arrays and each joint is two dots with constant
   3x3 matrices (R J(theta) = R + sin(theta) R K + (1 - cos(theta)) R K^2, K the axis' cross matrix).
   Dots are fusion boundaries, so this layout compiles in seconds on the CPU (about 11 s for FK +
-  gradient at batch 1000); it has not yet been timed on a GPU.
+  gradient at batch 1000); on an H200 batch-1 FK costs ~310 us (bench/results/kinematics.md).
 - "elementwise": every rotation / translation entry is its own array of the batch shape, so each
   link is a few multiply-adds that could fuse into one loop over configurations. XLA's fusion (CPU
   and GPU) duplicates producers into consumers along the deep unrolled chain: on the CPU its
   compile explodes, and on an H100 a batched forward-FK compile did not finish within 75 s, IK
   printed nothing in 170 s, and the trajopt cost built on it ran at ~7 ms per L-BFGS iteration
   (bench/results/h100_2026-12-13_run.log). Kept for experiments.
-
 - "linkwise": (..., 3, 3) frames like "dense", but the 3x3 products written as three broadcast
   multiply-adds (no dots: on a GPU each tiny batched dot is a kernel launch of its own, and the
   dense layout's ~4 per joint made batch-1 FK cost ~310 us on an H200), with an
   `optimization_barrier` after every link so that XLA fuses each link into one loop instead of
-  duplicating the chain into its consumers (what stalls the elementwise layout's compile).
+  duplicating the chain into its consumers (what stalls the elementwise layout's compile). Not yet
+  timed on a GPU; on the CPU it is ~3x slower than dense (bench/results/kinematics_cpu.md).
 
 `JAXMOTION_FK_LAYOUT=elementwise|dense|linkwise` overrides the choice.
 """
