@@ -69,7 +69,7 @@ _PEER = None
 _QUICK = False
 
 
-def _ompl_init(resolution: float, cache_dir: str, quick: bool):
+def _ompl_init(resolution: float, cache_dir: str, quick: bool, robot_name: str = "franka_panda"):
     os.environ["XLA_FLAGS"] = "--xla_cpu_multi_thread_eigen=false"  # one thread per worker process
     os.environ["JAX_PLATFORMS"] = "cpu"  # workers never touch the GPU
     import jax
@@ -82,7 +82,7 @@ def _ompl_init(resolution: float, cache_dir: str, quick: bool):
     from jaxmotion.robot import load_robot
 
     global _PEER, _QUICK
-    _PEER = OMPLPeer(load_robot("franka_panda"), resolution=resolution)
+    _PEER = OMPLPeer(load_robot(robot_name), resolution=resolution)
     _QUICK = quick
 
 

@@ -199,7 +199,7 @@ _VALIDATOR = None
 _VAL_OPTS: dict = {}
 
 
-def _val_init(opts: dict):
+def _val_init(opts: dict, robot_name: str = "franka_panda"):
     os.environ["JAX_PLATFORMS"] = "cpu"  # never touch the accelerator from a worker
     os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")  # one thread per worker
     import jax
@@ -209,7 +209,7 @@ def _val_init(opts: dict):
     from jaxmotion.validate import MeshValidator
 
     global _VALIDATOR, _VAL_OPTS
-    _VALIDATOR = MeshValidator(load_robot("franka_panda"))
+    _VALIDATOR = MeshValidator(load_robot(robot_name))
     _VAL_OPTS = opts
 
 
@@ -245,12 +245,12 @@ def _pool_map(fn, jobs, workers: int, initializer, initargs, deadline: float, ba
     return out
 
 
-def run_validation(jobs, workers: int, opts: dict, deadline: float):
+def run_validation(jobs, workers: int, opts: dict, deadline: float, robot_name: str = "franka_panda"):
     """-> ({rid: result dict}, skipped count). In-process when workers <= 1."""
     bar = Progress("validate", len(jobs))
     if workers <= 1:
         out = {}
-        _val_init(opts)
+        _val_init(opts, robot_name)
         for k, job in enumerate(jobs):
             if time.perf_counter() > deadline:
                 bar.close()
@@ -259,17 +259,17 @@ def run_validation(jobs, workers: int, opts: dict, deadline: float):
             out[rid] = r
             bar(k + 1)
         return out, 0
-    out = _pool_map(_val_job, jobs, workers, _val_init, (opts,), deadline, bar)
+    out = _pool_map(_val_job, jobs, workers, _val_init, (opts, robot_name), deadline, bar)
     return out, len(jobs) - len(out)
 
 
-def run_ompl_peer(problems, idx, cap, workers, time_limit, deadline, quick):
+def run_ompl_peer(problems, idx, cap, workers, time_limit, deadline, quick, robot_name="franka_panda"):
     """OMPL RRTConnect + simplify on worker processes (bench.graph's workers); stops submitting at the deadline."""
     from bench.graph import RESOLUTION, _ompl_init, _ompl_solve
 
     cache = os.path.join(os.environ.get("TMPDIR", "/tmp"), "jaxmotion_ompl_cache")
     jobs = [(i, problems[i]["obstacles"], cap, problems[i]["start"], problems[i]["goal"], time_limit) for i in idx]
-    return _pool_map(_ompl_solve, jobs, workers, _ompl_init, (RESOLUTION, cache, quick), deadline,
+    return _pool_map(_ompl_solve, jobs, workers, _ompl_init, (RESOLUTION, cache, quick, robot_name), deadline,
                      Progress("ompl", len(jobs)))
 
 
@@ -433,6 +433,8 @@ CSV_FIELDS = ["scene", "index", "problem", "goal", "mode", "valid", "start_statu
 def build_parser():
     ap = argparse.ArgumentParser(prog="python -m bench.motion_gen", description=__doc__.split("\n")[0])
     ap.add_argument("--dataset", default="mbm", choices=["mbm", "robometrics"])
+    ap.add_argument("--robot", default="franka_panda",
+                    help="Panda robot config (a bundled name or a yml): its spheres plan; the validator checks its meshes")
     ap.add_argument("--limit", type=int, default=None, help="problems per scene (default: all)")
     ap.add_argument("--mode", default="both", choices=["latency", "batched", "both"])
     ap.add_argument("--goal", default="both", choices=["pose", "joint", "both"])
@@ -500,7 +502,7 @@ def main(argv=None) -> int:
     n = len(problems)
     goal_modes = ["pose", "joint"] if args.goal == "both" else [args.goal]
     timing_modes = ["batched", "latency"] if args.mode == "both" else [args.mode]
-    robot = jm.load_robot("franka_panda")
+    robot = jm.load_robot(args.robot)
     cap = capacity_for(allp)
     cpu_count = os.cpu_count() or 2
 
@@ -673,7 +675,7 @@ def main(argv=None) -> int:
                 jobs.append((rid, r["_traj"], r["dt"], warr[i], r["goal"],
                              goal_q[i] if r["goal"] == "joint" else goal_pose[i], starts[i]))
         opts = dict(fine_dt=args.validate_fine_dt, distance_stride=args.distance_stride)
-        res, n_skip = run_validation(jobs, workers, opts, deadline)
+        res, n_skip = run_validation(jobs, workers, opts, deadline, args.robot)
         for rid, v in res.items():
             r = refs[rid]
             r["validated"] = bool(v["valid"])
@@ -713,7 +715,8 @@ def main(argv=None) -> int:
                 idx = idx[:1]
             workers = args.ompl_workers or max(1, min(len(idx), cpu_count - 2))
             t0 = time.perf_counter()
-            ompl = run_ompl_peer(problems, idx, cap, workers, args.ompl_time_limit, deadline, args.quick)
+            ompl = run_ompl_peer(problems, idx, cap, workers, args.ompl_time_limit, deadline, args.quick,
+                                 args.robot)
             ompl_note = (f"OMPL: {len(ompl)}/{len(idx)} problems done on {workers} worker processes (one thread each), "
                          f"{time.perf_counter() - t0:.0f} s wall incl. start-up; time limit {args.ompl_time_limit:g} s "
                          f"per problem; jaxmotion's sphere model as its collision checker (JAX on the CPU, tens of us "
@@ -811,7 +814,8 @@ def main(argv=None) -> int:
                f"command: python -m bench.motion_gen {' '.join(argv if argv is not None else sys.argv[1:])}")
 
     where = "this CPU machine" if on_cpu else device_name()
-    notes = (f"Measured on {where}. Franka Panda (61 spheres + self-collision for planning), {n} "
+    notes = (f"Measured on {where}. Franka Panda, robot config {args.robot!r} ({robot.n_spheres} spheres + "
+             f"self-collision for planning), {n} "
              f"{'MotionBenchMaker' if args.dataset == 'mbm' else 'robometrics demo'} problems "
              f"({'all' if limit is None else f'first {limit} per scene'}{', --quick' if args.quick else ''}); "
              f"{int(valid.sum())} valid under the sphere model (start and goal in limits and collision-free). "

@@ -103,7 +103,7 @@ def obstacle_table(world: World, dtype) -> tuple[jax.Array, tuple[tuple[str, int
         else:
             bound = params[0]
         bound = jnp.where(world.mask(kind), bound, -1.0).astype(dtype)
-        centre = -jnp.einsum("nji,nj->ni", R, t)  # local origin in the world: -R^T t
+        centre = -jnp.einsum("nji,nj->ni", R, t, precision=jax.lax.Precision.HIGHEST)  # local origin in the world: -R^T t
         params = params + [jnp.zeros((n,), dtype)] * (3 - len(params))
         rows.append(jnp.concatenate([centre, bound[:, None], R.reshape(n, 9), t,
                                      jnp.stack(params, axis=-1)], axis=-1))

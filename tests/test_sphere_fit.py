@@ -243,3 +243,87 @@ def test_iiwa_loads_with_jaxmotion(iiwa):
     i, j = np.asarray(robot.self_collision_pairs.array).T
     gap = np.linalg.norm(s[i, :3] - s[j, :3], axis=-1) - s[i, 3] - s[j, 3]
     assert gap.min() > 0.0
+
+
+# ---------------------------------------------------------------------------------------------------
+# the generated conservative Franka sphere set (bench/fit_franka_spheres.py)
+
+FRANKA = ROOT / "robots" / "franka_panda"
+FRANKA_LINKS = [f"panda_link{i}" for i in range(8)] + ["panda_hand", "panda_leftfinger", "panda_rightfinger"]
+
+
+@pytest.fixture(scope="module")
+def franka_fitted():
+    import jax
+    import yourdfpy
+
+    import jaxmotion as jm
+
+    robot = jm.load_robot("franka_panda_fitted")
+    # each link's collision mesh in the link frame (collision <origin> applied), read independently of
+    # the fitting script; trimesh's sampler, not the fit's
+    urdf = FRANKA / "franka_panda.urdf"
+    u = yourdfpy.URDF.load(str(urdf), load_meshes=False, build_scene_graph=False, load_collision_meshes=False)
+    samples = {}
+    for k, link in enumerate(FRANKA_LINKS):
+        (col,) = u.link_map[link].collisions
+        mesh = trimesh.load(str(urdf.parent / col.geometry.mesh.filename), force="mesh")
+        if col.origin is not None:
+            mesh.apply_transform(col.origin)
+        pts = trimesh.sample.sample_surface(mesh, 20000, seed=100 + k)[0]
+        samples[link] = np.concatenate([pts, mesh.vertices])
+    # retract and random configurations within the limits; the robot's spheres there (jitted FK)
+    lo, hi = np.asarray(robot.lower, np.float64), np.asarray(robot.upper, np.float64)
+    q = np.concatenate([np.asarray(robot.retract, np.float64)[None],
+                        np.random.default_rng(7).uniform(lo, hi, (20, robot.dof))])
+    spheres = np.asarray(jax.jit(lambda x: jm.forward_kinematics(robot, x).spheres)(q.astype(np.float32)), np.float64)
+    return robot, jm.load_robot("franka_panda"), samples, q, spheres
+
+
+def _outside_union(points, spheres):
+    """(P,) distance of each point outside the union of spheres (n, 4)."""
+    c, r = spheres[:, :3], spheres[:, 3]
+    d2 = np.sum(points**2, 1)[:, None] - 2.0 * points @ c.T + np.sum(c**2, 1)[None]
+    return np.min(np.sqrt(np.maximum(d2, 0.0)) - r[None], axis=1)
+
+
+def test_franka_fitted_spheres_contain_the_meshes(franka_fitted):
+    """At retract and random configurations, every posed surface sample of every link's collision mesh
+    lies inside the union of the robot's spheres (float32 FK tolerance)."""
+    from jaxmotion.validate import numpy_link_frames
+
+    robot, _, samples, q, S = franka_fitted
+    R, t = numpy_link_frames(robot, q)
+    assert set(samples) <= {robot.link_names[i] for i in np.asarray(robot.sphere_link)}
+    for link, pts in samples.items():
+        i = robot.link_names.index(link)
+        mid = (pts.max(0) + pts.min(0)) / 2
+        reach = np.linalg.norm(pts - mid, axis=1).max()
+        worst = -np.inf
+        for n in range(len(q)):
+            # only spheres that can hold a point of this link (a fast prune; inf if none can)
+            near = S[n, np.linalg.norm(S[n, :, :3] - (R[n, i] @ mid + t[n, i]), axis=1) < reach + S[n, :, 3]]
+            out = _outside_union(pts @ R[n, i].T + t[n, i], near).max() if len(near) else np.inf
+            worst = max(worst, float(out))
+        assert worst <= 1e-4, (link, worst)
+
+
+def test_franka_fitted_is_the_franka_with_other_spheres(franka_fitted):
+    from jaxmotion.validate import FCL_AVAILABLE, MeshValidator, _urdf_for
+
+    robot, peer, _, _, S = franka_fitted
+    assert robot.name == "franka_panda_fitted"
+    assert (robot.dof, robot.joint_names, robot.tool_names, robot.link_names, robot.locked_joints) == \
+        (peer.dof, peer.joint_names, peer.tool_names, peer.link_names, peer.locked_joints)
+    for field in ("lower", "upper", "retract", "velocity_limit", "acceleration_limit", "jerk_limit", "parent",
+                  "tool_links", "joint_type", "joint_source", "joint_origin_pos", "joint_origin_rot", "joint_axis",
+                  "joint_multiplier", "joint_offset"):
+        np.testing.assert_array_equal(np.asarray(getattr(robot, field)), np.asarray(getattr(peer, field)), field)
+    assert np.all(np.asarray(robot.self_collision_buffer) == 0.0)
+    # no checked sphere pair overlaps at retract; the validator finds franka_panda's URDF
+    i, j = np.asarray(robot.self_collision_pairs.array).T
+    gap = np.linalg.norm(S[0, i, :3] - S[0, j, :3], axis=-1) - S[0, i, 3] - S[0, j, 3]
+    assert gap.min() > 0.0
+    assert _urdf_for(robot) == (FRANKA / "franka_panda.urdf").resolve()
+    if FCL_AVAILABLE:
+        assert len(MeshValidator(robot).parts) == len(FRANKA_LINKS)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 from jaxmotion.geometry.rotation import quat_conjugate, quat_multiply, quat_normalize
@@ -78,7 +79,7 @@ def pose_errors_rt(R, t, goal_R, goal_t):
     dp = t - goal_t
     pos = jnp.sqrt(jnp.sum(dp * dp, axis=-1) + 1e-30)
     # angle = atan2(sin, cos) of R_rel = goal_R^T R: exact at small angles in float32, unlike arccos
-    Rr = jnp.einsum("...ji,...jk->...ik", goal_R, R)
+    Rr = jnp.einsum("...ji,...jk->...ik", goal_R, R, precision=jax.lax.Precision.HIGHEST)
     c = 0.5 * (Rr[..., 0, 0] + Rr[..., 1, 1] + Rr[..., 2, 2] - 1.0)
     s = 0.5 * jnp.sqrt((Rr[..., 2, 1] - Rr[..., 1, 2]) ** 2 + (Rr[..., 0, 2] - Rr[..., 2, 0]) ** 2
                        + (Rr[..., 1, 0] - Rr[..., 0, 1]) ** 2 + 1e-30)

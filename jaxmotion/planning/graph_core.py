@@ -186,7 +186,7 @@ def _householder_to(a: jax.Array) -> jax.Array:
     dof = a.shape[-1]
     e1 = jnp.zeros((dof,), a.dtype).at[0].set(1.0)
     v = e1 - a
-    vv = jnp.dot(v, v)
+    vv = jnp.dot(v, v, precision=jax.lax.Precision.HIGHEST)
     safe = vv > 1e-12
     H = jnp.eye(dof, dtype=a.dtype) - 2.0 * jnp.outer(v, v) / jnp.where(safe, vv, 1.0)
     return jnp.where(safe, H, jnp.eye(dof, dtype=a.dtype))
@@ -235,7 +235,7 @@ def sample_informed(key, m: int, lower, upper, start, goals, goal_order, n_goals
     g = g / jnp.maximum(_norm(g)[:, None], 1e-12)
     ball = g * jax.random.uniform(k_rad, (m, 1), start.dtype) ** (1.0 / dof)
     radii = jnp.concatenate([r1[:, None], jnp.broadcast_to(r2[:, None], (m, dof - 1))], axis=-1)
-    ell = 0.5 * (start + goal) + jnp.einsum("mij,mj->mi", H, ball * radii)
+    ell = 0.5 * (start + goal) + jnp.einsum("mij,mj->mi", H, ball * radii, precision=jax.lax.Precision.HIGHEST)
     uni = lower + jax.random.uniform(k_uni, (m, dof), start.dtype) * (upper - lower)
     use_uni = (jax.random.uniform(k_mix, (m,)) < uniform_fraction) | (c_min < 1e-6)
     return jnp.clip(jnp.where(use_uni[:, None], uni, ell), lower, upper)

@@ -2,7 +2,7 @@
 
 The chain is unrolled over links at trace time. Three layouts of the same maths:
 
-- "dense" (the default): frames are (..., 3, 3) arrays and each joint is two dots with constant
+- "dense" (the default on the CPU): frames are (..., 3, 3) arrays and each joint is two dots with constant
   3x3 matrices (R J(theta) = R + sin(theta) R K + (1 - cos(theta)) R K^2, K the axis' cross matrix).
   Dots are fusion boundaries, so this layout compiles in seconds on the CPU (about 11 s for FK +
   gradient at batch 1000); on an H200 batch-1 FK costs ~310 us (bench/results/kinematics.md).
@@ -16,8 +16,10 @@ The chain is unrolled over links at trace time. Three layouts of the same maths:
   multiply-adds (no dots: on a GPU each tiny batched dot is a kernel launch of its own, and the
   dense layout's ~4 per joint made batch-1 FK cost ~310 us on an H200), with an
   `optimization_barrier` after every link so that XLA fuses each link into one loop instead of
-  duplicating the chain into its consumers (what stalls the elementwise layout's compile). Not yet
-  timed on a GPU; on the CPU it is ~3x slower than dense (bench/results/kinematics_cpu.md).
+  duplicating the chain into its consumers (what stalls the elementwise layout's compile). The
+  default on a GPU: on an H100 batch-1 FK took 142 us, and IK compiled at batch 10 where the dense
+  layout's compile did not finish in 45 s (bench/results/kinematics.md, ik_linkwise.md); on the
+  CPU it is ~3x slower than dense (bench/results/kinematics_cpu.md).
 
 `JAXMOTION_FK_LAYOUT=elementwise|dense|linkwise` overrides the choice.
 """
@@ -52,7 +54,9 @@ def fk_layout() -> str:
         if env not in LAYOUTS:
             raise ValueError(f"JAXMOTION_FK_LAYOUT must be one of {LAYOUTS}, got {env!r}")
         return env
-    return "dense"
+    # GPU: no dots (each tiny batched dot is a kernel launch, and XLA's GPU compile of the dense
+    # layout's dots stalled IK at batch 10); CPU: dense, 3x faster there (bench/results/kinematics*.md)
+    return "dense" if jax.default_backend() == "cpu" else "linkwise"
 
 
 def _joint_value(robot: Robot, q, i):
@@ -139,7 +143,7 @@ def _frames_3x3(robot: Robot, q, mm, mv, barrier: bool):
             if jt == REVOLUTE:
                 K = _cross_matrix(A[i])
                 s, c = jnp.sin(theta)[..., None], jnp.cos(theta)[..., None]
-                Ri = Ri + s * mm(Ri, K) + (1.0 - c) * mm(Ri, K @ K)
+                Ri = Ri + s * mm(Ri, K) + (1.0 - c) * mm(Ri, mm(K, K))
             elif jt == PRISMATIC:
                 ti = ti + mv(Ri, A[i]) * theta
         if barrier:
@@ -149,8 +153,15 @@ def _frames_3x3(robot: Robot, q, mm, mv, barrier: bool):
     return jnp.stack(Rs, -3), jnp.stack(ts, -2)
 
 
+def _matmul(a, b):
+    # full float32: the default precision computes float32 dots in TF32 on recent GPUs (~1e-3
+    # relative); the likely cause of the dense layout's 0.5 mm IK errors on an H100, against
+    # 0.009 mm with the dot-free linkwise layout (bench/results/ik.md, ik_linkwise.md)
+    return jnp.matmul(a, b, precision=jax.lax.Precision.HIGHEST)
+
+
 def _frames_dense(robot: Robot, q):
-    return _frames_3x3(robot, q, jnp.matmul, jnp.matmul, barrier=False)
+    return _frames_3x3(robot, q, _matmul, _matmul, barrier=False)
 
 
 # ---------------- linkwise layout ----------------

@@ -162,7 +162,7 @@ class World:
                 continue
             pose = getattr(self, f"{kind}_pose")
             R = jnp.swapaxes(quat_to_matrix(quat_normalize(pose[..., 3:7])), -1, -2)
-            t = -jnp.einsum("...ij,...j->...i", R, pose[..., :3])
+            t = -jnp.einsum("...ij,...j->...i", R, pose[..., :3], precision=jax.lax.Precision.HIGHEST)
             out[kind] = (R, t)
         return out
 
