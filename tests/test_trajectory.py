@@ -88,3 +88,41 @@ def test_interpolated_retime_is_exact():
     r = float(f(h, dt))
     # after scaling dt by the ratio, the worst limit is met exactly (up to sampling)
     np.testing.assert_allclose(float(f(h, dt * r)), 1.0, atol=2e-2)
+
+
+def test_feasibility_is_judged_on_the_interpolated_trajectory():
+    """Waypoints that clear an obstacle while the interpolated motion between two of them passes
+    through it: the waypoint check says free, `interpolated_feasible` does not; with the obstacle
+    out of the way both say free. (The MotionBenchMaker CPU run had such plans reported as successes.)"""
+    import jaxmotion as jm
+    from jaxmotion.planning.trajopt import evaluate_trajectory, interpolated_feasible
+    from jaxmotion.world import World, WorldCapacity
+
+    robot = jm.load_robot("franka_panda")
+    cfg = jm.TrajOptConfig(horizon=12)
+    a = np.array([-1.2, 0.3, 0.0, -1.2, 0.0, 1.6, 0.8])  # arm reaching out, ~0.6 m
+    b = a.copy()
+    b[0] += 2.4  # swing the base joint: the hand moves ~0.2 m between consecutive moving knots
+    traj = hold_ends(jnp.asarray(np.linspace(a, b, cfg.horizon), jnp.float32))
+    dt = 0.25
+    q, _, _, _, n = interpolate(traj, dt, cfg.output_dt, cfg.max_output_steps)
+    spheres = lambda x: np.asarray(jm.forward_kinematics(robot, x).spheres)  # noqa: E731
+    S_knots = spheres(traj)  # (T, S, 4)
+    # the output sample midway between the two middle knots, and its sphere farthest from every
+    # sphere at every knot: an obstacle there is touched only between knots
+    k = cfg.horizon // 2 - 1
+    mid = int(round((k + 0.5) * dt / cfg.output_dt))
+    S_mid = spheres(q[mid])
+    gap = np.linalg.norm(S_mid[:, None, None, :3] - S_knots[None, :, :, :3], axis=-1) - S_knots[None, :, :, 3]
+    s = int(np.argmax(gap.min(axis=(1, 2))))
+    obstacle_r = 0.005
+    assert gap[s].min() > obstacle_r + 0.01, "set-up: the obstacle must clear every knot"
+    cap = WorldCapacity(cuboids=1, cylinders=0, capsules=0, spheres=1)
+    for where, hit in ((S_mid[s, :3], True), (np.array([3.0, 3.0, 3.0]), False)):
+        world = World.from_obstacles({"sphere": [{"name": "ball", "radius": obstacle_r,
+                                                  "position": [float(v) for v in where]}]}, cap)
+        goal = jnp.zeros((1, 1, 7))
+        _, free_knots, within_knots, *_ = evaluate_trajectory(traj, dt, robot, world, goal, traj[-1], cfg, True)
+        free_path, within_path = interpolated_feasible(traj, dt, robot, world, cfg)
+        assert bool(free_knots) and bool(within_knots) and bool(within_path)
+        assert bool(free_path) == (not hit), where

@@ -79,7 +79,8 @@ class TrajOptResult:
     success: () bool; q/qd/qdd/qddd: (max_output_steps, dof) interpolated at output_dt, holding the
     final state after `length` samples; length: () valid samples; dt: () coarse dt after retiming;
     coarse: (T, dof) optimised waypoints; motion_time: () s; position_error / rotation_error: ();
-    collision_free, within_limits: () bool (coarse waypoints); seed_index: ().
+    collision_free, within_limits: () bool, at the coarse waypoints and along the interpolated
+    trajectory as returned (`interpolated_feasible`); seed_index: ().
     """
 
     success: jax.Array
@@ -151,6 +152,24 @@ def evaluate_trajectory(traj, dt, robot: Robot, world: Optional[World], goal_pos
     return reached, free, within, pe, re, je
 
 
+def interpolated_feasible(traj, dt, robot: Robot, world: Optional[World], cfg: TrajOptConfig):
+    """(collision-free, within position limits) of the trajectory that `interpolate` returns for the
+    waypoints traj (T, dof) at dt, not only at its waypoints: between them the quintic can cut
+    through an obstacle the waypoints clear. Checked at every output sample and, for the world,
+    between samples too: a sphere whose clearances d0, d1 at two consecutive samples add up to
+    more than the distance it moves between them (d0 + d1 >= l) stays clear in between, because
+    the distance is 1-Lipschitz in the centre (5 % is added to the chord for the arc)."""
+    q = interpolate(traj, dt, cfg.output_dt, cfg.max_output_steps)[0]  # (n_out, dof), end held
+    spheres = tool_frames_and_spheres(robot, q)[2]  # (n_out, S, 4)
+    free = jnp.all(self_collision_distance(spheres, robot.self_collision_pairs, robot.self_collision_buffer) >= 0.0)
+    if world is not None:
+        d = sphere_world_distance(world, spheres)  # (n_out, S)
+        step = jnp.sqrt(jnp.sum((spheres[1:, :, :3] - spheres[:-1, :, :3]) ** 2, axis=-1))
+        free &= jnp.all(d >= 0.0) & jnp.all(d[1:] + d[:-1] >= 1.05 * step)
+    within = jnp.all((q >= robot.lower - 1e-6) & (q <= robot.upper + 1e-6))
+    return free, within
+
+
 def _optimize_seeds(seeds, dts, robot, world, start, goal_pose, goal_q, cfg, joint_goal, lbfgs_cfg, key):
     def one(x0, dt, k):
         fun = lambda x: trajectory_cost(x, dt, robot, world, start, goal_pose, goal_q, cfg, joint_goal)  # noqa
@@ -197,6 +216,8 @@ def finish_trajectories(robot: Robot, world: Optional[World], traj2, dt1, goal_p
     dt2 = jnp.maximum(dt1 * ratio2 * cfg.retime_margin, cfg.min_dt)
     reached, free, within, pe, re, je = jax.vmap(
         lambda x, dt: evaluate_trajectory(x, dt, robot, world, goal_pose, goal_q, cfg, joint_goal))(traj2, dt2)
+    path_free, path_within = jax.vmap(lambda x, dt: interpolated_feasible(x, dt, robot, world, cfg))(traj2, dt2)
+    free, within = free & path_free, within & path_within
     T = cfg.horizon
     motion_time = (T - 1) * dt2
     fits = motion_time <= (n_out - 1) * cfg.output_dt
