@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from bench._common import time_fn
+
 DECIMALS = 4  # metres: 0.1 mm
 
 
@@ -86,3 +88,26 @@ def checked_overlaps(worlds: dict[str, dict], ignore: dict) -> list[str]:
             if pair not in skip:
                 bad.append(f"{name}: {pair[0]}-{pair[1]} overlap by {pen * 1000:.1f} mm")
     return bad
+
+
+def fit_all(meshes: dict, counts: dict[str, int], quick: bool, coverage_target: float, seed: int,
+            **full_kw) -> tuple[dict, dict]:
+    """{link: SphereFit}, {link: seconds}: `fit_spheres` on meshes[link] with counts[link] spheres;
+    `quick`: small sample counts (smoke runs), else `full_kw` (e.g. n_starts)."""
+    from jaxmotion.geometry.sphere_fit import fit_spheres
+
+    kw = (dict(n_surface_samples=1000, n_quality_samples=4000, max_candidates=600, n_starts=1) if quick
+          else full_kw)
+    fits, secs = {}, {}
+    for link, n in counts.items():
+        out = {}
+
+        def run(link=link, n=n, out=out):
+            out["fit"] = fit_spheres(meshes[link], n, coverage_target=coverage_target, seed=seed, **kw)
+            return out["fit"].radii
+
+        secs[link] = time_fn(run, warmup=0, repeat=1, min_time=0.0)["median"]
+        fits[link] = out["fit"]
+        print(f"{link}: {n} spheres, coverage {fits[link].coverage:.4f}, over-volume "
+              f"{fits[link].over_volume:.3f}, {secs[link]:.1f} s", flush=True)
+    return fits, secs

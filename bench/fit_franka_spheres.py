@@ -46,10 +46,10 @@ import numpy as np  # noqa: E402
 import trimesh  # noqa: E402
 import yaml  # noqa: E402
 
-from bench._common import time_fn, write_table  # noqa: E402
-from bench._spheres import (DECIMALS, _num, checked_overlaps, floats, ignore_lines, overlapping_pairs,  # noqa: E402
+from bench._common import write_table  # noqa: E402
+from bench._spheres import (DECIMALS, _num, checked_overlaps, fit_all, floats, ignore_lines, overlapping_pairs,  # noqa: E402
                             rounded, sphere_lines, symmetric_pairs)
-from jaxmotion.geometry.sphere_fit import fit_spheres, sphere_fit_quality  # noqa: E402
+from jaxmotion.geometry.sphere_fit import _sample_surface, sphere_fit_quality  # noqa: E402
 
 PEER_DIR = ROOT / "robots" / "franka_panda"
 URDF = PEER_DIR / "franka_panda.urdf"
@@ -102,16 +102,9 @@ def link_meshes(links) -> dict[str, trimesh.Trimesh]:
 
 
 def surface_samples(mesh: trimesh.Trimesh, n: int, seed) -> np.ndarray:
-    """n area-weighted surface points plus the mesh vertices (where a union of spheres is most
-    likely left behind)."""
-    rng = np.random.default_rng(seed)
-    areas = mesh.area_faces
-    face = rng.choice(len(areas), size=n, p=areas / areas.sum())
-    u, v = rng.random(n), rng.random(n)
-    flip = u + v > 1.0
-    u, v = np.where(flip, 1.0 - u, u), np.where(flip, 1.0 - v, v)
-    tri = mesh.triangles[face]
-    pts = tri[:, 0] + u[:, None] * (tri[:, 1] - tri[:, 0]) + v[:, None] * (tri[:, 2] - tri[:, 0])
+    """n area-weighted surface points (the fitter's sampler) plus the mesh vertices (where a union
+    of spheres is most likely left behind)."""
+    pts = _sample_surface(mesh, n, np.random.default_rng(seed))[0]
     return np.concatenate([pts, np.asarray(mesh.vertices)])
 
 
@@ -145,25 +138,6 @@ def bulge(mesh: trimesh.Trimesh, centers, radii, n: int, seed) -> float:
 
 
 # ---------------------------------------------------------------------------------- fit and growth
-
-def fit_all(meshes, counts: dict[str, int], quick: bool) -> tuple[dict, dict]:
-    """{link: SphereFit}, {link: seconds}."""
-    kw = (dict(n_surface_samples=1000, n_quality_samples=4000, max_candidates=600, n_starts=1) if quick
-          else dict(n_surface_samples=N_SURFACE_SAMPLES, n_starts=N_STARTS))
-    fits, secs = {}, {}
-    for link, n in counts.items():
-        out = {}
-
-        def run(link=link, n=n, out=out):
-            out["fit"] = fit_spheres(meshes[link], n, coverage_target=COVERAGE_TARGET, seed=SEED, **kw)
-            return out["fit"].radii
-
-        secs[link] = time_fn(run, warmup=0, repeat=1, min_time=0.0)["median"]
-        fits[link] = out["fit"]
-        print(f"{link}: {n} spheres, coverage {fits[link].coverage:.4f}, over-volume "
-              f"{fits[link].over_volume:.3f}, {secs[link]:.1f} s", flush=True)
-    return fits, secs
-
 
 def grow(meshes, spheres: dict, n_samples: int) -> tuple[dict, dict]:
     """Each link's radii grown uniformly so that all of `n_samples` fresh surface samples (and the
@@ -472,7 +446,8 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     meshes = link_meshes(SPHERES_PER_LINK)
     meshes = {link: meshes[link] for link in counts}
-    fits, secs = fit_all(meshes, counts, args.quick)
+    fits, secs = fit_all(meshes, counts, args.quick, COVERAGE_TARGET, SEED,
+                         n_surface_samples=N_SURFACE_SAMPLES, n_starts=N_STARTS)
     fitted = {link: rounded(f) for link, f in fits.items()}
     n_grow = 20000 if args.quick else GROWTH_SAMPLES
     spheres, growth = grow(meshes, fitted, n_grow)

@@ -28,9 +28,9 @@ if str(ROOT) not in sys.path:  # run as a script from anywhere
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-from bench._common import time_fn, write_table  # noqa: E402
-from bench._spheres import checked_overlaps, floats, ignore_lines, overlapping_pairs, rounded, sphere_lines  # noqa: E402
-from jaxmotion.geometry.sphere_fit import fit_spheres, mjcf_body_meshes, sphere_fit_quality  # noqa: E402
+from bench._common import write_table  # noqa: E402
+from bench._spheres import checked_overlaps, fit_all, floats, ignore_lines, overlapping_pairs, rounded, sphere_lines  # noqa: E402
+from jaxmotion.geometry.sphere_fit import mjcf_body_meshes, sphere_fit_quality  # noqa: E402
 
 ROBOT_DIR = ROOT / "robots" / "kuka_iiwa_14"
 MODEL = ROBOT_DIR / "iiwa14.xml"
@@ -50,26 +50,6 @@ JERK_LIMIT = 500.0
 # elbow bent, tool pointing down in front of the base; checked collision-free below
 RETRACT = [0.0, 0.5, 0.0, -1.6, 0.0, 1.0, 0.0]
 TOOL_FRAMES = ["attachment"]  # the flange body of the MJCF (45 mm beyond link7's origin)
-
-
-def fit_all(counts: dict[str, int], quick: bool) -> tuple[dict, dict]:
-    """{link: SphereFit}, {link: seconds}."""
-    meshes = mjcf_body_meshes(MODEL)
-    kw = (dict(n_surface_samples=1000, n_quality_samples=4000, max_candidates=600, n_starts=1) if quick
-          else dict(n_starts=N_STARTS))
-    fits, secs = {}, {}
-    for link, n in counts.items():
-        out = {}
-
-        def run(link=link, n=n, out=out):
-            out["fit"] = fit_spheres(meshes[link], n, coverage_target=COVERAGE_TARGET, seed=SEED, **kw)
-            return out["fit"].radii
-
-        secs[link] = time_fn(run, warmup=0, repeat=1, min_time=0.0)["median"]
-        fits[link] = out["fit"]
-        print(f"{link}: {n} spheres, coverage {fits[link].coverage:.4f}, over-volume "
-              f"{fits[link].over_volume:.3f}, {secs[link]:.1f} s", flush=True)
-    return fits, secs
 
 
 def drake_spheres(model: mujoco.MjModel, link: str) -> tuple[np.ndarray, np.ndarray]:
@@ -157,7 +137,7 @@ def main(argv=None) -> int:
     counts = {"link6": SPHERES_PER_LINK["link6"]} if args.quick else SPHERES_PER_LINK
     model = mujoco.MjModel.from_xml_path(str(MODEL))
     t0 = time.perf_counter()
-    fits, secs = fit_all(counts, args.quick)
+    fits, secs = fit_all(mjcf_body_meshes(MODEL), counts, args.quick, COVERAGE_TARGET, SEED, n_starts=N_STARTS)
     spheres = {link: rounded(f) for link, f in fits.items()}
 
     meshes = mjcf_body_meshes(MODEL)
