@@ -15,12 +15,11 @@ from jaxmotion.world import load_scene
 
 HIGHEST = jax.lax.Precision.HIGHEST
 CAP = jm.WorldCapacity(cuboids=8, cylinders=4, capsules=2, spheres=2)
-# small sizes: the program's structure, not its result, is under test
-CFG = jm.PlanConfig(ik=jm.IKConfig(num_seeds=4, lbfgs=jm.LBFGSConfig(max_iterations=3, history=3)),
-                    trajopt=jm.TrajOptConfig(horizon=12, lbfgs=jm.LBFGSConfig(max_iterations=3, history=3)),
-                    max_attempts=1, num_goal_seeds=1, graph_seeds_after=0,
-                    graph=GraphPlannerConfig(rounds=2, samples=16, k=4, max_waypoints=8, shortcut_iters=1,
-                                             shortcut_candidates=4, post_budget=512, check_chunk=512))
+# small sizes: the programs' structure, not their results, is under test
+IK_CFG = jm.IKConfig(num_seeds=4, lbfgs=jm.LBFGSConfig(max_iterations=3, history=3))
+TRAJ_CFG = jm.TrajOptConfig(horizon=12, lbfgs=jm.LBFGSConfig(max_iterations=3, history=3))
+GRAPH_CFG = GraphPlannerConfig(rounds=2, samples=16, k=4, max_waypoints=8, shortcut_iters=1, shortcut_candidates=4,
+                               post_budget=512, check_chunk=512)
 
 
 def _subjaxprs(value):
@@ -50,17 +49,30 @@ def _loose_dots(fn, *args):
     return dots, loose
 
 
-def test_planning_program_has_no_default_precision_dot(monkeypatch):
-    """The whole motion-generation program (IK with a world, graph-planner seeds, trajopt, retiming),
-    traced with the dense FK layout (the one with dots; the linkwise layout has none in FK)."""
+def test_planning_programs_have_no_default_precision_dot(monkeypatch):
+    """The stages motion generation chains: collision-free IK, trajectory optimisation with its
+    retiming and final checks, and the geometric planner, traced with the dense FK layout (the one
+    with dots; the linkwise layout has none in FK). Tracing the whole `plan` program instead would
+    check the same functions at 3x the test time."""
     assert "dense" in LAYOUTS
     monkeypatch.setenv("JAXMOTION_FK_LAYOUT", "dense")
     robot = jm.load_robot("franka_panda")
     world = load_scene("franka_table", capacity=CAP)
+    start = robot.retract
     goal = jnp.array([[0.45, 0.2, 0.4, 0.0, 1.0, 0.0, 0.0]])
-    dots, loose = _loose_dots(lambda s, g: jm.plan_batch(robot, world, s, g, CFG), robot.retract[None], goal)
-    assert dots, "the dense FK layout should contain dots (else this test checks nothing)"
-    assert not loose, f"{len(loose)} of {len(dots)} float32 dots at a precision other than HIGHEST: {loose[:3]}"
+    key = jax.random.PRNGKey(0)
+    seeds = jnp.broadcast_to(start, (2, TRAJ_CFG.horizon, robot.dof))
+    programs = {
+        "solve_ik": (lambda g: jm.solve_ik(robot, g, world, IK_CFG, key), goal),
+        "optimize_trajectory": (lambda s: jm.optimize_trajectory(robot, world, start, s, goal[:, None], start + 0.1,
+                                                                 key, TRAJ_CFG, False), seeds),
+        "plan_path": (lambda q: jm.plan_path(robot, world, start, q, GRAPH_CFG, key), (start + 0.3)[None]),
+    }
+    for name, (fn, arg) in programs.items():
+        dots, loose = _loose_dots(fn, arg)
+        assert not loose, f"{name}: {len(loose)} of {len(dots)} float32 dots not at HIGHEST: {loose[:3]}"
+        if name != "plan_path":
+            assert dots, f"{name}: the dense FK layout should put dots here (else this test checks nothing)"
 
 
 def test_checker_sees_a_default_precision_dot():

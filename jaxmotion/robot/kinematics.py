@@ -17,9 +17,9 @@ The chain is unrolled over links at trace time. Three layouts of the same maths:
   dense layout's ~4 per joint made batch-1 FK cost ~310 us on an H200), with an
   `optimization_barrier` after every link so that XLA fuses each link into one loop instead of
   duplicating the chain into its consumers (what stalls the elementwise layout's compile). The
-  default on a GPU: on an H100 batch-1 FK took 142 us, and IK compiled at batch 10 where the dense
-  layout's compile did not finish in 45 s (bench/results/kinematics.md, ik_linkwise.md); on the
-  CPU it is ~3x slower than dense (bench/results/kinematics_cpu.md).
+  default on a GPU: on an H100 batch-1 FK took 142 us, and IK compiled at batch 10 where the
+  dense layout's compile had not finished when the 75 s run ended (bench/results/ik.md,
+  ik_linkwise.md); on the CPU it is ~3x slower than dense (bench/results/kinematics_cpu.md).
 
 `JAXMOTION_FK_LAYOUT=elementwise|dense|linkwise` overrides the choice.
 """
