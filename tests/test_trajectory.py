@@ -118,11 +118,14 @@ def test_feasibility_is_judged_on_the_interpolated_trajectory():
     obstacle_r = 0.005
     assert gap[s].min() > obstacle_r + 0.01, "set-up: the obstacle must clear every knot"
     cap = WorldCapacity(cuboids=1, cylinders=0, capsules=0, spheres=1)
+    # jitted once for both worlds (same capacity): eager execution of these is slow on the CPU
+    knots = jax.jit(lambda *a: evaluate_trajectory(*a, cfg, True))
+    path = jax.jit(lambda *a: interpolated_feasible(*a, cfg))
     for where, hit in ((S_mid[s, :3], True), (np.array([3.0, 3.0, 3.0]), False)):
         world = World.from_obstacles({"sphere": [{"name": "ball", "radius": obstacle_r,
                                                   "position": [float(v) for v in where]}]}, cap)
         goal = jnp.zeros((1, 1, 7))
-        _, free_knots, within_knots, *_ = evaluate_trajectory(traj, dt, robot, world, goal, traj[-1], cfg, True)
-        free_path, within_path = interpolated_feasible(traj, dt, robot, world, cfg)
+        _, free_knots, within_knots, *_ = knots(traj, dt, robot, world, goal, traj[-1])
+        free_path, within_path = path(traj, dt, robot, world)
         assert bool(free_knots) and bool(within_knots) and bool(within_path)
         assert bool(free_path) == (not hit), where
