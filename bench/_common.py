@@ -43,7 +43,10 @@ def block(x):
 
 def time_fn(fn, *args, warmup: int = 3, repeat: int = 20, min_time: float = 0.2) -> dict:
     """Median / p10 / p90 wall time (s) of `fn(*args)` with results blocked; compiles in warm-up."""
-    for _ in range(warmup):
+    t0 = time.perf_counter()
+    block(fn(*args))  # compile + first run: printed so a run cut at its limit shows where time went
+    print(f"first call {time.perf_counter() - t0:.1f} s", flush=True)
+    for _ in range(warmup - 1):
         block(fn(*args))
     times = []
     t_start = time.perf_counter()
