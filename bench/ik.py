@@ -20,6 +20,7 @@ from bench._common import LiveRows, time_fn, write_table
 def main(argv=None):
     import jaxmotion as jm
     from jaxmotion.world import load_scene
+    from jaxmotion.world.world import world_to_obstacles
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="tiny CPU smoke run")
@@ -39,8 +40,8 @@ def main(argv=None):
     rows = LiveRows(name, TITLE, HEADER, _notes(cfg))
     # the scene's own obstacle counts as its capacity: the default capacity's empty slots would be most
     # of the collision cost's work
-    shelf = load_scene("mbm_bookshelf_small_0", capacity=jm.WorldCapacity(0, 0, 0, 0).fits(
-        load_scene("mbm_bookshelf_small_0").counts()))
+    full = load_scene("mbm_bookshelf_small_0")
+    shelf = jm.World.from_obstacles(world_to_obstacles(full), capacity=jm.WorldCapacity(0, 0, 0, 0).fits(full.counts()))
     runs = [("none", None, cfg, sizes), ("bookshelf_small", shelf, cfg, [n for n in sizes if n in (1, 10, 1000)])]
     if args.no_world:
         runs = runs[:1]

@@ -43,8 +43,11 @@ def grow_default_thread_stack(size: int = _STACK_BYTES) -> bool:
 
 # XLA's CPU backend hands some dots / elementwise fusions to YNNPACK (slinky); in this session that
 # path segfaulted (in `slinky::internal::can_fuse`) while running the planning programs. Plain XLA
-# codegen is used instead. CPU-only flags: no effect on the GPU backend.
-_CPU_FLAGS = ("--xla_cpu_experimental_ynn_fusion_type=", "--xla_cpu_use_xnnpack=false")
+# codegen is used instead. XLA:CPU's MLIR fusion emitters spend most of the compile time of our
+# large unrolled programs: without them a collision-free IK program compiled in 27 CPU-s instead of
+# 43 (mean of two runs each, 2-core CPU) and ran as fast. CPU-only flags: no effect on the GPU backend.
+_CPU_FLAGS = ("--xla_cpu_experimental_ynn_fusion_type=", "--xla_cpu_use_xnnpack=false",
+              "--xla_cpu_use_fusion_emitters=false")
 
 
 def avoid_cpu_library_fusions() -> None:

@@ -12,6 +12,7 @@ from jaxmotion.world import load_scene
 N_ROUND_TRIP = 1000
 CFG = jm.IKConfig(num_seeds=16)
 _TOOLS = jax.jit(lambda r, q: jm.forward_kinematics(r, q).tool_poses)
+_IN_COLLISION = jax.jit(jm.in_collision)
 
 
 @pytest.fixture(scope="module")
@@ -51,12 +52,6 @@ def test_unreachable_pose_reports_status_without_nan(round_trip):
     assert np.all(np.isfinite(np.asarray(res.q))) and np.all(np.isfinite(np.asarray(res.position_error)))
 
 
-def test_deterministic_for_a_key(franka, round_trip):
-    goals, res = round_trip
-    again = jm.solve_ik(franka, jnp.asarray(goals), config=CFG, key=jax.random.PRNGKey(0))
-    np.testing.assert_array_equal(np.asarray(again.q), np.asarray(res.q))
-
-
 def test_bad_goals_are_clear_errors(franka):
     with pytest.raises(ValueError, match="NaN"):
         jm.solve_ik(franka, jnp.array([jnp.nan, 0, 0.5, 1, 0, 0, 0]), config=CFG)
@@ -70,24 +65,40 @@ def shelf():
                                                                         spheres=2))
 
 
-def test_collision_free_ik_never_collides_and_goal_sets(franka, shelf):
+@pytest.fixture(scope="module")
+def shelf_ik(franka, shelf):
     rng = np.random.default_rng(1)
     q = rng.uniform(np.asarray(franka.lower), np.asarray(franka.upper), (64, 7))
-    free = ~np.asarray(jax.jit(jm.in_collision)(franka, shelf, jnp.asarray(q, jnp.float32)))
+    free = ~np.asarray(_IN_COLLISION(franka, shelf, jnp.asarray(q, jnp.float32)))
     q = q[free][:16]
     goals = np.asarray(_TOOLS(franka, jnp.asarray(q, jnp.float32))[:, 0])
     # goal sets of 2: a reachable collision-free pose and an unreachable one, in random order
     far = np.tile([[3.0, 0, 0.5, 1, 0, 0, 0]], (len(goals), 1))
     flip = rng.random(len(goals)) < 0.5
     sets = np.where(flip[:, None, None], np.stack([far, goals], 1), np.stack([goals, far], 1))
-    res = jm.solve_ik(franka, jnp.asarray(sets), shelf, config=CFG, goal_set=True)
+    res = jm.solve_ik(franka, jnp.asarray(sets), shelf, config=CFG, goal_set=True, key=jax.random.PRNGKey(5))
+    return sets, flip, res
+
+
+def test_collision_free_ik_never_collides_and_goal_sets(franka, shelf, shelf_ik):
+    sets, flip, res = shelf_ik
     ok = np.asarray(res.success)
     assert ok.mean() >= 0.8
-    hit = np.asarray(jax.jit(jm.in_collision)(franka, shelf, res.q))
+    hit = np.asarray(_IN_COLLISION(franka, shelf, res.q))
     assert not np.any(hit & ok), "a successful collision-free IK solution collides"
     np.testing.assert_array_equal(np.asarray(res.goal_index)[ok], flip[ok].astype(int))
     bad = ~ok
     assert np.all(np.asarray(res.status)[bad] != st.SUCCESS)
+
+
+def test_deterministic_for_a_key(franka, shelf, shelf_ik):
+    # the same compiled program as the goal-set problems (a 1000-problem rerun costs ~30 s on 2 cores)
+    sets, _, res = shelf_ik
+    again = jm.solve_ik(franka, jnp.asarray(sets), shelf, config=CFG, goal_set=True, key=jax.random.PRNGKey(5))
+    for k in ("q", "success", "status", "goal_index", "position_error"):
+        np.testing.assert_array_equal(np.asarray(getattr(again, k)), np.asarray(getattr(res, k)), err_msg=k)
+    other = jm.solve_ik(franka, jnp.asarray(sets), shelf, config=CFG, goal_set=True, key=jax.random.PRNGKey(6))
+    assert not np.array_equal(np.asarray(other.q), np.asarray(res.q)), "the key must change the seeds"
 
 
 def test_dual_arm_two_tool_goals():

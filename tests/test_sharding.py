@@ -62,41 +62,40 @@ def _worker(out_path: str, dump_dir: str) -> None:
     goals[3] = [3.0, 0.0, 0.5, 1, 0, 0, 0]  # unreachable: a failure status rides along
     goals = jnp.asarray(goals)
 
-    # ---- IK: B = 8 on 4 devices, identical to solve_ik, 2 rows per device
-    # small IK programs (no particle stage): the test's cost is compiling them
+    # small IK programs (no particle stage): the test's cost is compiling them, so every check below
+    # reuses one of four programs: single-device B = 6, sharded on 4 devices (padded to 8), sharded on
+    # 2 devices (3 rows each) and shard_map on 4 devices
     ik_cfg = jm.IKConfig(num_seeds=8, lbfgs=jm.LBFGSConfig(max_iterations=30, fixed_iterations=True, history=4),
                          particle=None)
     key = jax.random.PRNGKey(7)
-    ref8 = jm.solve_ik(robot, goals, config=ik_cfg, key=key)
-    sh8 = jm.solve_ik_sharded(robot, goals, config=ik_cfg, key=key)
-    facts["ik8"] = {"diff": max_diff(ref8, sh8), "q_shards": shards(sh8.q), "success": np.asarray(sh8.success).tolist(),
-                    "shape": list(sh8.q.shape), "spec": list(sh8.q.sharding.spec)}
-    lap('B = 6 on 4 devices')
-    # ---- B = 6 on 4 devices: padded to 8 (the last problem repeated), cut back to 6
-    ref6 = jm.solve_ik(robot, goals[:6], config=ik_cfg, key=key)
-    sh6 = jm.solve_ik_sharded(robot, goals[:6], config=ik_cfg, key=key, devices=N_DEV)
-    pad6 = jm.solve_ik_sharded(robot, goals[:6], config=ik_cfg, key=key, devices=N_DEV, return_padded=True)
-    facts["ik6"] = {"diff": max_diff(ref6, sh6), "shape": list(sh6.q.shape), "padded_shape": list(pad6.q.shape),
+    g6 = goals[:6]
+    ref6 = jm.solve_ik(robot, g6, config=ik_cfg, key=key)
+    # ---- B = 6 on all 4 devices: padded to 8 (the last problem repeated), 2 rows per device, cut back to 6
+    sh6 = jm.solve_ik_sharded(robot, g6, config=ik_cfg, key=key)
+    pad6 = jm.solve_ik_sharded(robot, g6, config=ik_cfg, key=key, devices=N_DEV, return_padded=True)
+    facts["ik6"] = {"diff": max_diff(ref6, sh6), "shape": list(sh6.q.shape), "spec": list(pad6.q.sharding.spec),
+                    "success": np.asarray(sh6.success).tolist(), "padded_shape": list(pad6.q.shape),
                     "padded_shards": shards(pad6.q),
                     "padded_head_diff": max_diff(ref6, jax.tree_util.tree_map(lambda a: a[:6], pad6)),
                     "pad_rows_repeat_last": max_diff(jax.tree_util.tree_map(lambda a: a[6:], pad6),
                                                      jax.tree_util.tree_map(lambda a: a[5:6].repeat(2, 0), pad6))}
     lap('2 of the 4 devices')
-    # ---- 2 of the 4 devices, a batch shape (2, 4): 4 rows on each of devices 0 and 1
-    g24 = goals.reshape(2, 4, 7)
-    ref24 = jm.solve_ik(robot, g24, config=ik_cfg, key=key)
-    sh24 = jm.solve_ik_sharded(robot, g24, config=ik_cfg, key=key, devices=2, return_padded=True)
-    facts["ik_2dev"] = {"diff": max_diff(jax.tree_util.tree_map(lambda a: a.reshape((8,) + a.shape[2:]), ref24), sh24),
-                        "q_shards": shards(sh24.q),
-                        "shape_unpadded": list(jm.solve_ik_sharded(robot, g24, config=ik_cfg, key=key,
+    # ---- 2 of the 4 devices, a batch shape (2, 3) that divides evenly: 3 rows on each of devices 0 and 1
+    g23 = g6.reshape(2, 3, 7)
+    ref23 = jm.solve_ik(robot, g23, config=ik_cfg, key=key)  # the B = 6 program again
+    sh23 = jm.solve_ik_sharded(robot, g23, config=ik_cfg, key=key, devices=2, return_padded=True)
+    flat = lambda r: jax.tree_util.tree_map(lambda a: a.reshape((6,) + a.shape[2:]), r)  # noqa: E731
+    facts["ik_2dev"] = {"diff": max_diff(flat(ref23), sh23), "diff_to_flat": max_diff(flat(ref23), ref6),
+                        "q_shards": shards(sh23.q),
+                        "shape_unpadded": list(jm.solve_ik_sharded(robot, g23, config=ik_cfg, key=key,
                                                                    devices=2).q.shape)}
     lap('a mesh argument')
     # ---- a mesh argument, and bad arguments
     mesh = jm.batch_mesh(devices[:2])  # the devices of devices=2: no new compile
-    facts["ik_mesh_shards"] = shards(jm.solve_ik_sharded(robot, goals, config=ik_cfg, key=key, mesh=mesh,
+    facts["ik_mesh_shards"] = shards(jm.solve_ik_sharded(robot, g6, config=ik_cfg, key=key, mesh=mesh,
                                                          return_padded=True).q)
     # ---- partition="shard_map": every device runs the program on its rows
-    smap = jm.solve_ik_sharded(robot, goals[:6], config=ik_cfg, key=key, devices=N_DEV, partition="shard_map",
+    smap = jm.solve_ik_sharded(robot, g6, config=ik_cfg, key=key, devices=N_DEV, partition="shard_map",
                                return_padded=True)
     facts["ik_shard_map"] = {"diff": max_diff(ref6, jax.tree_util.tree_map(lambda a: a[:6], smap)),
                              "q_shards": shards(smap.q)}
@@ -104,7 +103,7 @@ def _worker(out_path: str, dump_dir: str) -> None:
     for name, kw in {"too_many": dict(devices=N_DEV + 1), "both": dict(devices=2, mesh=mesh),
                      "partition": dict(partition="pmap")}.items():
         try:
-            jm.solve_ik_sharded(robot, goals, config=ik_cfg, key=key, **kw)
+            jm.solve_ik_sharded(robot, g6, config=ik_cfg, key=key, **kw)
             errors[name] = None
         except ValueError as e:
             errors[name] = str(e)
@@ -142,6 +141,20 @@ def _worker(out_path: str, dump_dir: str) -> None:
                       "unpadded_shape": list(jm.plan_batch_sharded(robot, None, jnp.asarray(starts),
                                                                    jm.JointGoal(jnp.asarray(goal_q)), plan_cfg, pkey,
                                                                    devices=N_DEV).q.shape)}
+    # joint goals are planned only here in the suite: the successful rows end at their goals, at rest,
+    # within the limits (tests/test_motion_gen.py checks pose goals in full)
+    ends = []
+    for i in np.flatnonzero(np.asarray(pref.success)):
+        n = int(pref.length[i])
+        q_i, qd_i, qdd_i, qddd_i = (np.asarray(getattr(pref, k)[i])[:n] for k in ("q", "qd", "qdd", "qddd"))
+        ratio = max(float(np.max(np.abs(x) / np.asarray(lim))) for x, lim in (
+            (qd_i, robot.velocity_limit), (qdd_i, robot.acceleration_limit), (qddd_i, robot.jerk_limit)))
+        ends.append({"start_err": float(np.abs(q_i[0] - starts[i]).max()),
+                     "goal_err": float(np.abs(q_i[-1] - goal_q[i]).max()),
+                     "end_speed": float(np.abs(qd_i[-1]).max()), "limit_ratio": ratio,
+                     "in_limits": bool(np.all(q_i >= np.asarray(robot.lower) - 1e-5)
+                                       and np.all(q_i <= np.asarray(robot.upper) + 1e-5))})
+    facts["plan6"]["joint_goal_ends"] = ends
     from jaxmotion.parallel.sharding import _Layout
 
     lay = _Layout(jm.batch_mesh(N_DEV), 6, False)
@@ -195,28 +208,22 @@ def test_flags_survive_import(facts):
     assert facts["n_devices"] == N_DEV
 
 
-def test_ik_sharded_identical_and_split_evenly(facts):
-    r = facts["ik8"]
+def test_ik_sharded_identical_padded_and_cut(facts):
+    r = facts["ik6"]  # 6 problems on 4 devices: padded to 8, identical to the single-device solve
     assert r["diff"] == 0.0
-    assert r["shape"] == [8, 7] and r["spec"] == ["batch"]
-    assert r["q_shards"] == [[d, 2 * d, 2] for d in range(N_DEV)]  # device d holds rows 2d, 2d+1
+    assert r["shape"] == [6, 7] and r["spec"] == ["batch"]
     assert sum(r["success"]) >= 3 and not r["success"][3]  # a mix of solved and unreachable goals
-
-
-def test_ik_uneven_batch_padded_and_cut(facts):
-    r = facts["ik6"]
-    assert r["diff"] == 0.0 and r["shape"] == [6, 7]
     assert r["padded_shape"] == [8, 7] and r["padded_shards"] == [[d, 2 * d, 2] for d in range(N_DEV)]
     assert r["padded_head_diff"] == 0.0
     assert r["pad_rows_repeat_last"] == 0.0  # padding = the last problem again (same key too)
 
 
 def test_ik_device_subset_mesh_and_batch_shape(facts):
-    r = facts["ik_2dev"]
-    assert r["diff"] == 0.0
-    assert r["q_shards"] == [[0, 0, 4], [1, 4, 4]]
-    assert r["shape_unpadded"] == [2, 4, 7]
-    assert facts["ik_mesh_shards"] == [[0, 0, 4], [1, 4, 4]]
+    r = facts["ik_2dev"]  # a (2, 3) batch on 2 devices: split evenly, no padding
+    assert r["diff"] == 0.0 and r["diff_to_flat"] == 0.0
+    assert r["q_shards"] == [[0, 0, 3], [1, 3, 3]]
+    assert r["shape_unpadded"] == [2, 3, 7]
+    assert facts["ik_mesh_shards"] == [[0, 0, 3], [1, 3, 3]]
     assert "local device" in facts["errors"]["too_many"]
     assert "not both" in facts["errors"]["both"]
     assert "partition must be" in facts["errors"]["partition"]
@@ -246,6 +253,11 @@ def test_plan_batch_sharded_matches_single_device(facts):
     assert r["padded_shape"][0] == 8 and r["unpadded_shape"][0] == 6
     assert r["q_shards"] == [[d, 2 * d, 2] for d in range(N_DEV)]
     assert r["success_shards"] == r["q_shards"]
+    ends = r["joint_goal_ends"]
+    assert len(ends) == r["status"].count(0)
+    for e in ends:
+        assert e["start_err"] <= 1e-5 and e["goal_err"] <= 1e-3 and e["end_speed"] <= 1e-6, e
+        assert e["limit_ratio"] <= 1.0 + 1e-3 and e["in_limits"], e
 
 
 def test_world_placement(facts):
