@@ -1,8 +1,9 @@
 """FK benchmark (issue 2): Franka link poses + tool pose + 61 spheres at batch 1 .. 1M, forward and
 forward+backward, both FK layouts; MJX `mjx.kinematics` on the same URDF and pinocchio (CPU) as peers.
 
-    python -m bench.kinematics            # GPU sizes
-    python -m bench.kinematics --quick    # CPU smoke run
+    python -m bench.kinematics                           # GPU sizes
+    python -m bench.kinematics --layouts linkwise,kernel  # the fused Pallas kernel vs linkwise
+    python -m bench.kinematics --quick                   # CPU smoke run
 """
 
 from __future__ import annotations
@@ -17,7 +18,9 @@ import jax.numpy as jnp
 from bench._common import LiveRows, time_fn, write_table
 
 
-def _jaxmotion_rows(sizes, layouts, rows):
+def _jaxmotion_rows(sizes, layouts, rows, kernel_sizes=None):
+    """`kernel_sizes`: the sizes for the "kernel" layout (on the CPU it runs in Pallas interpret
+    mode, whose compile and run are slow: small batches only)."""
     import jaxmotion as jm
 
     robot = jm.load_robot("franka_panda")
@@ -26,7 +29,7 @@ def _jaxmotion_rows(sizes, layouts, rows):
         fwd = jax.jit(lambda r, q: jm.forward_kinematics(r, q))
         bwd = jax.jit(jax.grad(lambda q, r: jnp.sum(jm.forward_kinematics(r, q).spheres)
                                + jnp.sum(jm.forward_kinematics(r, q).tool_poses)))
-        for n in sizes:
+        for n in (kernel_sizes if layout == "kernel" and kernel_sizes is not None else sizes):
             q = jax.random.uniform(jax.random.PRNGKey(n), (n, 7), minval=robot.lower, maxval=robot.upper)
             tf = time_fn(fwd, robot, q)["median"]
             tb = time_fn(bwd, q, robot)["median"]
@@ -99,7 +102,10 @@ NOTES = ("Targets (H100): 1M configurations <= 0.5 ms forward; batch 1000 >= 3x 
          "installed (the GPU image lacks it: its wheels exceed the device's upload limit) the row says "
          "so, and `python -m bench.kinematics --cpu` measures it beside jaxmotion on a CPU.\n"
          "Layouts: 'dense' ((..., 3, 3) frames and dots, the default everywhere); 'linkwise' (the same "
-         "frames, products as multiply-adds, an optimization barrier per link); 'elementwise' (one array per "
+         "frames, products as multiply-adds, an optimization barrier per link); 'kernel' (one fused Pallas "
+         "kernel for the chain and its spheres, a second one for the gradient, jaxmotion_kernels/"
+         "kinematics.py; on a CPU it runs in Pallas interpret mode, timed at small batches only, which "
+         "measures nothing but that it runs); 'elementwise' (one array per "
          "frame entry) is timed only with --elementwise: on an H100 its compile did not finish within "
          "75 s in an earlier run (XLA duplicates producers along the unrolled chain).")
 
@@ -111,7 +117,8 @@ def main(argv=None):
                     help="CPU run: jaxmotion (dense layout) and pinocchio on this machine, no MJX "
                          "(its kinematics compile takes minutes on the CPU); writes kinematics_cpu.md")
     ap.add_argument("--elementwise", action="store_true", help="also time the elementwise FK layout")
-    ap.add_argument("--layouts", default="dense,linkwise", help="FK layouts timed at every size")
+    ap.add_argument("--layouts", default="dense,linkwise",
+                    help="FK layouts timed at every size (of dense, linkwise, elementwise, kernel)")
     args = ap.parse_args(argv)
     on_cpu = args.quick or args.cpu
     if args.quick:
@@ -122,7 +129,15 @@ def main(argv=None):
         sizes, mjx_sizes = [1, 100, 1000, 10_000, 100_000, 1_000_000], [1, 1000, 100_000]
     name = "kinematics_cpu" if on_cpu else "kinematics"
     rows = LiveRows(name, TITLE, HEADER, NOTES)
-    _jaxmotion_rows(sizes, args.layouts.split(","), rows)
+    layouts = args.layouts.split(",")
+    from jaxmotion.robot.kinematics import LAYOUTS
+
+    unknown = [lay for lay in layouts if lay not in LAYOUTS]
+    if unknown:
+        ap.error(f"--layouts: unknown {unknown}; choose from {LAYOUTS}")
+    interpret = jax.default_backend() not in ("gpu", "cuda", "rocm")
+    kernel_sizes = [n for n in sizes if n <= (100 if args.quick else 1000)] if interpret else None
+    _jaxmotion_rows(sizes, layouts, rows, kernel_sizes)
     if mjx_sizes:
         _mjx_rows(mjx_sizes, rows)
     else:

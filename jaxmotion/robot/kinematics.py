@@ -1,6 +1,6 @@
 """Batched, differentiable forward kinematics.
 
-The chain is unrolled over links at trace time. Three layouts of the same maths:
+The chain is unrolled over links at trace time. Four layouts of the same maths:
 
 - "dense" (the default on the CPU): frames are (..., 3, 3) arrays and each joint is two dots with constant
   3x3 matrices (R J(theta) = R + sin(theta) R K + (1 - cos(theta)) R K^2, K the axis' cross matrix).
@@ -20,8 +20,15 @@ The chain is unrolled over links at trace time. Three layouts of the same maths:
   default on a GPU: on an H100 batch-1 FK took 142 us, and IK compiled at batch 10 where the
   dense layout's compile had not finished when the 75 s run ended (bench/results/ik.md,
   ik_linkwise.md); on the CPU it is ~3x slower than dense (bench/results/kinematics_cpu.md).
+- "kernel": one Pallas (Triton) kernel per FK call (`jaxmotion_kernels/kinematics.py`): each
+  program walks the whole unrolled chain for a block of configurations in registers and writes
+  only the requested frames and spheres, batch-first, once; the gradient in q is a second kernel
+  (an analytic reverse pass over the tree), gradients in the robot's leaves come from the default
+  layout's VJP. Reverse-mode AD only (a custom_vjp: no jvp / jacfwd). On the CPU it runs in Pallas
+  interpret mode (slow, for tests). Not the default anywhere until a GPU run has timed it
+  (bench/fk_kernel_check.py).
 
-`JAXMOTION_FK_LAYOUT=elementwise|dense|linkwise` overrides the choice.
+`JAXMOTION_FK_LAYOUT=elementwise|dense|linkwise|kernel` overrides the choice.
 """
 
 from __future__ import annotations
@@ -45,7 +52,14 @@ class Kinematics:
     spheres: jax.Array  # (..., n_spheres, 4) centre xyz + radius
 
 
-LAYOUTS = ("dense", "elementwise", "linkwise")
+LAYOUTS = ("dense", "elementwise", "linkwise", "kernel")
+
+
+def default_layout() -> str:
+    """The backend's layout when `JAXMOTION_FK_LAYOUT` is unset (an XLA one, never "kernel")."""
+    # GPU: no dots (each tiny batched dot is a kernel launch, and XLA's GPU compile of the dense
+    # layout's dots stalled IK at batch 10); CPU: dense, 3x faster there (bench/results/kinematics*.md)
+    return "dense" if jax.default_backend() == "cpu" else "linkwise"
 
 
 def fk_layout() -> str:
@@ -54,9 +68,7 @@ def fk_layout() -> str:
         if env not in LAYOUTS:
             raise ValueError(f"JAXMOTION_FK_LAYOUT must be one of {LAYOUTS}, got {env!r}")
         return env
-    # GPU: no dots (each tiny batched dot is a kernel launch, and XLA's GPU compile of the dense
-    # layout's dots stalled IK at batch 10); CPU: dense, 3x faster there (bench/results/kinematics*.md)
-    return "dense" if jax.default_backend() == "cpu" else "linkwise"
+    return default_layout()
 
 
 def _joint_value(robot: Robot, q, i):
@@ -180,13 +192,27 @@ def _frames_linkwise(robot: Robot, q):
     return _frames_3x3(robot, q, _mm3, _mv3, barrier=True)
 
 
-def link_frames(robot: Robot, q):
-    """Rotation (..., n_links, 3, 3) and translation (..., n_links, 3) of every link."""
+def _kernel_fk(robot: Robot, q, links, spheres: bool):
+    # imported here: jaxmotion_kernels imports jaxmotion
+    from jaxmotion_kernels.kinematics import frames_and_spheres
+
+    return frames_and_spheres(robot, q, links, spheres, impl="kernel")
+
+
+def link_frames(robot: Robot, q, layout: str | None = None):
+    """Rotation (..., n_links, 3, 3) and translation (..., n_links, 3) of every link.
+
+    `layout` (one of LAYOUTS) overrides `fk_layout()`."""
     robot.check_q(q)
     q = jnp.asarray(q)
     if not jnp.issubdtype(q.dtype, jnp.floating):
         q = q.astype(jnp.float32)
-    layout = fk_layout()
+    layout = layout or fk_layout()
+    if layout not in LAYOUTS:
+        raise ValueError(f"FK layout must be one of {LAYOUTS}, got {layout!r}")
+    if layout == "kernel":
+        R, t, _ = _kernel_fk(robot, q, None, False)
+        return R, t
     if layout == "dense":
         return _frames_dense(robot, q)
     if layout == "linkwise":
@@ -225,21 +251,29 @@ def forward_kinematics(robot: Robot, q) -> Kinematics:
     >>> forward_kinematics(robot, robot.retract).spheres.shape
     (61, 4)
     """
-    R, t = link_frames(robot, q)
+    if fk_layout() == "kernel":
+        R, t, spheres = _kernel_fk(robot, q, None, True)
+    else:
+        R, t = link_frames(robot, q)
+        spheres = _spheres_from_frames(robot, R, t)
     link_poses = jnp.concatenate([t, matrix_to_quat(R)], axis=-1)
     tools = list(robot.tool_links)
-    return Kinematics(link_poses=link_poses, tool_poses=link_poses[..., tools, :],
-                      spheres=_spheres_from_frames(robot, R, t))
+    return Kinematics(link_poses=link_poses, tool_poses=link_poses[..., tools, :], spheres=spheres)
 
 
 def sphere_positions(robot: Robot, q) -> jax.Array:
     """Collision spheres (..., n_spheres, 4) [x, y, z, r] in the base frame."""
+    if fk_layout() == "kernel":
+        return _kernel_fk(robot, q, (), True)[2]
     R, t = link_frames(robot, q)
     return _spheres_from_frames(robot, R, t)
 
 
 def tool_poses(robot: Robot, q) -> jax.Array:
     """Tool-frame poses (..., n_tools, 7)."""
+    if fk_layout() == "kernel":
+        R, t, _ = _kernel_fk(robot, q, robot.tool_links, False)
+        return jnp.concatenate([t, matrix_to_quat(R)], axis=-1)
     R, t = link_frames(robot, q)
     tools = list(robot.tool_links)
     return jnp.concatenate([t[..., tools, :], matrix_to_quat(R[..., tools, :, :])], axis=-1)
@@ -248,6 +282,8 @@ def tool_poses(robot: Robot, q) -> jax.Array:
 def tool_frames_and_spheres(robot: Robot, q):
     """One FK pass for the costs: tool rotations (..., n_tools, 3, 3), translations (..., n_tools, 3)
     and spheres (..., n_spheres, 4). No quaternion conversion, so gradients stay cheap to compile."""
+    if fk_layout() == "kernel":
+        return _kernel_fk(robot, q, robot.tool_links, True)
     R, t = link_frames(robot, q)
     tools = list(robot.tool_links)
     return R[..., tools, :, :], t[..., tools, :], _spheres_from_frames(robot, R, t)

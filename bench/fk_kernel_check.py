@@ -1,0 +1,185 @@
+"""GPU check of the fused FK kernel (jaxmotion_kernels/kinematics.py): compiled with Triton,
+compared against the plain-jnp reference, and timed against the linkwise XLA layout.
+
+    python -m bench.fk_kernel_check            # GPU: batches 1, 1000, 100k, 1M
+    python -m bench.fk_kernel_check --sweep    # + launch-config variants at 1000 and 1M
+    python -m bench.fk_kernel_check --quick    # CPU smoke run (interpret mode, batches 1, 64)
+
+Robot: the Franka (15 links, tool frame, 61 spheres). Per batch, one row: the largest absolute
+error, kernel vs reference (the backend's default XLA layout: linkwise on a GPU), of the tool
+rotations / translations, the spheres, every link frame, and of the gradient in q of a fixed
+random weighted sum of tool frames + spheres (relative to the gradient's largest entry); then the
+median times of `frames_and_spheres(robot, q, robot.tool_links)` (what the costs call: tool frames
++ spheres) forward and forward + backward, kernel vs linkwise. Each row, and within it the error
+and the timing part, is caught on its own: a failure prints its traceback and fills the row with
+its message, the other rows still run. `--sweep` adds kernel-only timings of other
+`FKKernelConfig`s (block size, column-tile width `chunk`; `chunk=1` = no joins) as a second table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import traceback
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from bench._common import LiveRows, time_fn, write_table
+
+HEADER = ["batch", "block / warps", "err tool R", "err tool t", "err spheres", "err all links",
+          "rel err grad", "kernel fwd us", "linkwise fwd us", "fwd speedup", "kernel fwd+bwd us",
+          "linkwise fwd+bwd us", "fwd+bwd speedup"]
+TITLE = "FK kernel check: Franka tool frames + 61 spheres, fused Pallas kernel vs XLA"
+NOTES = ("Errors: max |kernel - reference| (reference: jaxmotion.robot.kinematics in the backend's "
+         "default layout, float32); 'rel err grad': max |d q kernel - d q reference| / max |d q "
+         "reference| for a fixed random weighted sum of tool frames and spheres. Times: median wall "
+         "time per call (bench._common.time_fn) of frames_and_spheres(robot, q, robot.tool_links) "
+         "through the kernel (FKKernelConfig defaults) and through the linkwise layout; fwd+bwd is "
+         "the gradient of the weighted sum. Targets (H100): 1M configurations <= 0.5 ms forward; "
+         "batch 1000 >= 3x faster than MJX (~107 us).")
+SWEEP_HEADER = ["batch", "config", "block / warps", "kernel fwd us", "kernel fwd+bwd us"]
+
+
+def _message(e: BaseException) -> str:
+    return f"{type(e).__name__}: {str(e).splitlines()[0][:120] if str(e) else ''}"
+
+
+def _ratio(kernel, xla):
+    """How many times faster the kernel is, or "-" when either time is missing."""
+    return xla / kernel if isinstance(kernel, float) and isinstance(xla, float) else "-"
+
+
+def _fns(robot, cfg, interpret: bool, weights):
+    from jaxmotion.robot import kinematics as kin
+    from jaxmotion_kernels import kinematics as K
+
+    tools = robot.tool_links
+
+    def kernel(r, q):
+        return K.frames_and_spheres(r, q, tools, True, impl="kernel", interpret=interpret, config=cfg)
+
+    def linkwise(r, q):
+        R, t = kin.link_frames(r, q, layout="linkwise")
+        return R[..., list(tools), :, :], t[..., list(tools), :], kin._spheres_from_frames(r, R, t)
+
+    wR, wt, ws = weights
+
+    def loss(fk):
+        def f(q, r):
+            R, t, s = fk(r, q)
+            return jnp.sum(R * wR) + jnp.sum(t * wt) + jnp.sum(s * ws)
+
+        return f
+
+    return {"kernel": (jax.jit(kernel), jax.jit(jax.grad(loss(kernel)))),
+            "linkwise": (jax.jit(linkwise), jax.jit(jax.grad(loss(linkwise)))),
+            "reference_grad": jax.jit(jax.grad(loss(
+                lambda r, q: K.frames_and_spheres_reference(r, q, tools, True))))}
+
+
+def _errors(robot, q, fns, interpret: bool):
+    from jaxmotion_kernels import kinematics as K
+
+    fwd, bwd = fns["kernel"]
+    got = jax.block_until_ready(fwd(robot, q))
+    want = jax.jit(lambda r, q: K.frames_and_spheres_reference(r, q, r.tool_links, True))(robot, q)
+    errs = [float(jnp.max(jnp.abs(a - b))) for a, b in zip(got, want)]
+    links_k = jax.jit(lambda r, q: K.frames_and_spheres(r, q, None, False, impl="kernel",
+                                                          interpret=interpret)[:2])(robot, q)
+    links_r = jax.jit(lambda r, q: K.frames_and_spheres_reference(r, q, None, False)[:2])(robot, q)
+    errs.append(max(float(jnp.max(jnp.abs(a - b))) for a, b in zip(links_k, links_r)))
+    g_k = bwd(q, robot)
+    g_r = fns["reference_grad"](q, robot)
+    errs.append(float(jnp.max(jnp.abs(g_k - g_r)) / jnp.maximum(jnp.max(jnp.abs(g_r)), 1e-30)))
+    if not all(np.isfinite(errs)):
+        print(f"non-finite errors {errs}", flush=True)
+    return errs
+
+
+def _times(robot, q, fns, name):
+    """(forward us, forward + backward us), median."""
+    fwd, bwd = fns[name]
+    tf = time_fn(fwd, robot, q)["median"]
+    tb = time_fn(bwd, q, robot)["median"]
+    return tf * 1e6, tb * 1e6
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true", help="CPU smoke run (interpret mode)")
+    ap.add_argument("--sweep", action="store_true", help="also time other FKKernelConfigs")
+    ap.add_argument("--sizes", default=None,
+                    help="comma-separated batches (default 1,1000,100000,1000000)")
+    args = ap.parse_args(argv)
+
+    import jaxmotion as jm
+    from jaxmotion_kernels import config as kcfg
+    from jaxmotion_kernels import kinematics as K
+
+    interpret = not kcfg.on_gpu()
+    if args.sizes:
+        sizes = [int(s) for s in args.sizes.split(",")]
+    else:
+        sizes = [1, 64] if args.quick or interpret else [1, 1000, 100_000, 1_000_000]
+    robot = jm.load_robot("franka_panda")
+    rng = np.random.default_rng(0)
+    weights = (jnp.asarray(rng.normal(size=(robot.n_tools, 3, 3)), jnp.float32),
+               jnp.asarray(rng.normal(size=(robot.n_tools, 3)), jnp.float32),
+               jnp.asarray(rng.normal(size=(robot.n_spheres, 4)), jnp.float32))
+    cfg = K.DEFAULT_FK_CONFIG
+    print(f"interpret={interpret} backend={jax.default_backend()} config={cfg}", flush=True)
+    fns = _fns(robot, cfg, interpret, weights)
+    name = "fk_kernel_check" + ("_cpu" if interpret else "")
+    rows = LiveRows(name, TITLE, HEADER, NOTES)
+    for n in sizes:
+        row = [n, "%d / %d" % cfg.launch(n)]
+        try:
+            q = jax.random.uniform(jax.random.PRNGKey(n), (n, robot.dof), minval=robot.lower,
+                                   maxval=robot.upper)
+        except Exception as e:  # noqa: BLE001 - report and go on
+            traceback.print_exc()
+            rows.append(row + [_message(e)] + ["-"] * (len(HEADER) - 3))
+            continue
+        try:
+            row += _errors(robot, q, fns, interpret)
+        except Exception as e:  # noqa: BLE001
+            traceback.print_exc()
+            row += [_message(e)] + ["-"] * 4
+        times = {}
+        for impl in ("kernel", "linkwise"):
+            try:
+                times[impl] = _times(robot, q, fns, impl)
+            except Exception as e:  # noqa: BLE001
+                traceback.print_exc()
+                times[impl] = (_message(e), "-")
+        (kf, kb), (lf, lb) = times["kernel"], times["linkwise"]
+        rows.append(row + [kf, lf, _ratio(kf, lf), kb, lb, _ratio(kb, lb)])
+        del q
+
+    extra = ""
+    if args.sweep:
+        sweep = []
+        variants = [K.FKKernelConfig(chunk=c, block_b=b) for b in (64, 128, 256) for c in (1, 8, 32)]
+        for n in ([64] if interpret else [1000, 1_000_000]):
+            q = jax.random.uniform(jax.random.PRNGKey(n), (n, robot.dof), minval=robot.lower,
+                                   maxval=robot.upper)
+            for v in variants:
+                label = f"block_b={v.block_b} chunk={v.chunk}"
+                try:
+                    tf, tb = _times(robot, q, _fns(robot, v, interpret, weights), "kernel")
+                    sweep.append([n, label, "%d / %d" % v.launch(n), tf, tb])
+                except Exception as e:  # noqa: BLE001
+                    traceback.print_exc()
+                    sweep.append([n, label, "%d / %d" % v.launch(n), _message(e), "-"])
+                print("sweep:", " | ".join(str(x) for x in sweep[-1]), flush=True)
+        from bench._common import _fmt
+
+        extra = "\n".join(["## Launch-config sweep (kernel only)", "",
+                           "| " + " | ".join(SWEEP_HEADER) + " |", "|" + "---|" * len(SWEEP_HEADER)]
+                          + ["| " + " | ".join(_fmt(v) for v in r) + " |" for r in sweep])
+    write_table(name, TITLE, HEADER, rows, notes=NOTES, extra_sections=extra)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,751 @@
+"""Forward kinematics in one fused Pallas (Triton) kernel, with an analytic backward kernel.
+
+The function (per configuration q, shape (dof,)) is `jaxmotion.robot.kinematics`' FK: the frames
+(rotation 3x3, translation 3) of a static tuple of links and the collision spheres (S, 4) = centre
+xyz + radius, in the base frame. `frames_and_spheres_reference` is that module's plain-jnp math
+(`link_frames` in the backend's default layout + `_spheres_from_frames`).
+
+Kernel. The kinematic tree (parents, joint types, joint sources, sphere -> link map, which frames
+are outputs) is static and unrolled in Python at trace time; the robot's FK leaves (joint origins,
+axes, mimic multipliers / offsets, sphere centres, radii) are kernel inputs read as scalars, so the
+kernel is differentiable in q, and one compile serves every robot of the same topology. One
+program handles `block` configurations: every frame entry is a `(block,)` vector in registers,
+each link is a few multiply-adds on its parent's entries (revolute: `R = R_p O J(theta)`, prismatic:
+`t += (R a) theta`, mimic: `theta = multiplier * q[source] + offset`), and no intermediate frame
+ever reaches memory.
+
+Layout: inputs and outputs are batch-first, exactly the arrays the callers see (q (B, dof) in;
+frames (B, 9 n) and (B, 3 n), spheres (B, 4 S) out, reshaped for free to (..., n, 3, 3),
+(..., n, 3), (..., S, 4)), and every output element is written once. A batch-last output
+((rows, B), coalesced one row at a time) would need an XLA transpose afterwards: at 1M Franka
+configurations the spheres alone are 0.98 GB, ~0.3 ms to write once on an H100, so a second pass
+would break the 0.5 ms target. Columns are written in tiles of up to `config.chunk` adjacent
+columns: the `(block,)` vectors are joined in registers into a `(block, chunk)` tile (a binary
+tree of 2-way joins, `tt.join`), so each row of a tile is contiguous in memory and Triton can
+coalesce the store; the backward kernel reads cotangent tiles the same way (2-way splits). Pallas'
+Triton lowering needs power-of-two tile shapes: a row count that is not a multiple of `block` is
+masked (never padded in memory), and a column count that is not a multiple of `chunk` is cut into
+power-of-two pieces (244 sphere columns = 7 x 32 + 16 + 4). `chunk=1` stores / loads single
+(strided) columns, with no joins.
+
+Backward (a second Pallas kernel, `custom_vjp`). For a revolute joint j with world axis w_j and
+origin o_j, every point p of j's subtree moves with d p / d theta_j = w_j x (p - o_j), and every
+rotation with d R / d theta_j = [w_j]x R. With cotangents g_p of the points (sphere centres, frame
+origins) and G_R of the rotations,
+
+    d theta_j = w_j . (S_j - o_j x G_j),  G_j = sum_p g_p,  S_j = sum_p p x g_p + sum_R sum_c r_c x g_c
+
+over j's subtree (r_c, g_c: columns c of R and G_R); a prismatic joint gives d theta_j = w_j . G_j.
+The kernel recomputes the chain and, link by link, forms the link's own G and S -- with
+M = sum g c^T over its points c in the link frame (+ G_R of its frame), S = t x G + the axial
+vector of R M^T, 12 multiply-adds per sphere -- and adds `w_j . S - (w_j x o_j) . G` to the
+accumulator of every ancestor joint j; d q[src] += multiplier_j d theta_j (mimic joints chain into
+their source). Cotangents that are symbolic zeros (outputs nobody uses) are not read. Gradients
+w.r.t. the robot's leaves are not computed by the kernel: when a leaf is being differentiated,
+its cotangent comes from the reference's VJP (jax.vjp of the plain-jnp FK in the leaves at fixed
+q), so `grad` w.r.t. a Robot stays correct, at the reference's cost.
+
+Interpret mode (the CPU; tests): the same kernel code, with three differences that only change
+how XLA compiles it, not what it computes: after every link and before every tile store the
+values pass through a `lax.cond` XLA cannot fold (`_fence`; XLA's CPU pipeline drops optimization
+barriers, and without a boundary the unrolled chain fused into ~1 MB-of-LLVM-IR loops that took
+minutes to compile), stores are unmasked (interpret mode pads the ref and drops the rows past the
+batch itself), and the leaf arrays are read whole instead of as scalars (`_Leaf`). A program
+with the Franka's forward + backward kernels still takes ~25 s of CPU to compile (~12 s with
+`compiler_options={"xla_backend_optimization_level": 0}`, as tests/test_fk_kernel.py does).
+
+Limits: reverse mode only (no jvp / jacfwd through the custom_vjp); one Triton compile per batch
+size (the batch is static: the grid and the row mask).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+from jax.custom_derivatives import SymbolicZero
+from jax.experimental import pallas as pl
+from jax.experimental.pallas import triton as pltriton
+
+from jaxmotion.robot import kinematics as _kin
+from jaxmotion.robot.model import FIXED, PRISMATIC, REVOLUTE, Robot
+from jaxmotion_kernels import config as _config
+
+# the Robot leaves FK reads, in kernel-input order
+FK_LEAVES = ("joint_origin_rot", "joint_origin_pos", "joint_axis", "joint_multiplier", "joint_offset",
+             "sphere_centers", "sphere_radii")
+
+
+@dataclasses.dataclass(frozen=True)
+class FKKernelConfig:
+    """Launch parameters of the FK kernels (not yet tuned on a GPU: bench/fk_kernel_check.py --sweep).
+
+    Attributes:
+        block_b: largest number of configurations per program (one per thread at 4 warps).
+        min_block_b: smallest block the program-count rule below may shrink to.
+        min_programs: halve the block (down to `min_block_b`) until the grid has this many
+            programs, so a batch of ~1000 still spreads over many SMs.
+        num_warps: warps per program (at most block / 32).
+        chunk: columns per output store / cotangent load tile (1 = single strided columns).
+    All are powers of two.
+    """
+
+    block_b: int = 128
+    min_block_b: int = 32
+    min_programs: int = 256
+    num_warps: int = 4
+    chunk: int = 32
+
+    def __post_init__(self):
+        for name in ("block_b", "min_block_b", "min_programs", "num_warps", "chunk"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 1 or v & (v - 1):
+                raise ValueError(f"FKKernelConfig.{name} must be a power of two, got {v!r}")
+
+    def launch(self, batch: int) -> tuple[int, int]:
+        """(block, num_warps) for `batch` configurations."""
+        block = self.block_b
+        while block > self.min_block_b and -(-batch // block) < self.min_programs:
+            block //= 2
+        # no wider than the batch needs, but one warp's 32 lanes (or block_b, if smaller)
+        block = max(min(block, pl.next_power_of_2(max(batch, 1))), min(self.block_b, 32))
+        return block, max(1, min(self.num_warps, block // 32))
+
+
+DEFAULT_FK_CONFIG = FKKernelConfig()
+
+
+@dataclasses.dataclass(frozen=True)
+class _Spec:
+    """Everything static about one FK kernel: topology, requested outputs, launch config."""
+
+    parent: tuple
+    joint_type: tuple
+    joint_source: tuple
+    sphere_link: tuple  # () when spheres are not requested
+    dof: int
+    links: tuple  # output frames, link indices
+    cfg: FKKernelConfig
+    interpret: bool
+
+    @property
+    def n_links(self) -> int:
+        return len(self.parent)
+
+    @property
+    def spheres(self) -> bool:
+        return len(self.sphere_link) > 0
+
+
+# ------------------------------------------------------------------------ trace-time algebra
+# Frame entries are (block,) vectors, 0-d scalars (loaded robot leaves) or the Python floats 0.0 /
+# 1.0 of the base frame; folding those keeps the first links free of dead multiply-adds. Two
+# arrays of one shape and dtype go straight to lax (skips jnp's per-op dispatch and promotion).
+
+def _is(x, c) -> bool:
+    return isinstance(x, float) and x == c
+
+
+def _same(a, b) -> bool:
+    return (isinstance(a, jax.Array) and isinstance(b, jax.Array) and a.shape == b.shape
+            and a.dtype == b.dtype)
+
+
+def _mul(a, b):
+    if _is(a, 0.0) or _is(b, 0.0):
+        return 0.0
+    if _is(a, 1.0):
+        return b
+    if _is(b, 1.0):
+        return a
+    return lax.mul(a, b) if _same(a, b) else a * b
+
+
+def _add(a, b):
+    if _is(a, 0.0):
+        return b
+    if _is(b, 0.0):
+        return a
+    return lax.add(a, b) if _same(a, b) else a + b
+
+
+def _sub(a, b):
+    if _is(b, 0.0):
+        return a
+    if _is(a, 0.0):
+        return -b
+    return lax.sub(a, b) if _same(a, b) else a - b
+
+
+def _dot(u, v):
+    acc = 0.0
+    for x, y in zip(u, v):
+        acc = _add(acc, _mul(x, y))
+    return acc
+
+
+def _cross(a, b):
+    return [_sub(_mul(a[1], b[2]), _mul(a[2], b[1])), _sub(_mul(a[2], b[0]), _mul(a[0], b[2])),
+            _sub(_mul(a[0], b[1]), _mul(a[1], b[0]))]
+
+
+def _matmul(A, B):
+    return [[_dot(A[i], [B[0][j], B[1][j], B[2][j]]) for j in range(3)] for i in range(3)]
+
+
+def _chunks(n: int, chunk: int) -> list[tuple[int, int]]:
+    """Column tiles (start, size) covering n columns: `chunk`-wide, then power-of-two pieces."""
+    out, start = [], 0
+    while start < n:
+        rest = n - start
+        size = chunk if rest >= chunk else 1 << (rest.bit_length() - 1)
+        out.append((start, size))
+        start += size
+    return out
+
+
+def _join_tree(vals):
+    """n = 2^k vectors (block,) -> (block, 2, ..., 2) whose row-major flattening is `vals`.
+    Each level is a 2-way `jnp.stack` on a new last axis (Triton: `tt.join`, in registers)."""
+    if len(vals) == 1:
+        return vals[0]
+    return jnp.stack([_join_tree(vals[0::2]), _join_tree(vals[1::2])], axis=-1)
+
+
+def _split_tree(t, n: int):
+    """Inverse of `_join_tree`: (block, 2, ..., 2) -> n vectors (block,) (`tt.split`)."""
+    if n == 1:
+        return [t]
+    a, b = jnp.unstack(t, axis=-1)
+    out = [None] * n
+    out[0::2], out[1::2] = _split_tree(a, n // 2), _split_tree(b, n // 2)
+    return out
+
+
+class _Lanes:
+    """The program's `block` configurations: masked column-tile loads / stores of (B, n) refs."""
+
+    def __init__(self, block: int, batch: int, chunk: int, dtype, interpret: bool):
+        self.block, self.chunk, self.dtype, self.interpret = block, chunk, dtype, interpret
+        self.b0 = pl.program_id(0) * block
+        self.mask = (self.b0 + jnp.arange(block)) < batch
+        self.fence_pred = None
+
+    def load_q(self, q_ref, dof: int):
+        """The q columns; in interpret mode also `fence_pred`, true for every value of q[0, 0]
+        (NaN included) but not foldable by XLA."""
+        q = [None] * dof
+        for start, size in _chunks(dof, self.chunk):
+            q[start:start + size] = self.load(q_ref, start, size)
+        if self.interpret:
+            v = q[0][0]
+            self.fence_pred = (v == v) | (v != v)
+        return q
+
+    def vec(self, v):
+        if isinstance(v, float) or jnp.ndim(v) == 0:
+            return jnp.broadcast_to(jnp.asarray(v, self.dtype), (self.block,))
+        return v
+
+    def _mask2(self, n):
+        return jnp.broadcast_to(self.mask[:, None], (self.block, n))
+
+    def store(self, ref, start: int, vals):
+        # Interpret mode stores unmasked: its discharge pads the ref by the tile and cuts the pad
+        # off again, so rows past the batch are dropped anyway, while the masked discharge
+        # (a select between the old and the new tile) makes every store read the previous state
+        # twice, and XLA's CPU fusion of the chain of stores grows with it.
+        vals = [self.vec(v) for v in vals]
+        rows = pl.ds(self.b0, self.block)
+        n = len(vals)
+        if n == 1:
+            # `jnp.int32(c)`: a static Python int index trips the interpret-mode masked discharge
+            pltriton.store(ref.at[rows, jnp.int32(start)], vals[0],
+                           mask=None if self.interpret else self.mask)
+            return
+        tile = _join_tree(vals).reshape(self.block, n)
+        if self.interpret:
+            tile = _fence(tile, self.fence_pred)
+        # int32 starts: a Python int becomes int64 under jax_enable_x64, and interpret mode's
+        # dynamic_slice then mixes index types with the int32 program id
+        pltriton.store(ref.at[rows, pl.ds(jnp.int32(start), n)], tile,
+                       mask=None if self.interpret else self._mask2(n))
+
+    def load(self, ref, start: int, n: int):
+        rows = pl.ds(self.b0, self.block)
+        if n == 1:
+            return [pltriton.load(ref.at[rows, jnp.int32(start)], mask=self.mask, other=0.0)]
+        tile = pltriton.load(ref.at[rows, pl.ds(jnp.int32(start), n)], mask=self._mask2(n),
+                             other=0.0)
+        return _split_tree(tile.reshape((self.block,) + (2,) * (n.bit_length() - 1)), n)
+
+    def store_all(self, ref, vals):
+        for start, size in _chunks(len(vals), self.chunk):
+            self.store(ref, start, vals[start:start + size])
+
+
+class _Writer:
+    """Streams the columns of one output in column order, each once its link's frame exists, and
+    stores them a tile at a time (so a column's inputs need not stay live until the end)."""
+
+    def __init__(self, lanes: _Lanes, ref, cols):
+        self.lanes, self.ref, self.cols = lanes, ref, cols  # cols: [(link, fn(frames) -> value)]
+        self.tiles = _chunks(len(cols), lanes.chunk)
+        self.next, self.tile, self.buf = 0, 0, []
+
+    def advance(self, frames, done: int):
+        while self.next < len(self.cols) and self.cols[self.next][0] <= done:
+            self.buf.append(self.cols[self.next][1](frames))
+            self.next += 1
+            start, size = self.tiles[self.tile]
+            if len(self.buf) == size:
+                self.lanes.store(self.ref, start, self.buf)
+                self.buf, self.tile = [], self.tile + 1
+
+
+class _Reader:
+    """Column access to a (B, n) cotangent ref; a column's tile is loaded on first use."""
+
+    def __init__(self, lanes: _Lanes, ref, n: int):
+        self.lanes, self.ref, self.vals = lanes, ref, {}
+        self.tile_of = {}
+        for start, size in _chunks(n, lanes.chunk):
+            for k in range(start, start + size):
+                self.tile_of[k] = (start, size)
+
+    def __getitem__(self, k: int):
+        if k not in self.vals:
+            start, size = self.tile_of[k]
+            self.vals.update(zip(range(start, start + size), self.lanes.load(self.ref, start, size)))
+        return self.vals[k]
+
+
+def _walk(spec: _Spec, lanes: _Lanes, q, leaf, visit):
+    """Unrolled FK: frames[i] = (R 3x3 nested lists, t 3 list); `visit(i, frames, axis)` after
+    each link (axis: the joint axis in the link frame, None for a fixed joint)."""
+    frames = {}
+    for i in range(spec.n_links):
+        p = spec.parent[i]
+        if p < 0:
+            R = [[1.0 if a == b else 0.0 for b in range(3)] for a in range(3)]
+            t = [0.0, 0.0, 0.0]
+            ax = None
+        else:
+            Rp, tp = frames[p]
+            # scalars broadcast once: each is used up to three times
+            O = [[lanes.vec(leaf("rot", i, a, b)) for b in range(3)] for a in range(3)]
+            P = [lanes.vec(leaf("pos", i, k)) for k in range(3)]
+            R = _matmul(Rp, O)
+            t = [_add(tp[k], _dot(Rp[k], P)) for k in range(3)]
+            jt = spec.joint_type[i]
+            ax = None
+            if jt != FIXED:
+                ax = [lanes.vec(leaf("axis", i, k)) for k in range(3)]
+                src = spec.joint_source[i]
+                if src >= 0:
+                    theta = _add(_mul(q[src], lanes.vec(leaf("mult", i))), lanes.vec(leaf("off", i)))
+                else:  # locked joint: its value is the offset
+                    theta = lanes.vec(leaf("off", i))
+                if jt == REVOLUTE:
+                    c, s = lax.cos(theta), lax.sin(theta)
+                    C = _sub(lanes.vec(1.0), c)
+                    x, y, z = ax
+                    xC, yC, zC = _mul(x, C), _mul(y, C), _mul(z, C)
+                    xs, ys, zs = _mul(x, s), _mul(y, s), _mul(z, s)
+                    J = [[_add(c, _mul(x, xC)), _sub(_mul(x, yC), zs), _add(_mul(x, zC), ys)],
+                         [_add(_mul(y, xC), zs), _add(c, _mul(y, yC)), _sub(_mul(y, zC), xs)],
+                         [_sub(_mul(z, xC), ys), _add(_mul(z, yC), xs), _add(c, _mul(z, zC))]]
+                    R = _matmul(R, J)
+                elif jt == PRISMATIC:
+                    t = [_add(t[k], _mul(_dot(R[k], ax), theta)) for k in range(3)]
+        if spec.interpret:
+            R, t = _fence((R, t), lanes.fence_pred)
+        frames[i] = (R, t)
+        visit(i, frames, ax)
+    return frames
+
+
+def _fence(tree, pred):
+    """Interpret mode only: route the array entries of `tree` through a `lax.cond`, a boundary
+    XLA's CPU fusion does not cross. Without it the whole unrolled chain and its tile stores fuse
+    into a few loop fusions of ~1 MB of LLVM IR each and the CPU compile takes minutes (XLA's CPU
+    pipeline drops optimization barriers before fusion). `pred` is always true but computed from
+    data (see `_Lanes.fence_pred`), so XLA cannot fold the cond away even when it unrolls the
+    grid loop; the other branch (zeros) must differ from the identity, or jax forwards the
+    operands and drops the cond. Python-float entries pass through."""
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    idx = [k for k, v in enumerate(leaves) if not isinstance(v, float)]
+    arrays = [leaves[k] for k in idx]
+    if arrays:
+        arrays = lax.cond(pred, lambda a: a, lambda a: [jnp.zeros_like(x) for x in a], arrays)
+    out = list(leaves)
+    for k, v in zip(idx, arrays):
+        out[k] = v
+    return jax.tree_util.tree_unflatten(treedef, out)
+
+
+class _Leaf:
+    """Reads `leaf(name, *index)` of the robot's FK leaves ("rot", "pos", "axis", "mult", "off",
+    "cen", "rad"), each once per trace. Triton: a scalar load (0-d). Interpret mode: each leaf
+    array is read whole once, broadcast over the block and cut into (block,) vectors by nested
+    `unstack`s, which gives the XLA program ~1 op per scalar instead of a clamped dynamic slice
+    and a broadcast (a third of the interpret program's ops before)."""
+
+    def __init__(self, refs: dict, interpret: bool, block: int):
+        self.refs, self.interpret, self.block, self.whole, self.cache = refs, interpret, block, {}, {}
+
+    def __call__(self, name: str, *idx: int):
+        key = (name,) + idx
+        if key not in self.cache:
+            if self.interpret:
+                if name not in self.whole:
+                    arr = self.refs[name][...]
+                    arr = jnp.broadcast_to(arr[..., None], arr.shape + (self.block,))
+                    self.whole[name] = _unstack_all(arr)
+                v = self.whole[name]
+                for k in idx:
+                    v = v[k]
+                self.cache[key] = v
+            else:
+                self.cache[key] = self.refs[name][idx]
+        return self.cache[key]
+
+
+def _unstack_all(x):
+    """(n1, ..., nk, block) -> nested lists of (block,) vectors."""
+    if x.ndim == 1:
+        return x
+    return [_unstack_all(y) for y in jnp.unstack(x, axis=0)]
+
+
+def _split_refs(spec: _Spec, refs, block: int):
+    """q_ref, the `_Leaf` reader, and the remaining refs (cotangents, outputs)."""
+    names = ["rot", "pos", "axis", "mult", "off"] + (["cen", "rad"] if spec.spheres else [])
+    q_ref = refs[0]
+    leaf = _Leaf(dict(zip(names, refs[1:1 + len(names)])), spec.interpret, block)
+    return q_ref, leaf, list(refs[1 + len(names):])
+
+
+def _centres(lanes, leaf):
+    cache = {}
+
+    def get(s):
+        if s not in cache:
+            cache[s] = [lanes.vec(leaf("cen", s, a)) for a in range(3)]
+        return cache[s]
+
+    return get
+
+
+# ------------------------------------------------------------------------------------ forward
+
+
+def _fk_kernel(*refs, spec: _Spec, block: int, batch: int):
+    q_ref, leaf, outs = _split_refs(spec, refs, block)
+    lanes = _Lanes(block, batch, spec.cfg.chunk, q_ref.dtype, spec.interpret)
+    q = lanes.load_q(q_ref, spec.dof)
+    writers = []
+    if spec.links:
+        R_ref, t_ref, *outs = outs
+        writers.append(_Writer(lanes, R_ref, [
+            (l, functools.partial(lambda F, l, r, c: F[l][0][r][c], l=l, r=r, c=c))
+            for l in spec.links for r in range(3) for c in range(3)]))
+        writers.append(_Writer(lanes, t_ref, [
+            (l, functools.partial(lambda F, l, r: F[l][1][r], l=l, r=r))
+            for l in spec.links for r in range(3)]))
+    if spec.spheres:
+        (s_ref,) = outs
+        centre = _centres(lanes, leaf)
+
+        def sphere_col(F, s, c):
+            if c == 3:
+                return leaf("rad", s)
+            R, t = F[spec.sphere_link[s]]
+            return _add(_dot(R[c], centre(s)), t[c])
+
+        writers.append(_Writer(lanes, s_ref, [
+            (l, functools.partial(sphere_col, s=s, c=c))
+            for s, l in enumerate(spec.sphere_link) for c in range(4)]))
+
+    def visit(i, frames, ax):
+        for w in writers:
+            w.advance(frames, i)
+
+    _walk(spec, lanes, q, leaf, visit)
+
+
+def _inputs(spec: _Spec, q2, leaves):
+    dtype = q2.dtype
+    ins = [q2] + [x.astype(dtype) for x in leaves[:5]]
+    if spec.spheres:
+        ins += [x.astype(dtype) for x in leaves[5:]]
+    return ins
+
+
+def _launch_fwd(spec: _Spec, q2, leaves):
+    """q2 (B, dof) -> (R (B, 9 n), t (B, 3 n)) if links, + (spheres (B, 4 S),) if spheres."""
+    B = q2.shape[0]
+    block, warps = spec.cfg.launch(B)
+    outs = pl.pallas_call(
+        functools.partial(_fk_kernel, spec=spec, block=block, batch=B),
+        out_shape=_out_shapes(spec, B, q2.dtype),
+        grid=(pl.cdiv(B, block),), interpret=spec.interpret,
+        compiler_params=_config.compiler_params(num_warps=warps), name="jaxmotion_fk",
+    )(*_inputs(spec, q2, leaves))
+    return tuple(outs)
+
+
+# ----------------------------------------------------------------------------------- backward
+
+
+def _ancestor_joints(spec: _Spec):
+    """Per link: the moving, q-driven joints on its path to the base (its own included)."""
+    out = []
+    for i in range(spec.n_links):
+        js, j = [], i
+        while j >= 0:
+            if spec.joint_type[j] != FIXED and spec.joint_source[j] >= 0:
+                js.append(j)
+            j = spec.parent[j]
+        out.append(tuple(js))
+    return out
+
+
+def _fk_bwd_kernel(*refs, spec: _Spec, block: int, batch: int, has: tuple):
+    """Recompute the chain; per link, add its cotangent moments (G, S) to its ancestor joints."""
+    q_ref, leaf, rest = _split_refs(spec, refs, block)
+    has_R, has_t, has_s = has
+    lanes = _Lanes(block, batch, spec.cfg.chunk, q_ref.dtype, spec.interpret)
+    rest = list(rest)
+    gR = _Reader(lanes, rest.pop(0), 9 * len(spec.links)) if has_R else None
+    gt = _Reader(lanes, rest.pop(0), 3 * len(spec.links)) if has_t else None
+    gs = _Reader(lanes, rest.pop(0), 4 * len(spec.sphere_link)) if has_s else None
+    (dq_ref,) = rest
+    q = lanes.load_q(q_ref, spec.dof)
+    centre = _centres(lanes, leaf) if has_s else None
+    ancestors = _ancestor_joints(spec)
+    spheres_of = {}
+    if has_s:
+        for s, l in enumerate(spec.sphere_link):
+            spheres_of.setdefault(l, []).append(s)
+    joints, acc = {}, {}
+
+    def visit(i, frames, ax):
+        R, t = frames[i]
+        if ax is not None and spec.joint_source[i] >= 0:
+            w = [_dot(R[k], ax) for k in range(3)]  # R J(theta) a = R a: the world axis
+            joints[i] = (w, _cross(w, t) if spec.joint_type[i] == REVOLUTE else None)
+        # the link's cotangent moments: G = sum of its point cotangents g, and M = sum g c^T over
+        # its points c in the link frame (+ G_R of its frame rotation), so that
+        # sum p x g + sum_c r_c x g_c = t x G + (the axial vector of R M^T)
+        G, M = [0.0] * 3, [[0.0] * 3 for _ in range(3)]
+        for k, l in enumerate(spec.links):
+            if l != i:
+                continue
+            if has_t:
+                G = [_add(G[r], gt[3 * k + r]) for r in range(3)]
+            if has_R:
+                M = [[_add(M[r][c], gR[9 * k + 3 * r + c]) for c in range(3)] for r in range(3)]
+        for s in spheres_of.get(i, ()):
+            g = [gs[4 * s + c] for c in range(3)]
+            cs = centre(s)
+            G = [_add(G[r], g[r]) for r in range(3)]
+            M = [[_add(M[r][m], _mul(g[r], cs[m])) for m in range(3)] for r in range(3)]
+        A = [[_dot(R[j], M[k]) for k in range(3)] for j in range(3)]  # R M^T
+        S = [_add(a, b) for a, b in zip(_cross(t, G), [_sub(A[1][2], A[2][1]), _sub(A[2][0], A[0][2]),
+                                                     _sub(A[0][1], A[1][0])])]
+        if all(_is(v, 0.0) for v in G + S):
+            return
+        for j in ancestors[i]:
+            w, v = joints[j]
+            d = _dot(w, G) if v is None else _sub(_dot(w, S), _dot(v, G))
+            acc[j] = _add(acc.get(j, 0.0), d)
+        if spec.interpret:
+            acc.update(_fence(dict(acc), lanes.fence_pred))
+
+    _walk(spec, lanes, q, leaf, visit)
+    dq = [0.0] * spec.dof
+    for j, d in acc.items():
+        src = spec.joint_source[j]
+        dq[src] = _add(dq[src], _mul(d, leaf("mult", j)))
+    lanes.store_all(dq_ref, dq)
+
+
+def _launch_bwd(spec: _Spec, q2, leaves, cts):
+    """d q (B, dof) from the output cotangents `cts` (None where a symbolic zero)."""
+    B = q2.shape[0]
+    block, warps = spec.cfg.launch(B)
+    ins = _inputs(spec, q2, leaves)
+    if not spec.spheres:
+        has = (cts[0] is not None, cts[1] is not None, False)
+    elif spec.links:
+        has = (cts[0] is not None, cts[1] is not None, cts[2] is not None)
+    else:
+        has = (False, False, cts[0] is not None)
+    if not any(has):
+        return jnp.zeros_like(q2)
+    ins += [c.astype(q2.dtype) for c in cts if c is not None]
+    return pl.pallas_call(
+        functools.partial(_fk_bwd_kernel, spec=spec, block=block, batch=B, has=has),
+        out_shape=jax.ShapeDtypeStruct(q2.shape, q2.dtype), grid=(pl.cdiv(B, block),),
+        interpret=spec.interpret, compiler_params=_config.compiler_params(num_warps=warps),
+        name="jaxmotion_fk_bwd",
+    )(*ins)
+
+
+# ------------------------------------------------------------------------------- custom VJP
+
+
+def _reference_flat(spec: _Spec, template: Robot, q2, leaves):
+    """The kernel's outputs, computed by the plain-jnp FK (for leaf cotangents)."""
+    robot = template.replace(**dict(zip(FK_LEAVES, leaves)))
+    R, t = _kin.link_frames(robot, q2, layout=_kin.default_layout())
+    B = q2.shape[0]
+    outs = []
+    if spec.links:
+        idx = list(spec.links)
+        outs += [R[:, idx].reshape(B, -1), t[:, idx].reshape(B, -1)]
+    if spec.spheres:
+        outs.append(_kin._spheres_from_frames(robot, R, t).reshape(B, -1))
+    return tuple(outs)
+
+
+def _make_fn(spec: _Spec, template: Robot):
+    @jax.custom_vjp
+    def fn(q2, leaves):
+        return _launch_fwd(spec, q2, leaves)
+
+    def fwd(q2, leaves):
+        q_perturbed = q2.perturbed
+        leaves_perturbed = any(x.perturbed for x in leaves)
+        q2, leaves = q2.value, tuple(x.value for x in leaves)
+        outs = _launch_fwd(spec, q2, leaves)
+        leaf_vjp = None
+        if leaves_perturbed:  # rare (e.g. fitting sphere radii): the reference's VJP
+            _, leaf_vjp = jax.vjp(lambda lv: _reference_flat(spec, template, q2, lv), leaves)
+        return outs, (q2 if q_perturbed else None, leaves, leaf_vjp)
+
+    def bwd(res, cts):
+        q2, leaves, leaf_vjp = res
+        nonzero = tuple(None if isinstance(c, SymbolicZero) else c for c in cts)
+        dq = None if q2 is None else _launch_bwd(spec, q2, leaves, nonzero)
+        d_leaves = None
+        if leaf_vjp is not None:
+            full = tuple(jnp.zeros(c.aval.shape, c.aval.dtype) if isinstance(c, SymbolicZero) else c
+                         for c in cts)
+            (d_leaves,) = leaf_vjp(full)
+        return dq, d_leaves
+
+    fn.defvjp(fwd, bwd, symbolic_zeros=True)
+    return fn
+
+
+def _out_shapes(spec: _Spec, B: int, dtype):
+    out = []
+    if spec.links:
+        out += [jax.ShapeDtypeStruct((B, 9 * len(spec.links)), dtype),
+                jax.ShapeDtypeStruct((B, 3 * len(spec.links)), dtype)]
+    if spec.spheres:
+        out.append(jax.ShapeDtypeStruct((B, 4 * len(spec.sphere_link)), dtype))
+    return out
+
+
+# ----------------------------------------------------------------------------------- public API
+
+
+def _template(robot: Robot) -> Robot:
+    """The robot's static fields with every leaf FK does not read set to None (nothing traced is
+    closed over by the custom_vjp)."""
+    leaves = [f.name for f in dataclasses.fields(robot) if not f.metadata.get("static", False)]
+    return robot.replace(**{name: None for name in leaves})
+
+
+def _check(robot: Robot, q, links):
+    robot.check_q(q)
+    q = jnp.asarray(q)
+    if not jnp.issubdtype(q.dtype, jnp.floating):
+        q = q.astype(jnp.float32)
+    links = tuple(range(robot.n_links)) if links is None else tuple(int(l) for l in links)
+    for l in links:
+        if not 0 <= l < robot.n_links:
+            raise ValueError(f"link index {l} outside [0, {robot.n_links}) for {robot.name!r}")
+    return q, links
+
+
+def frames_and_spheres_reference(robot: Robot, q, links=None, spheres: bool = True):
+    """Plain-jnp FK (`jaxmotion.robot.kinematics.link_frames` in the backend's default layout,
+    whatever `JAXMOTION_FK_LAYOUT` says, and `_spheres_from_frames`).
+
+    Args:
+        robot: the Robot.
+        q: (..., dof) joint positions.
+        links: static link indices whose frames are returned; None = every link.
+        spheres: also return the collision spheres.
+
+    Returns:
+        R (..., n, 3, 3), t (..., n, 3) in the base frame, and spheres (..., S, 4) (xyz, radius)
+        or None when `spheres` is False.
+    """
+    q, links = _check(robot, q, links)
+    R, t = _kin.link_frames(robot, q, layout=_kin.default_layout())
+    s = _kin._spheres_from_frames(robot, R, t) if spheres else None
+    idx = list(links)
+    return R[..., idx, :, :], t[..., idx, :], s
+
+
+def frames_and_spheres(robot: Robot, q, links=None, spheres: bool = True, *, impl: str = "auto",
+                       interpret: bool | None = None, config: FKKernelConfig | None = None):
+    """Forward kinematics: frames of `links` and the collision spheres, one fused kernel.
+
+    Args:
+        robot: the Robot (its topology is static; its FK leaves are kernel inputs).
+        q: (..., dof) joint positions, any batch shape.
+        links: static link indices whose frames are returned (e.g. `robot.tool_links`); None =
+            every link, () = none.
+        spheres: also return the collision spheres.
+        impl: "auto" (the kernel on a GPU, see `jaxmotion_kernels.config.use_kernels`), "kernel"
+            or "reference".
+        interpret: Pallas interpret mode; None = only when not on a GPU.
+        config: launch parameters (`FKKernelConfig`).
+
+    Returns:
+        R (..., n, 3, 3), t (..., n, 3) in the base frame and spheres (..., S, 4) (centre xyz,
+        radius), or None when `spheres` is False. Differentiable (reverse mode) in q through the
+        backward kernel, and in the robot's leaves through the reference.
+
+    Example:
+        >>> from jaxmotion import load_robot
+        >>> robot = load_robot("franka_panda")
+        >>> R, t, s = frames_and_spheres(robot, robot.retract, robot.tool_links, impl="reference")
+        >>> R.shape, s.shape
+        ((1, 3, 3), (61, 4))
+    """
+    if _config.resolve_impl(impl) == "reference":
+        return frames_and_spheres_reference(robot, q, links, spheres)
+    q, links = _check(robot, q, links)
+    batch = q.shape[:-1]
+    B = int(np.prod(batch)) if batch else 1
+    n, S = len(links), robot.n_spheres
+    dtype = q.dtype
+    want_s = bool(spheres) and S > 0
+    empty_s = jnp.zeros(batch + (S, 4), dtype) if spheres else None
+    if B == 0 or (n == 0 and not want_s):
+        return (jnp.zeros(batch + (n, 3, 3), dtype), jnp.zeros(batch + (n, 3), dtype), empty_s)
+    spec = _Spec(parent=tuple(robot.parent), joint_type=tuple(robot.joint_type),
+                 joint_source=tuple(robot.joint_source),
+                 sphere_link=tuple(int(l) for l in np.asarray(robot.sphere_link)) if want_s else (),
+                 dof=robot.dof, links=links, cfg=config or DEFAULT_FK_CONFIG,
+                 interpret=_config.resolve_interpret(interpret))
+    leaves = tuple(getattr(robot, name) for name in FK_LEAVES)
+    outs = list(_make_fn(spec, _template(robot))(q.reshape(B, robot.dof), leaves))
+    if n:
+        R = outs.pop(0).reshape(batch + (n, 3, 3))
+        t = outs.pop(0).reshape(batch + (n, 3))
+    else:
+        R, t = jnp.zeros(batch + (n, 3, 3), dtype), jnp.zeros(batch + (n, 3), dtype)
+    s = outs.pop(0).reshape(batch + (S, 4)) if want_s else empty_s
+    return R, t, s
