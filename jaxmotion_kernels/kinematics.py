@@ -22,7 +22,7 @@ configurations the spheres alone are 0.98 GB, ~0.3 ms to write once on an H100, 
 would break the 0.5 ms target. Columns are written in tiles of up to `config.chunk` adjacent
 columns: the `(block,)` vectors are joined in registers into a `(block, chunk)` tile (a binary
 tree of 2-way joins, `tt.join`), so each row of a tile is contiguous in memory and Triton can
-coalesce the store; the backward kernel reads cotangent tiles the same way (2-way splits). Pallas'
+coalesce the store; the backward kernel reads cotangent tiles the same way (2-way `tt.split`s). Pallas'
 Triton lowering needs power-of-two tile shapes: a row count that is not a multiple of `block` is
 masked (never padded in memory), and a column count that is not a multiple of `chunk` is cut into
 power-of-two pieces (244 sphere columns = 7 x 32 + 16 + 4). `chunk=1` stores / loads single
@@ -45,14 +45,16 @@ w.r.t. the robot's leaves are not computed by the kernel: when a leaf is being d
 its cotangent comes from the reference's VJP (jax.vjp of the plain-jnp FK in the leaves at fixed
 q), so `grad` w.r.t. a Robot stays correct, at the reference's cost.
 
-Interpret mode (the CPU; tests): the same kernel code, with three differences that only change
-how XLA compiles it, not what it computes: after every link and before every tile store the
-values pass through a `lax.cond` XLA cannot fold (`_fence`; XLA's CPU pipeline drops optimization
-barriers, and without a boundary the unrolled chain fused into ~1 MB-of-LLVM-IR loops that took
-minutes to compile), stores are unmasked (interpret mode pads the ref and drops the rows past the
-batch itself), and the leaf arrays are read whole instead of as scalars (`_Leaf`). A program
-with the Franka's forward + backward kernels still takes ~25 s of CPU to compile (~12 s with
-`compiler_options={"xla_backend_optimization_level": 0}`, as tests/test_fk_kernel.py does).
+Interpret mode (the CPU; tests): the same kernel code, with tweaks that only change how XLA
+compiles it, not what it computes: after every link and before every tile store the values pass
+through a `lax.cond` XLA cannot fold (`_fence`; XLA's CPU pipeline drops optimization barriers,
+and without a boundary the unrolled chain fused into ~1 MB-of-LLVM-IR loops that took minutes to
+compile), stores are unmasked (interpret mode pads the ref and drops the rows past the batch
+itself), the leaf arrays are read whole instead of as scalars (`_Leaf`), and joins / splits are
+`jnp.stack` / `jnp.unstack` (one op each). A program with the Franka's forward + backward kernels
+still takes ~25 s of CPU to compile (~12 s with `compiler_options={"xla_backend_optimization_level":
+0}`, as tests/test_fk_kernel.py does); the tests also run the untweaked (Triton) code path on a
+small robot (`_INTERPRET_TWEAKS`).
 
 Limits: reverse mode only (no jvp / jacfwd through the custom_vjp); one Triton compile per batch
 size (the batch is static: the grid and the row mask).
@@ -74,6 +76,10 @@ from jax.experimental.pallas import triton as pltriton
 from jaxmotion.robot import kinematics as _kin
 from jaxmotion.robot.model import FIXED, PRISMATIC, REVOLUTE, Robot
 from jaxmotion_kernels import config as _config
+
+# Interpret mode's compile-time tweaks (module docstring); tests switch them off to run the exact
+# Triton code path (masked stores, concatenate / split joins, scalar leaf loads) in interpret mode.
+_INTERPRET_TWEAKS = True
 
 # the Robot leaves FK reads, in kernel-input order
 FK_LEAVES = ("joint_origin_rot", "joint_origin_pos", "joint_axis", "joint_multiplier", "joint_offset",
@@ -130,7 +136,8 @@ class _Spec:
     dof: int
     links: tuple  # output frames, link indices
     cfg: FKKernelConfig
-    interpret: bool
+    interpret: bool  # Pallas interpret mode
+    tweaks: bool  # interpret mode's compile-time tweaks (see the module docstring)
 
     @property
     def n_links(self) -> int:
@@ -208,29 +215,49 @@ def _chunks(n: int, chunk: int) -> list[tuple[int, int]]:
     return out
 
 
-def _join_tree(vals):
-    """n = 2^k vectors (block,) -> (block, 2, ..., 2) whose row-major flattening is `vals`.
-    Each level is a 2-way `jnp.stack` on a new last axis (Triton: `tt.join`, in registers)."""
+def _join2(a, b, tweaks: bool):
+    """(...,) x 2 -> (..., 2). Triton: the 2-argument last-axis concatenate of [..., 1] arrays,
+    lowered to `tt.join` (in registers) by every jax we target; interpret mode: `jnp.stack`,
+    one op (the Triton rule for `stack` is recent, hence not relied on)."""
+    if tweaks:
+        return jnp.stack([a, b], axis=-1)
+    nd = a.ndim
+    return lax.concatenate([lax.expand_dims(a, (nd,)), lax.expand_dims(b, (nd,))], nd)
+
+
+def _unjoin2(t, tweaks: bool):
+    """(..., 2) -> two (...,): `jnp.unstack` in interpret mode, else a 2-way `lax.split`
+    (Triton: `tt.split`) and squeezes."""
+    if tweaks:
+        return tuple(jnp.unstack(t, axis=-1))
+    last = t.ndim - 1
+    a, b = lax.split(t, (1, 1), axis=last)
+    return lax.squeeze(a, (last,)), lax.squeeze(b, (last,))
+
+
+def _join_tree(vals, tweaks: bool):
+    """n = 2^k vectors (block,) -> (block, 2, ..., 2) whose row-major flattening is `vals`: each
+    level joins on a new last axis, so the last join picks the fastest-varying index."""
     if len(vals) == 1:
         return vals[0]
-    return jnp.stack([_join_tree(vals[0::2]), _join_tree(vals[1::2])], axis=-1)
+    return _join2(_join_tree(vals[0::2], tweaks), _join_tree(vals[1::2], tweaks), tweaks)
 
 
-def _split_tree(t, n: int):
-    """Inverse of `_join_tree`: (block, 2, ..., 2) -> n vectors (block,) (`tt.split`)."""
+def _split_tree(t, n: int, tweaks: bool):
+    """Inverse of `_join_tree`: (block, 2, ..., 2) -> n vectors (block,)."""
     if n == 1:
         return [t]
-    a, b = jnp.unstack(t, axis=-1)
+    a, b = _unjoin2(t, tweaks)
     out = [None] * n
-    out[0::2], out[1::2] = _split_tree(a, n // 2), _split_tree(b, n // 2)
+    out[0::2], out[1::2] = _split_tree(a, n // 2, tweaks), _split_tree(b, n // 2, tweaks)
     return out
 
 
 class _Lanes:
     """The program's `block` configurations: masked column-tile loads / stores of (B, n) refs."""
 
-    def __init__(self, block: int, batch: int, chunk: int, dtype, interpret: bool):
-        self.block, self.chunk, self.dtype, self.interpret = block, chunk, dtype, interpret
+    def __init__(self, block: int, batch: int, chunk: int, dtype, tweaks: bool):
+        self.block, self.chunk, self.dtype, self.tweaks = block, chunk, dtype, tweaks
         self.b0 = pl.program_id(0) * block
         self.mask = (self.b0 + jnp.arange(block)) < batch
         self.fence_pred = None
@@ -241,7 +268,7 @@ class _Lanes:
         q = [None] * dof
         for start, size in _chunks(dof, self.chunk):
             q[start:start + size] = self.load(q_ref, start, size)
-        if self.interpret:
+        if self.tweaks:
             v = q[0][0]
             self.fence_pred = (v == v) | (v != v)
         return q
@@ -265,15 +292,15 @@ class _Lanes:
         if n == 1:
             # `jnp.int32(c)`: a static Python int index trips the interpret-mode masked discharge
             pltriton.store(ref.at[rows, jnp.int32(start)], vals[0],
-                           mask=None if self.interpret else self.mask)
+                           mask=None if self.tweaks else self.mask)
             return
-        tile = _join_tree(vals).reshape(self.block, n)
-        if self.interpret:
+        tile = _join_tree(vals, self.tweaks).reshape(self.block, n)
+        if self.tweaks:
             tile = _fence(tile, self.fence_pred)
         # int32 starts: a Python int becomes int64 under jax_enable_x64, and interpret mode's
         # dynamic_slice then mixes index types with the int32 program id
         pltriton.store(ref.at[rows, pl.ds(jnp.int32(start), n)], tile,
-                       mask=None if self.interpret else self._mask2(n))
+                       mask=None if self.tweaks else self._mask2(n))
 
     def load(self, ref, start: int, n: int):
         rows = pl.ds(self.b0, self.block)
@@ -281,7 +308,8 @@ class _Lanes:
             return [pltriton.load(ref.at[rows, jnp.int32(start)], mask=self.mask, other=0.0)]
         tile = pltriton.load(ref.at[rows, pl.ds(jnp.int32(start), n)], mask=self._mask2(n),
                              other=0.0)
-        return _split_tree(tile.reshape((self.block,) + (2,) * (n.bit_length() - 1)), n)
+        return _split_tree(tile.reshape((self.block,) + (2,) * (n.bit_length() - 1)), n,
+                           self.tweaks)
 
     def store_all(self, ref, vals):
         for start, size in _chunks(len(vals), self.chunk):
@@ -362,7 +390,7 @@ def _walk(spec: _Spec, lanes: _Lanes, q, leaf, visit):
                     R = _matmul(R, J)
                 elif jt == PRISMATIC:
                     t = [_add(t[k], _mul(_dot(R[k], ax), theta)) for k in range(3)]
-        if spec.interpret:
+        if spec.tweaks:
             R, t = _fence((R, t), lanes.fence_pred)
         frames[i] = (R, t)
         visit(i, frames, ax)
@@ -395,13 +423,13 @@ class _Leaf:
     `unstack`s, which gives the XLA program ~1 op per scalar instead of a clamped dynamic slice
     and a broadcast (a third of the interpret program's ops before)."""
 
-    def __init__(self, refs: dict, interpret: bool, block: int):
-        self.refs, self.interpret, self.block, self.whole, self.cache = refs, interpret, block, {}, {}
+    def __init__(self, refs: dict, tweaks: bool, block: int):
+        self.refs, self.tweaks, self.block, self.whole, self.cache = refs, tweaks, block, {}, {}
 
     def __call__(self, name: str, *idx: int):
         key = (name,) + idx
         if key not in self.cache:
-            if self.interpret:
+            if self.tweaks:
                 if name not in self.whole:
                     arr = self.refs[name][...]
                     arr = jnp.broadcast_to(arr[..., None], arr.shape + (self.block,))
@@ -426,7 +454,7 @@ def _split_refs(spec: _Spec, refs, block: int):
     """q_ref, the `_Leaf` reader, and the remaining refs (cotangents, outputs)."""
     names = ["rot", "pos", "axis", "mult", "off"] + (["cen", "rad"] if spec.spheres else [])
     q_ref = refs[0]
-    leaf = _Leaf(dict(zip(names, refs[1:1 + len(names)])), spec.interpret, block)
+    leaf = _Leaf(dict(zip(names, refs[1:1 + len(names)])), spec.tweaks, block)
     return q_ref, leaf, list(refs[1 + len(names):])
 
 
@@ -446,7 +474,7 @@ def _centres(lanes, leaf):
 
 def _fk_kernel(*refs, spec: _Spec, block: int, batch: int):
     q_ref, leaf, outs = _split_refs(spec, refs, block)
-    lanes = _Lanes(block, batch, spec.cfg.chunk, q_ref.dtype, spec.interpret)
+    lanes = _Lanes(block, batch, spec.cfg.chunk, q_ref.dtype, spec.tweaks)
     q = lanes.load_q(q_ref, spec.dof)
     writers = []
     if spec.links:
@@ -519,7 +547,7 @@ def _fk_bwd_kernel(*refs, spec: _Spec, block: int, batch: int, has: tuple):
     """Recompute the chain; per link, add its cotangent moments (G, S) to its ancestor joints."""
     q_ref, leaf, rest = _split_refs(spec, refs, block)
     has_R, has_t, has_s = has
-    lanes = _Lanes(block, batch, spec.cfg.chunk, q_ref.dtype, spec.interpret)
+    lanes = _Lanes(block, batch, spec.cfg.chunk, q_ref.dtype, spec.tweaks)
     rest = list(rest)
     gR = _Reader(lanes, rest.pop(0), 9 * len(spec.links)) if has_R else None
     gt = _Reader(lanes, rest.pop(0), 3 * len(spec.links)) if has_t else None
@@ -564,7 +592,7 @@ def _fk_bwd_kernel(*refs, spec: _Spec, block: int, batch: int, has: tuple):
             w, v = joints[j]
             d = _dot(w, G) if v is None else _sub(_dot(w, S), _dot(v, G))
             acc[j] = _add(acc.get(j, 0.0), d)
-        if spec.interpret:
+        if spec.tweaks:
             acc.update(_fence(dict(acc), lanes.fence_pred))
 
     _walk(spec, lanes, q, leaf, visit)
@@ -735,11 +763,12 @@ def frames_and_spheres(robot: Robot, q, links=None, spheres: bool = True, *, imp
     empty_s = jnp.zeros(batch + (S, 4), dtype) if spheres else None
     if B == 0 or (n == 0 and not want_s):
         return (jnp.zeros(batch + (n, 3, 3), dtype), jnp.zeros(batch + (n, 3), dtype), empty_s)
+    interp = _config.resolve_interpret(interpret)
     spec = _Spec(parent=tuple(robot.parent), joint_type=tuple(robot.joint_type),
                  joint_source=tuple(robot.joint_source),
                  sphere_link=tuple(int(l) for l in np.asarray(robot.sphere_link)) if want_s else (),
                  dof=robot.dof, links=links, cfg=config or DEFAULT_FK_CONFIG,
-                 interpret=_config.resolve_interpret(interpret))
+                 interpret=interp, tweaks=interp and _INTERPRET_TWEAKS)
     leaves = tuple(getattr(robot, name) for name in FK_LEAVES)
     outs = list(_make_fn(spec, _template(robot))(q.reshape(B, robot.dof), leaves))
     if n:

@@ -176,6 +176,21 @@ def test_symbolic_zero_cotangents_and_single_columns(mimic_robot):
                   "chunk=1 values and frames-only gradient")
 
 
+def test_triton_code_path_in_interpret_mode(mimic_robot, monkeypatch):
+    """Without interpret mode's compile tweaks the kernels run the code Triton compiles (masked
+    stores, concatenate / split joins, scalar leaf loads, no fences); same values and gradient."""
+    monkeypatch.setattr(K, "_INTERPRET_TWEAKS", False)
+    robot = mimic_robot
+    q = jnp.asarray(_random_q(robot, B, seed=40), jnp.float32)
+    w = _weights(jax.eval_shape(lambda q: _reference(robot, q, None), q), 41)
+    run = _values_and_grad(_kernel, robot, None, w)
+    assert "cond" not in str(jax.make_jaxpr(run)(q))
+    out_k, g_k = _jit(run)(q)
+    out_r, g_r = _jit(_values_and_grad(_reference, robot, None, w))(q)
+    _assert_close(out_k, out_r, 2e-6, "untweaked kernel frames / spheres")
+    np.testing.assert_allclose(np.asarray(g_k), np.asarray(g_r), atol=1e-5, rtol=0)
+
+
 # ------------------------------------------------------------------ the FK layout, shapes, vmap
 
 
