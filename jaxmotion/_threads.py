@@ -46,13 +46,25 @@ def grow_default_thread_stack(size: int = _STACK_BYTES) -> bool:
 # codegen is used instead. XLA:CPU's MLIR fusion emitters spend most of the compile time of our
 # large unrolled programs: without them a collision-free IK program compiled in 27 CPU-s instead of
 # 43 (mean of two runs each, 2-core CPU) and ran as fast. CPU-only flags: no effect on the GPU backend.
-_CPU_FLAGS = ("--xla_cpu_experimental_ynn_fusion_type=", "--xla_cpu_use_xnnpack=false",
-              "--xla_cpu_use_fusion_emitters=false")
+_CPU_FLAGS = ("--xla_cpu_experimental_ynn_fusion_type=", "--xla_cpu_use_xnnpack=false")
+# jaxlib 0.11 no longer knows the flag (XLA aborts on an unknown flag), so only older ones get it
+_OLD_JAXLIB_FLAGS = ("--xla_cpu_use_fusion_emitters=false",)
+
+
+def _jaxlib_before_0_11() -> bool:
+    from importlib import metadata
+
+    try:
+        major, minor = (int(v) for v in metadata.version("jaxlib").split(".")[:2])
+    except Exception:
+        return False
+    return (major, minor) < (0, 11)
 
 
 def avoid_cpu_library_fusions() -> None:
     """Add the flags to XLA_FLAGS unless the user set them (read when jax starts its backends)."""
     flags = os.environ.get("XLA_FLAGS", "")
-    extra = [f for f in _CPU_FLAGS if f.split("=")[0] not in flags]
+    wanted = _CPU_FLAGS + (_OLD_JAXLIB_FLAGS if _jaxlib_before_0_11() else ())
+    extra = [f for f in wanted if f.split("=")[0] not in flags]
     if extra:
         os.environ["XLA_FLAGS"] = " ".join([flags] + extra).strip()
