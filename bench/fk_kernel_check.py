@@ -72,25 +72,31 @@ def _fns(robot, cfg, interpret: bool, weights):
 
         return f
 
-    return {"kernel": (jax.jit(kernel), jax.jit(jax.grad(loss(kernel)))),
-            "linkwise": (jax.jit(linkwise), jax.jit(jax.grad(loss(linkwise)))),
-            "reference_grad": jax.jit(jax.grad(loss(
-                lambda r, q: K.frames_and_spheres_reference(r, q, tools, True))))}
+    def reference(r, q):
+        return K.frames_and_spheres_reference(r, q, tools, True)
+
+    out = {"kernel": (jax.jit(kernel), jax.jit(jax.grad(loss(kernel)))),
+           "linkwise": (jax.jit(linkwise), jax.jit(jax.grad(loss(linkwise))))}
+    # the reference is the default layout: on a GPU the linkwise functions above (no second compile)
+    out["reference"] = (out["linkwise"] if kin.default_layout() == "linkwise"
+                        else (jax.jit(reference), jax.jit(jax.grad(loss(reference)))))
+    return out
 
 
 def _errors(robot, q, fns, interpret: bool):
     from jaxmotion_kernels import kinematics as K
 
     fwd, bwd = fns["kernel"]
+    ref_fwd, ref_bwd = fns["reference"]
     got = jax.block_until_ready(fwd(robot, q))
-    want = jax.jit(lambda r, q: K.frames_and_spheres_reference(r, q, r.tool_links, True))(robot, q)
+    want = ref_fwd(robot, q)
     errs = [float(jnp.max(jnp.abs(a - b))) for a, b in zip(got, want)]
     links_k = jax.jit(lambda r, q: K.frames_and_spheres(r, q, None, False, impl="kernel",
                                                           interpret=interpret)[:2])(robot, q)
     links_r = jax.jit(lambda r, q: K.frames_and_spheres_reference(r, q, None, False)[:2])(robot, q)
     errs.append(max(float(jnp.max(jnp.abs(a - b))) for a, b in zip(links_k, links_r)))
     g_k = bwd(q, robot)
-    g_r = fns["reference_grad"](q, robot)
+    g_r = ref_bwd(q, robot)
     errs.append(float(jnp.max(jnp.abs(g_k - g_r)) / jnp.maximum(jnp.max(jnp.abs(g_r)), 1e-30)))
     if not all(np.isfinite(errs)):
         print(f"non-finite errors {errs}", flush=True)
@@ -164,7 +170,11 @@ def main(argv=None):
         for n in ([64] if interpret else [1000, 1_000_000]):
             q = jax.random.uniform(jax.random.PRNGKey(n), (n, robot.dof), minval=robot.lower,
                                    maxval=robot.upper)
+            seen = set()
             for v in variants:
+                if (v.launch(n), v.chunk) in seen:  # the same kernel as one timed already
+                    continue
+                seen.add((v.launch(n), v.chunk))
                 label = f"block_b={v.block_b} chunk={v.chunk}"
                 try:
                     tf, tb = _times(robot, q, _fns(robot, v, interpret, weights), "kernel")
