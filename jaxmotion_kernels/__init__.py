@@ -1,4 +1,5 @@
-"""Pallas kernels for jaxmotion's collision hot loops, each beside its plain-jnp reference.
+"""Pallas kernels for jaxmotion's collision hot loops and forward kinematics, each beside its
+plain-jnp reference.
 
 Every public function takes `impl="auto" | "kernel" | "reference"` (see `config`): on a GPU the
 kernels are compiled with Pallas' Triton backend; elsewhere `"auto"` uses the references and
@@ -6,10 +7,11 @@ kernels are compiled with Pallas' Triton backend; elsewhere `"auto"` uses the re
 """
 
 from jaxmotion_kernels.config import DEFAULT_CONFIG, KernelConfig, use_kernels
+from jaxmotion_kernels.kinematics import FKKernelConfig, frames_and_spheres, frames_and_spheres_reference
 from jaxmotion_kernels.self_collision import self_collision, self_collision_reference
 from jaxmotion_kernels.swept_collision import (swept_world_collision, swept_world_collision_reference,
                                                world_collision, world_collision_reference)
 
 __all__ = ["KernelConfig", "DEFAULT_CONFIG", "use_kernels", "self_collision", "self_collision_reference",
            "world_collision", "world_collision_reference", "swept_world_collision",
-           "swept_world_collision_reference"]
+           "swept_world_collision_reference", "FKKernelConfig", "frames_and_spheres", "frames_and_spheres_reference"]
