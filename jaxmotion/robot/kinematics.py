@@ -25,8 +25,9 @@ The chain is unrolled over links at trace time. Four layouts of the same maths:
   only the requested frames and spheres, batch-first, once; the gradient in q is a second kernel
   (an analytic reverse pass over the tree), gradients in the robot's leaves come from the default
   layout's VJP. Reverse-mode AD only (a custom_vjp: no jvp / jacfwd). On the CPU it runs in Pallas
-  interpret mode (slow, for tests). Not the default anywhere until a GPU run has timed it
-  (bench/fk_kernel_check.py).
+  interpret mode (slow, for tests). On an H100: 1M configurations' tool frames + spheres in 1.15
+  ms against linkwise's 2.55 ms, batch-1 IK 10.9 ms against 14.3 ms, but batch-1000 IK 187 ms
+  against 85 ms (bench/results/fk_kernel_check.md, ik_kernel.md), so not a default.
 
 `JAXMOTION_FK_LAYOUT=elementwise|dense|linkwise|kernel` overrides the choice.
 """
