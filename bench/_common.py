@@ -59,6 +59,12 @@ def time_fn(fn, *args, warmup: int = 3, repeat: int = 20, min_time: float = 0.2)
             "p90": float(np.percentile(t, 90)), "n": len(t)}
 
 
+def markdown_table(header: list[str], rows: list[list]) -> list[str]:
+    """The lines of a markdown table, numbers formatted by `_fmt`."""
+    return (["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+            + ["| " + " | ".join(_fmt(v) for v in r) + " |" for r in rows])
+
+
 def write_table(name: str, title: str, header: list[str], rows: list[list], notes: str = "",
                 extra_sections: str = "", quiet: bool = False) -> Path:
     """Write bench/results/<name>.md with date, device, commit, and a markdown table."""
@@ -69,10 +75,7 @@ def write_table(name: str, title: str, header: list[str], rows: list[list], note
              f"- commit: {commit()}", ""]
     if notes:
         lines += [notes, ""]
-    lines.append("| " + " | ".join(header) + " |")
-    lines.append("|" + "---|" * len(header))
-    for r in rows:
-        lines.append("| " + " | ".join(_fmt(v) for v in r) + " |")
+    lines += markdown_table(header, rows)
     if extra_sections:
         lines += ["", extra_sections]
     path = RESULTS / f"{name}.md"

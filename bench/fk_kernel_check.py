@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bench._common import LiveRows, time_fn, write_table
+from bench._common import LiveRows, markdown_table, time_fn, write_table
 
 HEADER = ["batch", "block / warps", "err tool R", "err tool t", "err spheres", "err all links",
           "rel err grad", "kernel fwd us", "linkwise fwd us", "fwd speedup", "kernel fwd+bwd us",
@@ -60,8 +60,7 @@ def _fns(robot, cfg, interpret: bool, weights):
         return K.frames_and_spheres(r, q, tools, True, impl="kernel", interpret=interpret, config=cfg)
 
     def linkwise(r, q):
-        R, t = kin.link_frames(r, q, layout="linkwise")
-        return R[..., list(tools), :, :], t[..., list(tools), :], kin._spheres_from_frames(r, R, t)
+        return kin.frames_and_spheres_xla(r, q, tools, True, "linkwise")
 
     wR, wt, ws = weights
 
@@ -183,11 +182,7 @@ def main(argv=None):
                     traceback.print_exc()
                     sweep.append([n, label, "%d / %d" % v.launch(n), _message(e), "-"])
                 print("sweep:", " | ".join(str(x) for x in sweep[-1]), flush=True)
-        from bench._common import _fmt
-
-        extra = "\n".join(["## Launch-config sweep (kernel only)", "",
-                           "| " + " | ".join(SWEEP_HEADER) + " |", "|" + "---|" * len(SWEEP_HEADER)]
-                          + ["| " + " | ".join(_fmt(v) for v in r) + " |" for r in sweep])
+        extra = "\n".join(["## Launch-config sweep (kernel only)", ""] + markdown_table(SWEEP_HEADER, sweep))
     write_table(name, TITLE, HEADER, rows, notes=NOTES, extra_sections=extra)
 
 

@@ -135,7 +135,9 @@ def main(argv=None):
     unknown = [lay for lay in layouts if lay not in LAYOUTS]
     if unknown:
         ap.error(f"--layouts: unknown {unknown}; choose from {LAYOUTS}")
-    interpret = jax.default_backend() not in ("gpu", "cuda", "rocm")
+    from jaxmotion_kernels.config import on_gpu
+
+    interpret = not on_gpu()
     kernel_sizes = [n for n in sizes if n <= (100 if args.quick else 1000)] if interpret else None
     _jaxmotion_rows(sizes, layouts, rows, kernel_sizes)
     if mjx_sizes:

@@ -3,7 +3,7 @@
 The function (per configuration q, shape (dof,)) is `jaxmotion.robot.kinematics`' FK: the frames
 (rotation 3x3, translation 3) of a static tuple of links and the collision spheres (S, 4) = centre
 xyz + radius, in the base frame. `frames_and_spheres_reference` is that module's plain-jnp math
-(`link_frames` in the backend's default layout + `_spheres_from_frames`).
+(`jaxmotion.robot.kinematics.frames_and_spheres_xla` in the backend's default layout).
 
 Kernel. The kinematic tree (parents, joint types, joint sources, sphere -> link map, which frames
 are outputs) is static and unrolled in Python at trace time; the robot's FK leaves (joint origins,
@@ -631,14 +631,11 @@ def _launch_bwd(spec: _Spec, q2, leaves, cts):
 def _reference_flat(spec: _Spec, template: Robot, q2, leaves):
     """The kernel's outputs, computed by the plain-jnp FK (for leaf cotangents)."""
     robot = template.replace(**dict(zip(FK_LEAVES, leaves)))
-    R, t = _kin.link_frames(robot, q2, layout=_kin.default_layout())
+    R, t, s = _kin.frames_and_spheres_xla(robot, q2, spec.links, spec.spheres, _kin.default_layout())
     B = q2.shape[0]
-    outs = []
-    if spec.links:
-        idx = list(spec.links)
-        outs += [R[:, idx].reshape(B, -1), t[:, idx].reshape(B, -1)]
+    outs = [R.reshape(B, -1), t.reshape(B, -1)] if spec.links else []
     if spec.spheres:
-        outs.append(_kin._spheres_from_frames(robot, R, t).reshape(B, -1))
+        outs.append(s.reshape(B, -1))
     return tuple(outs)
 
 
@@ -705,8 +702,8 @@ def _check(robot: Robot, q, links):
 
 
 def frames_and_spheres_reference(robot: Robot, q, links=None, spheres: bool = True):
-    """Plain-jnp FK (`jaxmotion.robot.kinematics.link_frames` in the backend's default layout,
-    whatever `JAXMOTION_FK_LAYOUT` says, and `_spheres_from_frames`).
+    """Plain-jnp FK (`jaxmotion.robot.kinematics.frames_and_spheres_xla` in the backend's default
+    layout, whatever `JAXMOTION_FK_LAYOUT` says).
 
     Args:
         robot: the Robot.
@@ -719,10 +716,7 @@ def frames_and_spheres_reference(robot: Robot, q, links=None, spheres: bool = Tr
         or None when `spheres` is False.
     """
     q, links = _check(robot, q, links)
-    R, t = _kin.link_frames(robot, q, layout=_kin.default_layout())
-    s = _kin._spheres_from_frames(robot, R, t) if spheres else None
-    idx = list(links)
-    return R[..., idx, :, :], t[..., idx, :], s
+    return _kin.frames_and_spheres_xla(robot, q, links, spheres, _kin.default_layout())
 
 
 def frames_and_spheres(robot: Robot, q, links=None, spheres: bool = True, *, impl: str = "auto",

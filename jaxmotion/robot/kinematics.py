@@ -280,11 +280,18 @@ def tool_poses(robot: Robot, q) -> jax.Array:
     return jnp.concatenate([t[..., tools, :], matrix_to_quat(R[..., tools, :, :])], axis=-1)
 
 
+def frames_and_spheres_xla(robot: Robot, q, links, spheres: bool = True, layout: str | None = None):
+    """Frames of the static link indices `links`: R (..., n, 3, 3), t (..., n, 3), and the spheres
+    (..., n_spheres, 4) (None when `spheres` is False), through `link_frames` (`layout`, default
+    `fk_layout()`); with an XLA layout, the jnp reference of the FK kernel's outputs."""
+    R, t = link_frames(robot, q, layout)
+    idx = list(links)
+    return R[..., idx, :, :], t[..., idx, :], (_spheres_from_frames(robot, R, t) if spheres else None)
+
+
 def tool_frames_and_spheres(robot: Robot, q):
     """One FK pass for the costs: tool rotations (..., n_tools, 3, 3), translations (..., n_tools, 3)
     and spheres (..., n_spheres, 4). No quaternion conversion, so gradients stay cheap to compile."""
     if fk_layout() == "kernel":
         return _kernel_fk(robot, q, robot.tool_links, True)
-    R, t = link_frames(robot, q)
-    tools = list(robot.tool_links)
-    return R[..., tools, :, :], t[..., tools, :], _spheres_from_frames(robot, R, t)
+    return frames_and_spheres_xla(robot, q, robot.tool_links)
