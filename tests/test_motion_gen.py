@@ -201,10 +201,11 @@ def test_plan_timed_matches_plan(franka, table, graph_plan):
     # rounding of each other (both collision-free, near-equal cost), so the two programs may keep
     # different ones; when they keep the same one, its optimised waypoints agree up to what the optimiser
     # makes of rounding differences, and the retimed dt (hence the sample count) by a few percent (140
-    # vs 146 samples with XLA:CPU's fusion emitters off; the motion times are compared at 10% below)
+    # vs 146 samples with XLA:CPU's fusion emitters off, 130 vs 137 with the cost on interpolated
+    # samples; as the motion times, compared at 10% below)
     assert int(timed.seed_source) in (SEED_LINE, SEED_GRAPH)
     if int(timed.seed_source) == int(res.seed_source):
-        assert abs(int(timed.length) - int(res.length)) <= max(2, 0.05 * int(res.length)), (
+        assert abs(int(timed.length) - int(res.length)) <= max(2, 0.1 * int(res.length)), (
             int(timed.length), int(res.length))
         np.testing.assert_allclose(np.asarray(timed.coarse), np.asarray(res.coarse), atol=5e-2)
     _check_feasible(franka, table.world, jax.tree_util.tree_map(lambda a: a[None], timed), 0, np.asarray(start))

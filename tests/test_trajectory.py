@@ -1,8 +1,10 @@
-"""Trajectory stencils, held ends and quintic interpolation (pure functions, fast)."""
+"""Trajectory stencils, held ends and quintic interpolation (pure functions, fast); feasibility and the
+trajopt cost judged on the interpolated trajectory (a Franka check, a two-joint arm's trajopt)."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from jaxmotion.planning.trajectory import HOLD, held, hold_ends, interpolate, interpolated_limit_ratio, \
     stencil_derivatives
@@ -129,3 +131,78 @@ def test_feasibility_is_judged_on_the_interpolated_trajectory():
         free_path, within_path = path(traj, dt, robot, world)
         assert bool(free_knots) and bool(within_knots) and bool(within_path)
         assert bool(free_path) == (not hit), where
+
+
+def test_sample_segments_is_the_returned_interpolant():
+    """trajopt's cost samples (`sample_segments`, m per segment) are output samples of `interpolate`
+    when the output dt divides dt, and the waypoints are every m-th sample."""
+    from jaxmotion.planning.trajectory import sample_segments
+
+    h = hold_ends(_smooth_path())
+    dt, m = 0.1, 5
+    T = h.shape[0]
+    qs = jax.jit(sample_segments, static_argnums=2)(h, dt, m)
+    assert qs.shape == ((T - 1) * m + 1, h.shape[1])
+    np.testing.assert_array_equal(np.asarray(qs[::m]), np.asarray(h))
+    q = jax.jit(interpolate, static_argnums=(2, 3))(h, dt, dt / m, (T - 1) * m + 1)[0]
+    np.testing.assert_allclose(np.asarray(qs), np.asarray(q), atol=1e-5)
+
+
+# A two-joint arm (turn about z, then reach along the arm) with one sphere at the tip, and a thin post
+# on the tip's arc between two coarse waypoints: small enough to trace fast on a CPU.
+SLIDER_URDF = """<?xml version="1.0"?>
+<robot name="slider_arm">
+  <link name="base"/><link name="arm"/><link name="tip"/>
+  <joint name="turn" type="revolute"><parent link="base"/><child link="arm"/>
+    <origin xyz="0 0 0" rpy="0 0 0"/><axis xyz="0 0 1"/><limit lower="-3" upper="3" velocity="2" effort="1"/></joint>
+  <joint name="reach" type="prismatic"><parent link="arm"/><child link="tip"/>
+    <origin xyz="0.5 0 0" rpy="0 0 0"/><axis xyz="1 0 0"/><limit lower="0" upper="0.4" velocity="1" effort="1"/></joint>
+</robot>
+"""
+
+
+@pytest.fixture(scope="module")
+def post_problem(tmp_path_factory):
+    """The slider arm swinging its tip (radius 0.7 m) from -1.2 to 1.2 rad past a 1 cm post just
+    off the arc at angle 0, midway between two moving waypoints (0.17 m of arc from each): a
+    jitted one-seed trajopt per cost config, sharing the robot, world and seed."""
+    import jaxmotion as jm
+    from jaxmotion.planning.trajopt import linear_seed, optimize_trajectory
+    from jaxmotion.world import World, WorldCapacity
+
+    path = tmp_path_factory.mktemp("urdf") / "slider.urdf"
+    path.write_text(SLIDER_URDF)
+    robot = jm.Robot.from_urdf(path, tool_frames=["tip"], spheres={"tip": [([0.0, 0.0, 0.0], 0.03)]})
+    world = World.from_obstacles({"sphere": [{"name": "post", "radius": 0.01, "position": [0.705, 0.0, 0.0]}]},
+                                 WorldCapacity(cuboids=1, cylinders=0, capsules=0, spheres=1))
+    start, goal = jnp.array([-1.2, 0.2]), jnp.array([1.2, 0.2])
+    lbfgs = jm.LBFGSConfig(max_iterations=30, fixed_iterations=True, history=6, gradient_tol=1e-9,
+                           cost_delta_tol=0.0, line_search_scales=(0.01, 0.1, 0.3, 0.6, 1.0), step_clamp=0.2)
+
+    def run(**kw):
+        cfg = jm.TrajOptConfig(horizon=10, sweep_steps=1, lbfgs=lbfgs, stages=1, max_output_steps=120, **kw)
+        fn = jax.jit(lambda w, s, g: optimize_trajectory(robot, w, s, linear_seed(s, g, cfg.horizon)[None],
+                                                         jnp.zeros((1, 1, 7)), g, jax.random.PRNGKey(0), cfg, True))
+        return cfg, fn(world, start, goal)
+
+    return robot, world, run
+
+
+def test_trajopt_cost_sees_the_interpolated_trajectory(post_problem):
+    """The waypoint (swept) cost misses a thin post between two waypoints: that trajopt keeps the
+    straight swing, whose interpolated motion hits the post, so it fails on the returned trajectory.
+    The cost on the interpolated samples (`interp_steps`, on by default) pulls the tip in around the
+    post: success, collision-free between waypoints (with the speed-matched margin
+    `interpolated_feasible` needs)."""
+    from jaxmotion.planning.trajopt import interpolated_feasible
+
+    robot, world, run = post_problem
+    cfg, old = run(interp_steps=0)
+    assert not bool(old.success) and not bool(old.collision_free)
+    np.testing.assert_allclose(np.asarray(old.coarse)[:, 1], 0.2, atol=1e-3)  # the reach never moved
+    cfg, new = run()  # the default interp_steps
+    assert cfg.interp_steps > 0
+    assert bool(new.success) and bool(new.collision_free) and bool(new.within_limits)
+    assert float(np.asarray(new.coarse)[:, 1].min()) < 0.19  # drawn in past the post
+    free, within = jax.jit(lambda x, dt, w: interpolated_feasible(x, dt, robot, w, cfg))(new.coarse, new.dt, world)
+    assert bool(free) and bool(within)

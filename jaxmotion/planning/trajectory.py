@@ -110,6 +110,21 @@ def interpolate(q, dt, out_dt, n_out: int):
     return _sample_quintic(q, *_knot_derivatives(q, dt), dt, out_dt, n_out)
 
 
+def sample_segments(q, dt, steps: int):
+    """The interpolant of `interpolate` (same knot derivatives, same quintics) at `steps` evenly spaced
+    times per segment, t = (k + j / steps) dt, and at the last knot: ((T - 1) * steps + 1, dof).
+
+    A fixed number of samples whatever dt is (output samples per segment are dt / out_dt), so trajopt's
+    cost can evaluate, and differentiate through, what the returned trajectory does between waypoints."""
+    T, dof = q.shape
+    kv, ka = _knot_derivatives(q, dt)
+    c = _quintic_coeffs(q[:-1], kv[:-1], ka[:-1], q[1:], kv[1:], ka[1:], dt)  # each (T-1, dof)
+    c0, c1, c2, c3, c4, c5 = (x[:, None, :] for x in c)
+    tau = (jnp.arange(steps, dtype=q.dtype) * (dt / steps))[None, :, None]  # (1, steps, 1)
+    pos = c0 + tau * (c1 + tau * (c2 + tau * (c3 + tau * (c4 + tau * c5))))  # (T-1, steps, dof)
+    return jnp.concatenate([pos.reshape((T - 1) * steps, dof), q[-1:]], axis=0)
+
+
 def _sample_quintic(q, v, a, dt, out_dt, n_out: int):
     """The quintic Hermite through knots (q, v, a) at `dt`, sampled at `out_dt` (see `interpolate`)."""
     T = q.shape[0]

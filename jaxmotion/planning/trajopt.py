@@ -5,7 +5,10 @@ last HOLD + 1 equal the final waypoint (for a joint goal, the goal), so the traj
 ends at rest in the stencils' terms, which is what the interpolation imposes (see
 `trajectory.hold_ends`); seeds are resampled onto that layout. Costs: terminal pose (log-cosh) or terminal joint
 goal, acceleration and jerk l2 on 5-point-stencil derivatives, position / velocity / acceleration /
-jerk bound costs, self-collision and swept world collision with the speed metric. All seeds are
+jerk bound costs, self-collision, and world collision on the interpolated trajectory that is
+returned (`interp_steps` samples per segment of its quintics, spheres inflated by the clearance the
+between-sample check needs; position limits there too) or, with interp_steps = 0, swept world
+collision on the waypoints with the speed metric. All seeds are
 optimised in parallel (optional particle warm start + L-BFGS). Time discretisation: optimise at a
 large dt, retime to the limits, re-optimise at the new dt, retime exactly on the interpolated
 trajectory, interpolate to the output dt.
@@ -20,12 +23,12 @@ import jax
 import jax.numpy as jnp
 
 from jaxmotion._pytree import pytree_dataclass
-from jaxmotion.costs.backend import check_impl, self_cost, swept_cost
+from jaxmotion.costs.backend import check_impl, self_cost, swept_cost, world_cost
 from jaxmotion.costs.collision import self_collision_distance, sphere_world_distance
 from jaxmotion.costs.pose import bound_cost, pose_cost_rt, pose_errors_rt
 from jaxmotion.optim import LBFGSConfig, ParticleConfig, lbfgs_minimize, particle_minimize
 from jaxmotion.planning.trajectory import (HOLD, held, hold_ends, interpolate, interpolated_limit_ratio, limit_ratio,
-                                          stencil_derivatives)
+                                          sample_segments, stencil_derivatives)
 from jaxmotion.planning.ik import goal_frames
 from jaxmotion.robot.kinematics import tool_frames_and_spheres
 from jaxmotion.robot.model import Robot
@@ -53,7 +56,11 @@ class TrajOptConfig:
     self_collision_weight: float = 500.0
     world_collision_weight: float = 500.0
     activation_distance: float = 0.025
-    sweep_steps: int = 2
+    sweep_steps: int = 2  # swept samples per direction of the waypoint cost (used when interp_steps = 0)
+    # > 0: world collision (and position limits) costed on the interpolated trajectory, this many
+    # samples per waypoint segment (`interpolated_world_cost`); 0: swept cost on the waypoints
+    interp_steps: int = 3
+    interp_margin: float = 0.6  # clearance kept, per unit of a sphere's travel in one output step
     position_tolerance: float = 0.005
     rotation_tolerance: float = 0.05
     joint_tolerance: float = 1e-3
@@ -106,10 +113,22 @@ def _assemble(x, start, goal_q, joint_goal: bool):
 
 def trajectory_cost(x, dt, robot: Robot, world: Optional[World], start, goal_pose, goal_q,
                     cfg: TrajOptConfig, joint_goal: bool):
-    """Cost of one seed x (T, dof) at timestep dt."""
+    """Cost of one seed x (T, dof) at timestep dt.
+
+    With `cfg.interp_steps = m > 0` the world-collision and position-limit terms also see the
+    interpolated trajectory that `finish_trajectories` returns (`sample_segments`: m samples per
+    segment of the same quintics, differentiated through); the waypoints are every m-th sample, so
+    one forward kinematics call serves both, and the world term is `interpolated_world_cost` in place
+    of the swept cost. With m = 0 the world term is the swept cost on the waypoints."""
     traj = _assemble(x, start, goal_q, joint_goal)
     vel, acc, jerk = stencil_derivatives(traj, dt)
-    R, t, spheres = tool_frames_and_spheres(robot, traj)  # (T, n_tools, 3, 3), (T, n_tools, 3), (T, S, 4)
+    m = cfg.interp_steps
+    qs = sample_segments(traj, dt, m) if m > 0 else None  # ((T-1) m + 1, dof); qs[::m] == traj
+    if qs is not None and world is not None:
+        R, t, samples = tool_frames_and_spheres(robot, qs)
+        R, t, spheres = R[::m], t[::m], samples[::m]
+    else:
+        R, t, spheres = tool_frames_and_spheres(robot, traj)  # (T, n_tools, 3, 3), (T, n_tools, 3), (T, S, 4)
     cost = 0.0
     if joint_goal:
         cost += cfg.joint_goal_weight * jnp.sum((traj[-1] - goal_q) ** 2)
@@ -121,15 +140,40 @@ def trajectory_cost(x, dt, robot: Robot, world: Optional[World], start, goal_pos
     cost += cfg.acceleration_weight * jnp.sum(acc * acc) + cfg.jerk_weight * jnp.sum(jerk * jerk)
     a = 1.0 - cfg.bound_activation
     vm, am, jm = robot.velocity_limit * a, robot.acceleration_limit * a, robot.jerk_limit * a
+    lo, up = robot.lower + cfg.position_margin, robot.upper - cfg.position_margin
     lim = (bound_cost(vel / vm, -1.0, 1.0) + bound_cost(acc / am, -1.0, 1.0) + bound_cost(jerk / jm, -1.0, 1.0))
-    lim += bound_cost(traj, robot.lower + cfg.position_margin, robot.upper - cfg.position_margin) * 100.0
+    lim += bound_cost(traj, lo, up) * 100.0
     cost += cfg.bound_weight * jnp.sum(lim)
+    if qs is not None:  # the interpolant can pass a limit between waypoints that keep to it
+        cost += cfg.bound_weight * 100.0 / m * jnp.sum(bound_cost(qs, lo, up))
     cost += cfg.self_collision_weight * jnp.sum(self_cost(spheres, robot.self_collision_pairs,
                                                          robot.self_collision_buffer, cfg.collision_impl))
     if world is not None:
-        cost += cfg.world_collision_weight * jnp.sum(swept_cost(
-            world, spheres, dt, cfg.activation_distance, cfg.sweep_steps, True, cfg.collision_impl))
+        if qs is None:
+            cost += cfg.world_collision_weight * jnp.sum(swept_cost(
+                world, spheres, dt, cfg.activation_distance, cfg.sweep_steps, True, cfg.collision_impl))
+        else:
+            cost += cfg.world_collision_weight * interpolated_world_cost(samples, dt, world, cfg)
     return cost
+
+
+def interpolated_world_cost(samples, dt, world: World, cfg: TrajOptConfig):
+    """World-collision cost of sphere samples (n, S, 4) of the interpolated trajectory, taken
+    `cfg.interp_steps` = m per segment at a waypoint spacing dt (`sample_segments` + kinematics).
+
+    The discrete cost (activation distance `activation_distance`) of each sample's spheres, each
+    inflated by `interp_margin` times the distance it travels in one output step (`output_dt`)
+    there (estimated from its larger neighbouring sample step; not differentiated): that is the
+    clearance `interpolated_feasible` demands between output samples (clearances at both ends
+    adding up to 1.05 x the travel), with some to spare for the final retime. Summed and divided by
+    m, so the term weighs like one discrete cost per waypoint."""
+    m = cfg.interp_steps
+    c, r = samples[..., :3], samples[..., 3]
+    step = jnp.sqrt(jnp.sum((c[1:] - c[:-1]) ** 2, axis=-1) + 1e-12)  # (n-1, S), per dt / m
+    step = jnp.maximum(jnp.pad(step, ((1, 0), (0, 0))), jnp.pad(step, ((0, 1), (0, 0))))
+    margin = jax.lax.stop_gradient(cfg.interp_margin * step * (cfg.output_dt * m / dt))
+    inflated = jnp.concatenate([c, jnp.where(r > 0, r + margin, r)[..., None]], axis=-1)
+    return jnp.sum(world_cost(world, inflated, cfg.activation_distance, cfg.collision_impl)) / m
 
 
 def evaluate_trajectory(traj, dt, robot: Robot, world: Optional[World], goal_pose, goal_q,
@@ -152,22 +196,27 @@ def evaluate_trajectory(traj, dt, robot: Robot, world: Optional[World], goal_pos
     return reached, free, within, pe, re, je
 
 
-def interpolated_feasible(traj, dt, robot: Robot, world: Optional[World], cfg: TrajOptConfig):
-    """(collision-free, within position limits) of the trajectory that `interpolate` returns for the
-    waypoints traj (T, dof) at dt, not only at its waypoints: between them the quintic can cut
-    through an obstacle the waypoints clear. Checked at every output sample and, for the world,
-    between samples too: a sphere whose clearances d0, d1 at two consecutive samples add up to
-    more than the distance it moves between them (d0 + d1 >= l) stays clear in between, because
-    the distance is 1-Lipschitz in the centre (5 % is added to the chord for the arc)."""
-    q = interpolate(traj, dt, cfg.output_dt, cfg.max_output_steps)[0]  # (n_out, dof), end held
-    spheres = tool_frames_and_spheres(robot, q)[2]  # (n_out, S, 4)
+def samples_feasible(q, robot: Robot, world: Optional[World]):
+    """(collision-free, within position limits) of a sampled trajectory q (n, dof), e.g. the output of
+    `interpolate`: checked at every sample and, for the world, between samples too: a sphere whose
+    clearances d0, d1 at two consecutive samples add up to more than the distance it moves between
+    them (d0 + d1 >= l) stays clear in between, because the distance is 1-Lipschitz in the centre
+    (5 % is added to the chord for the arc)."""
+    spheres = tool_frames_and_spheres(robot, q)[2]  # (n, S, 4)
     free = jnp.all(self_collision_distance(spheres, robot.self_collision_pairs, robot.self_collision_buffer) >= 0.0)
     if world is not None:
-        d = sphere_world_distance(world, spheres)  # (n_out, S)
+        d = sphere_world_distance(world, spheres)  # (n, S)
         step = jnp.sqrt(jnp.sum((spheres[1:, :, :3] - spheres[:-1, :, :3]) ** 2, axis=-1))
         free &= jnp.all(d >= 0.0) & jnp.all(d[1:] + d[:-1] >= 1.05 * step)
     within = jnp.all((q >= robot.lower - 1e-6) & (q <= robot.upper + 1e-6))
     return free, within
+
+
+def interpolated_feasible(traj, dt, robot: Robot, world: Optional[World], cfg: TrajOptConfig):
+    """`samples_feasible` of the trajectory that `interpolate` returns for the waypoints traj (T, dof)
+    at dt, not only of its waypoints: between them the quintic can cut through an obstacle the
+    waypoints clear."""
+    return samples_feasible(interpolate(traj, dt, cfg.output_dt, cfg.max_output_steps)[0], robot, world)
 
 
 def _optimize_seeds(seeds, dts, robot, world, start, goal_pose, goal_q, cfg, joint_goal, lbfgs_cfg, key):
@@ -216,7 +265,9 @@ def finish_trajectories(robot: Robot, world: Optional[World], traj2, dt1, goal_p
     dt2 = jnp.maximum(dt1 * ratio2 * cfg.retime_margin, cfg.min_dt)
     reached, free, within, pe, re, je = jax.vmap(
         lambda x, dt: evaluate_trajectory(x, dt, robot, world, goal_pose, goal_q, cfg, joint_goal))(traj2, dt2)
-    path_free, path_within = jax.vmap(lambda x, dt: interpolated_feasible(x, dt, robot, world, cfg))(traj2, dt2)
+    # every seed interpolated once (N, n_out, dof): its samples are checked, the chosen seed's returned
+    q, qd, qdd, qddd, length = jax.vmap(lambda x, dt: interpolate(x, dt, cfg.output_dt, n_out))(traj2, dt2)
+    path_free, path_within = jax.vmap(lambda x: samples_feasible(x, robot, world))(q)
     free, within = free & path_free, within & path_within
     T = cfg.horizon
     motion_time = (T - 1) * dt2
@@ -229,9 +280,8 @@ def finish_trajectories(robot: Robot, world: Optional[World], traj2, dt1, goal_p
     score = jnp.where(ok, score, 1e6 + err + 1e3 * (~free))
     score = jnp.where(jnp.isfinite(score), score, jnp.inf)
     best = jnp.argmin(score)
-    x, dt = traj2[best], dt2[best]
-    q, qd, qdd, qddd, length = interpolate(x, dt, cfg.output_dt, n_out)
-    return TrajOptResult(success=ok[best], q=q, qd=qd, qdd=qdd, qddd=qddd, length=length, dt=dt, coarse=x,
+    return TrajOptResult(success=ok[best], q=q[best], qd=qd[best], qdd=qdd[best], qddd=qddd[best],
+                         length=length[best], dt=dt2[best], coarse=traj2[best],
                          motion_time=motion_time[best], position_error=pe[best], rotation_error=re[best],
                          joint_error=je[best], collision_free=free[best], within_limits=within[best],
                          seed_index=best.astype(jnp.int32))
