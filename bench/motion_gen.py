@@ -130,7 +130,8 @@ def plan_config(name: str):
                 line_search_scales=(0.01, 0.1, 0.3, 0.6, 1.0), step_clamp=0.2)),
             max_attempts=2, num_goal_seeds=2)
         return cfg, ("CPU-sized PlanConfig (tests/test_motion_gen.py's: 8 IK seeds x 60 L-BFGS iterations, "
-                     "horizon 24, 30 trajopt iterations, 1 swept sample per direction, 2 goal seeds, 2 attempts)")
+                     "horizon 24, 30 trajopt iterations, world cost on the default 3 interpolated samples per segment, "
+                     "2 goal seeds, 2 attempts)")
     raise SystemExit(f"unknown --config {name!r} (default, cpu)")
 
 
