@@ -132,7 +132,11 @@ def plan_config(name: str):
         return cfg, ("CPU-sized PlanConfig (tests/test_motion_gen.py's: 8 IK seeds x 60 L-BFGS iterations, "
                      "horizon 24, 30 trajopt iterations, world cost on the default 3 interpolated samples per segment, "
                      "2 goal seeds, 2 attempts)")
-    raise SystemExit(f"unknown --config {name!r} (default, cpu)")
+    if name == "wide":  # more trajopt seeds per attempt, geometric-planner seeds from the second attempt
+        cfg = jm.PlanConfig(num_goal_seeds=8, num_via_seeds=2, graph_seeds_after=1)
+        return cfg, ("wide PlanConfig(num_goal_seeds=8, num_via_seeds=2, graph_seeds_after=1): 10 trajopt seeds, "
+                     "plus a geometric-planner seed from attempt 2 on")
+    raise SystemExit(f"unknown --config {name!r} (default, cpu, wide)")
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -445,8 +449,8 @@ def build_parser():
     ap.add_argument("--devices", type=int, default=1,
                     help="batched: split each plan_batch call over this many local devices "
                          "(jaxmotion.plan_batch_sharded; 1: plain plan_batch)")
-    ap.add_argument("--config", default=None, choices=["default", "cpu"],
-                    help="PlanConfig: default (GPU) or the small CPU one (default: cpu with --quick)")
+    ap.add_argument("--config", default=None, choices=["default", "cpu", "wide"],
+                    help="PlanConfig: default (GPU), the small CPU one (default with --quick) or wide (more seeds)")
     ap.add_argument("--no-ompl", action="store_true")
     ap.add_argument("--ompl-workers", type=int, default=None, help="default: cores - 2")
     ap.add_argument("--ompl-time-limit", type=float, default=5.0, help="s per problem")
