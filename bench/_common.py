@@ -59,6 +59,31 @@ def time_fn(fn, *args, warmup: int = 3, repeat: int = 20, min_time: float = 0.2)
             "p90": float(np.percentile(t, 90)), "n": len(t)}
 
 
+def loop_time(fn, x, inner: int = 32, **kw) -> float:
+    """Device time (s) of one `fn(x)` call without the per-call dispatch: `inner` calls chained in one
+    jitted `fori_loop` (each call's input is x plus 1e-30 x a slice of the previous outputs, so
+    calls cannot be merged or hoisted; every output is loop-carried, so none is dead code), the
+    median wall time of that loop (`time_fn`) divided by `inner`. x: (batch, ...)."""
+    import jax.numpy as jnp
+
+    def feedback(out):
+        leaf = jax.tree_util.tree_leaves(out)[0]
+        return leaf.reshape(leaf.shape[0], -1)[:, :1].reshape((leaf.shape[0],) + (1,) * (x.ndim - 1))
+
+    out0 = jax.eval_shape(fn, x)
+
+    @jax.jit
+    def looped(x):
+        def body(_, c):
+            xi, _ = c
+            out = fn(xi)
+            return xi + 1e-30 * feedback(out).astype(xi.dtype), out
+        init = (x, jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), out0))
+        return jax.lax.fori_loop(0, inner, body, init)
+
+    return time_fn(looped, x, **kw)["median"] / inner
+
+
 def markdown_table(header: list[str], rows: list[list]) -> list[str]:
     """The lines of a markdown table, numbers formatted by `_fmt`."""
     return (["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]

@@ -15,7 +15,7 @@ import time
 import jax
 import jax.numpy as jnp
 
-from bench._common import LiveRows, time_fn, write_table
+from bench._common import LiveRows, loop_time, time_fn, write_table
 
 
 def _jaxmotion_rows(sizes, layouts, rows, kernel_sizes=None):
@@ -33,7 +33,10 @@ def _jaxmotion_rows(sizes, layouts, rows, kernel_sizes=None):
             q = jax.random.uniform(jax.random.PRNGKey(n), (n, 7), minval=robot.lower, maxval=robot.upper)
             tf = time_fn(fwd, robot, q)["median"]
             tb = time_fn(bwd, q, robot)["median"]
-            rows.append([f"jaxmotion ({layout})", n, tf * 1e6, tf / n * 1e9, tb * 1e6, tb / n * 1e9])
+            lf = loop_time(lambda q: jm.forward_kinematics(robot, q), q)
+            lb = loop_time(lambda q: bwd(q, robot), q)
+            rows.append([f"jaxmotion ({layout})", n, tf * 1e6, tf / n * 1e9, tb * 1e6, tb / n * 1e9,
+                         lf * 1e6, lf / n * 1e9, lb * 1e6])
     os.environ.pop("JAXMOTION_FK_LAYOUT", None)
     return rows
 
@@ -64,12 +67,14 @@ def _mjx_rows(sizes, rows):
         mx = mjx.put_model(m)
         fk = jax.jit(jax.vmap(lambda qpos: mjx.kinematics(mx, mjx.make_data(mx).replace(qpos=qpos)).xpos))
     except Exception as e:  # peer unavailable: say why in the table
-        rows.append([f"mjx.kinematics (unavailable: {type(e).__name__}: {str(e)[:80]})", "-", "-", "-", "-", "-"])
+        rows.append([f"mjx.kinematics (unavailable: {type(e).__name__}: {str(e)[:80]})"] + ["-"] * 8)
         return rows
     for n in sizes:
         qpos = jax.random.uniform(jax.random.PRNGKey(n), (n, m.nq), minval=-1.0, maxval=1.0)
         t = time_fn(fk, qpos)["median"]
-        rows.append([f"mjx.kinematics ({m.nbody} bodies, link frames only)", n, t * 1e6, t / n * 1e9, "-", "-"])
+        lt = loop_time(fk, qpos)
+        rows.append([f"mjx.kinematics ({m.nbody} bodies, link frames only)", n, t * 1e6, t / n * 1e9, "-", "-",
+                     lt * 1e6, lt / n * 1e9, "-"])
     return rows
 
 
@@ -77,7 +82,7 @@ def _pinocchio_rows(rows, n_calls=2000):
     try:
         import pinocchio as pin
     except ImportError as e:
-        rows.append([f"pinocchio (not installed here: {e})", "-", "-", "-", "-", "-"])
+        rows.append([f"pinocchio (not installed here: {e})"] + ["-"] * 8)
         return rows
     from jaxmotion.robot.config import ROBOTS_DIR
 
@@ -89,11 +94,12 @@ def _pinocchio_rows(rows, n_calls=2000):
         pin.forwardKinematics(model, data, q)
         pin.updateFramePlacements(model, data)
     t = (time.perf_counter() - t0) / n_calls
-    rows.append(["pinocchio (CPU, one config per call)", 1, t * 1e6, t * 1e9, "-", "-"])
+    rows.append(["pinocchio (CPU, one config per call)", 1, t * 1e6, t * 1e9] + ["-"] * 5)
     return rows
 
 
-HEADER = ["impl", "batch", "fwd us/call", "fwd ns/config", "fwd+bwd us/call", "fwd+bwd ns/config"]
+HEADER = ["impl", "batch", "fwd us/call", "fwd ns/config", "fwd+bwd us/call", "fwd+bwd ns/config",
+          "fwd device us/call", "fwd device ns/config", "fwd+bwd device us/call"]
 TITLE = "Forward kinematics: Franka, 15 links + tool + 61 spheres"
 NOTES = ("Targets (H100): 1M configurations <= 0.5 ms forward; batch 1000 >= 3x faster than MJX.\n"
          "jaxmotion computes link poses + tool pose + 61 sphere centres (fwd+bwd: gradient of their sum "
@@ -101,6 +107,9 @@ NOTES = ("Targets (H100): 1M configurations <= 0.5 ms forward; batch 1000 >= 3x 
          "one configuration per call (forwardKinematics + updateFramePlacements); where it is not "
          "installed (the GPU image lacks it: its wheels exceed the device's upload limit) the row says "
          "so, and `python -m bench.kinematics --cpu` measures it beside jaxmotion on a CPU.\n"
+         "Columns 'us/call': wall time of one jitted call from Python, results blocked (dispatch included); "
+         "'device': `bench._common.loop_time`, 32 calls chained inside one jitted fori_loop, per call "
+         "(no per-call dispatch; each call's input depends on the previous outputs).\n"
          "Layouts: 'dense' ((..., 3, 3) frames and dots, the default everywhere); 'linkwise' (the same "
          "frames, products as multiply-adds, an optimization barrier per link); 'kernel' (one fused Pallas "
          "kernel for the chain and its spheres, a second one for the gradient, jaxmotion_kernels/"
@@ -143,7 +152,7 @@ def main(argv=None):
     if mjx_sizes:
         _mjx_rows(mjx_sizes, rows)
     else:
-        rows.append(["mjx.kinematics (not run on the CPU)", "-", "-", "-", "-", "-"])
+        rows.append(["mjx.kinematics (not run on the CPU)"] + ["-"] * 8)
     _pinocchio_rows(rows, 200 if args.quick else 5000)
     if args.elementwise:
         _jaxmotion_rows([1000, 1_000_000] if not on_cpu else [1000], ["elementwise"], rows)

@@ -37,12 +37,36 @@ def test_round_trip_success_and_precision(franka, round_trip):
     assert ok.mean() >= 0.995, f"success {ok.mean():.4f}"
     pe = np.asarray(res.position_error)[:-2][ok]
     assert np.median(pe) <= 1e-5, f"median position error {np.median(pe) * 1e3:.4f} mm"
+    # the Levenberg-Marquardt polish takes the tail to float32 precision too (it was ~1 mm at p98)
+    assert np.percentile(pe, 98) <= 1e-5, f"p98 position error {np.percentile(pe, 98) * 1e3:.4f} mm"
     assert np.all(pe <= CFG.position_tolerance) and np.all(np.asarray(res.rotation_error)[:-2][ok] <= 0.05)
     # independent check: FK of the returned q reaches the goal, within the limits
     q = np.asarray(res.q)[:-2][ok]
     reached = np.asarray(_TOOLS(franka, jnp.asarray(q))[:, 0, :3])
     np.testing.assert_allclose(reached, goals[:-2][ok][:, :3], atol=CFG.position_tolerance)
     assert np.all(q >= np.asarray(franka.lower) - 1e-6) and np.all(q <= np.asarray(franka.upper) + 1e-6)
+
+
+def test_refine_pose_converges_against_fk(franka):
+    """`refine_pose` (jit + vmap, 6 steps) from configurations 0.05 rad off ones whose FK is the goal: pose
+    errors (measured by FK of the result) fall below 1e-6 m / 1e-5 rad, within the joint limits."""
+    from jaxmotion.planning.ik import refine_pose
+
+    rng = np.random.default_rng(3)
+    lo, up = np.asarray(franka.lower), np.asarray(franka.upper)
+    q = rng.uniform(lo + 0.1, up - 0.1, (64, 7)).astype(np.float32)
+    goals = _TOOLS(franka, jnp.asarray(q))  # (64, 1, 7)
+    q0 = q + rng.uniform(-0.05, 0.05, q.shape).astype(np.float32)
+    out = jax.jit(jax.vmap(lambda x, g: refine_pose(franka, x, g, 6)))(jnp.asarray(q0), goals)
+    reached = np.asarray(_TOOLS(franka, out))[:, 0]
+    g = np.asarray(goals)[:, 0]
+    assert np.max(np.linalg.norm(reached[:, :3] - g[:, :3], axis=-1)) <= 1e-6
+    a, b = g[:, 3:].astype(np.float64), reached[:, 3:].astype(np.float64)  # wxyz
+    w = np.sum(a * b, -1)  # conj(a) b: scalar part, and the vector part below (stable at small angles)
+    v = a[:, :1] * b[:, 1:] - b[:, :1] * a[:, 1:] - np.cross(a[:, 1:], b[:, 1:])
+    ang = 2 * np.arctan2(np.linalg.norm(v, axis=-1), np.abs(w))
+    assert np.max(ang) <= 1e-5
+    assert np.all(np.asarray(out) >= lo - 1e-6) and np.all(np.asarray(out) <= up + 1e-6)
 
 
 def test_unreachable_pose_reports_status_without_nan(round_trip):

@@ -242,12 +242,15 @@ def test_plan_batch_sharded_matches_single_device(facts):
     assert r["status"] == r["status_sharded"][:6] and r["status"][4] != 0 and r["status"].count(0) >= 4
     f = r["fields"]
     # discrete outputs identical; floats identical up to rounding: each device compiles the program for
-    # its own rows (2 here vs 6), and XLA's CPU code for another shape may round differently
+    # its own rows (2 here vs 6), and XLA's CPU code for another shape may round differently; the
+    # interpolant's acceleration and jerk amplify a waypoint's rounding by 1 / dt^2 and 1 / dt^3
+    # (2e-3 of 7.9 rad/s^2 seen for qdd with q within 1e-5)
     for name, v in f.items():
         if v["dtype"] in ("bool", "int32"):
             assert v["equal"], (name, v)
         else:
-            assert v["diff"] <= 1e-4 * max(1.0, v["scale"]), (name, v)
+            rtol = 1e-3 if name in ("qdd", "qddd") else 1e-4
+            assert v["diff"] <= rtol * max(1.0, v["scale"]), (name, v)
         assert v["pad_equal"], name  # padding rows = the last problem again
     assert f["q"]["diff"] <= 1e-5 and f["motion_time"]["diff"] <= 1e-5
     assert r["padded_shape"][0] == 8 and r["unpadded_shape"][0] == 6

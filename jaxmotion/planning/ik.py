@@ -2,8 +2,11 @@
 
 Per problem: N quasi-random seeds within the joint limits, a particle (MPPI-style) warm start, then
 batched L-BFGS on the log-cosh pose cost + joint-limit cost (+ retract regularisation, + self and
-world collision). The best seed is picked by the seed paper's rule: among successful seeds the one
-closest to the retract (or current) configuration, otherwise the smallest pose error.
+world collision), then a few Levenberg-Marquardt steps per seed on the pose residual alone
+(`refine_pose`; kept only where they do not cost a success). The best seed is picked by the seed
+paper's rule, pose error then distance: among successful seeds the one closest to the retract (or
+current) configuration, those within `precise_position` / `precise_rotation` of the goal first;
+otherwise the smallest pose error.
 """
 
 from __future__ import annotations
@@ -23,7 +26,7 @@ from jaxmotion.costs.pose import bound_cost, cspace_distance, pose_cost_rt, pose
 from jaxmotion.geometry.rotation import quat_normalize, quat_to_matrix
 from jaxmotion.optim import LBFGSConfig, ParticleConfig, lbfgs_minimize, particle_minimize
 from jaxmotion.planning.sampling import sample_configurations
-from jaxmotion.robot.kinematics import tool_frames_and_spheres
+from jaxmotion.robot.kinematics import frames_and_spheres_xla, tool_frames_and_spheres
 from jaxmotion.robot.model import Robot
 from jaxmotion.world.world import World
 
@@ -52,6 +55,16 @@ class IKConfig:
                                      line_search_scales=(0.01, 0.1, 0.3, 0.6, 1.0), step_clamp=0.3)
     particle: Optional[ParticleConfig] = ParticleConfig(num_particles=16, iterations=4, init_std=0.2,
                                                         beta=0.05)
+    # Levenberg-Marquardt polish of every seed on the pose residual after L-BFGS (0: off): the
+    # log-cosh cost's gradient vanishes with the error, so L-BFGS leaves ~1 mm on a few % of
+    # problems; Gauss-Newton steps on the pose residual take those to float32 precision
+    refine_iterations: int = 6
+    refine_damping: float = 1.0  # LM damping: lambda = refine_damping x |residual|^2, added to J^T J
+    # among successful seeds, those this close to the goal (m, rad) are preferred (then by distance
+    # to the retract configuration): the pose error comes first, a seed stuck at a joint limit 1 mm
+    # off loses to one that converged
+    precise_position: float = 1e-5
+    precise_rotation: float = 1e-4
     return_seeds: bool = False
     # collision costs: "auto" (the Pallas kernels on a GPU where they measured faster: world and swept
     # terms, self-collision from 8192 configurations; the jnp reference elsewhere), "kernel" or
@@ -60,6 +73,9 @@ class IKConfig:
 
     def __post_init__(self):
         check_impl(self.collision_impl)
+        if self.refine_iterations < 0 or not self.refine_damping > 0:
+            raise ValueError(f"IKConfig: refine_iterations must be >= 0 and refine_damping > 0, got "
+                             f"{self.refine_iterations}, {self.refine_damping}")
 
 
 @pytree_dataclass
@@ -128,6 +144,45 @@ def _evaluate(robot: Robot, world: Optional[World], q, goals, cfg: IKConfig):
     return reached & in_limits & free, pe, re, g, status.astype(jnp.int32)
 
 
+def _pose_residual(robot: Robot, q, goals):
+    """q (dof,), goals (n_tools, 7) -> (12 n_tools,): per tool the position error (m) and the entries
+    of goal_R^T R - I (whose squared norm, 4 (1 - cos angle), grows with the angle up to pi)."""
+    R, t, _ = frames_and_spheres_xla(robot, q, robot.tool_links, spheres=False)
+    gR, gt = goal_frames(goals)
+    Rr = jnp.einsum("...ji,...jk->...ik", gR, R, precision=jax.lax.Precision.HIGHEST)
+    dR = (Rr - jnp.eye(3, dtype=Rr.dtype)).reshape(Rr.shape[:-2] + (9,))
+    return jnp.concatenate([t - gt, dR], -1).reshape(-1)
+
+
+def refine_pose(robot: Robot, q, goals, iterations: int, damping: float = 1.0, step_clamp: float = 0.2,
+                floor: float = 1e-6):
+    """Levenberg-Marquardt on the pose residual of q (dof,) to goals (n_tools, 7): `iterations` damped
+    Gauss-Newton steps dq = -(J^T J + damping |r|^2 I)^-1 J^T r (per joint at most `step_clamp` rad, the
+    result kept within the joint limits), returning the iterate with the smallest |r|. J comes from
+    reverse mode (one FK and 12 n_tools VJPs), so it works with the FK kernel's custom VJP."""
+    res = lambda x: _pose_residual(robot, x, goals)  # noqa: E731
+    m = 12 * robot.n_tools
+    eye, eye_q = jnp.eye(m, dtype=q.dtype), jnp.eye(q.shape[-1], dtype=q.dtype)
+
+    def body(_, c):
+        x, best, best_e = c
+        r, vjp = jax.vjp(res, x)
+        J = jax.vmap(lambda e: vjp(e)[0])(eye)  # (m, dof)
+        e = jnp.sum(r * r)
+        better = e < best_e
+        best, best_e = jnp.where(better, x, best), jnp.where(better, e, best_e)
+        # lambda = damping |r|^2 (Yamashita-Fukushima): steps stay tame far off and grow to full
+        # Gauss-Newton as r -> 0, so convergence stays fast near singular configurations too
+        A = jnp.einsum("id,ie->de", J, J, precision=jax.lax.Precision.HIGHEST) + (damping * e + floor) * eye_q
+        dq = -jnp.linalg.solve(A, jnp.einsum("id,i->d", J, r, precision=jax.lax.Precision.HIGHEST))
+        dq = jnp.clip(jnp.where(jnp.isfinite(dq), dq, 0.0), -step_clamp, step_clamp)
+        return jnp.clip(x + dq, robot.lower, robot.upper), best, best_e
+
+    x, best, best_e = jax.lax.fori_loop(0, iterations, body, (q, q, jnp.asarray(jnp.inf, q.dtype)))
+    r = res(x)
+    return jnp.where(jnp.sum(r * r) < best_e, x, best)
+
+
 def _solve_one(robot: Robot, world: Optional[World], goals, key, seed_q, retract, cfg: IKConfig):
     """One problem: goals (G, n_tools, 7), seed_q (n_given, dof) user seeds (may be empty)."""
     k_seed, k_particle = jax.random.split(key)
@@ -144,11 +199,24 @@ def _solve_one(robot: Robot, world: Optional[World], goals, key, seed_q, retract
     res = jax.vmap(lambda s: lbfgs_minimize(fun, s, config=cfg.lbfgs, lower=robot.lower,
                                             upper=robot.upper))(seeds)
     q_all = jnp.where(jnp.isfinite(res.x), res.x, seeds)
-    ok, pe, re, g, status = jax.vmap(lambda q: _evaluate(robot, world, q, goals, cfg))(q_all)
-    # the seed's selection: successful seeds by distance to retract, else by pose error
+    evaluate = jax.vmap(lambda q: _evaluate(robot, world, q, goals, cfg))
+    ok, pe, re, g, status = evaluate(q_all)
+    if cfg.refine_iterations:
+        # polish each seed towards the goal it is nearest; keep the polish unless it loses a
+        # success (a step into collision) or, for a failed seed, raises the pose error
+        q_ref = jax.vmap(lambda q, gi: refine_pose(robot, q, goals[gi], cfg.refine_iterations,
+                                                   cfg.refine_damping))(q_all, g)
+        out = evaluate(q_ref)
+        err0 = pe / cfg.position_tolerance + re / cfg.rotation_tolerance
+        err1 = out[1] / cfg.position_tolerance + out[2] / cfg.rotation_tolerance
+        keep = out[0] | (~ok & (err1 <= err0))
+        q_all = jnp.where(keep[:, None], q_ref, q_all)
+        ok, pe, re, g, status = (jnp.where(keep, a, b) for a, b in zip(out, (ok, pe, re, g, status)))
+    # the seed's selection: successful seeds, precise ones first, by distance to retract; else by pose error
     dist = cspace_distance(q_all, retract)
     err = pe / cfg.position_tolerance + re / cfg.rotation_tolerance
-    score = jnp.where(ok, dist, 1e6 + err + 1e3 * (status != st.POSE_NOT_REACHED))
+    precise = (pe <= cfg.precise_position) & (re <= cfg.precise_rotation)
+    score = jnp.where(ok, dist + 1e3 * ~precise, 1e6 + err + 1e3 * (status != st.POSE_NOT_REACHED))
     best = jnp.argmin(score)
     return q_all, ok, pe, re, g, status, best
 
