@@ -26,7 +26,7 @@ from jaxmotion.costs.pose import bound_cost, cspace_distance, pose_cost_rt, pose
 from jaxmotion.geometry.rotation import quat_normalize, quat_to_matrix
 from jaxmotion.optim import LBFGSConfig, ParticleConfig, lbfgs_minimize, particle_minimize
 from jaxmotion.planning.sampling import sample_configurations
-from jaxmotion.robot.kinematics import frames_and_spheres_xla, tool_frames_and_spheres
+from jaxmotion.robot.kinematics import fk_layout, frames_and_spheres_xla, tool_frames_and_spheres
 from jaxmotion.robot.model import Robot
 from jaxmotion.world.world import World
 
@@ -159,15 +159,22 @@ def refine_pose(robot: Robot, q, goals, iterations: int, damping: float = 1.0, s
     """Levenberg-Marquardt on the pose residual of q (dof,) to goals (n_tools, 7): `iterations` damped
     Gauss-Newton steps dq = -(J^T J + damping |r|^2 I)^-1 J^T r (per joint at most `step_clamp` rad, the
     result kept within the joint limits), returning the iterate with the smallest |r|. J comes from
-    reverse mode (one FK and 12 n_tools VJPs), so it works with the FK kernel's custom VJP."""
+    forward mode (dof JVPs), or reverse mode (12 n_tools VJPs) with the FK kernel's layout, whose
+    custom VJP has no JVP."""
     res = lambda x: _pose_residual(robot, x, goals)  # noqa: E731
     m = 12 * robot.n_tools
     eye, eye_q = jnp.eye(m, dtype=q.dtype), jnp.eye(q.shape[-1], dtype=q.dtype)
 
+    reverse = fk_layout() == "kernel"  # the FK kernel has a custom VJP only
+
     def body(_, c):
         x, best, best_e = c
-        r, vjp = jax.vjp(res, x)
-        J = jax.vmap(lambda e: vjp(e)[0])(eye)  # (m, dof)
+        if reverse:
+            r, vjp = jax.vjp(res, x)
+            J = jax.vmap(lambda e: vjp(e)[0])(eye)  # (m, dof)
+        else:  # forward mode: dof tangents, cheaper to trace and to run than m cotangents
+            r = res(x)
+            J = jax.vmap(lambda e: jax.jvp(res, (x,), (e,))[1], out_axes=1)(eye_q)  # (m, dof)
         e = jnp.sum(r * r)
         better = e < best_e
         best, best_e = jnp.where(better, x, best), jnp.where(better, e, best_e)

@@ -19,8 +19,8 @@ from jaxmotion.costs.collision import self_collision_distance, sphere_world_dist
 from jaxmotion.planning.graph import collision_free_fn, path_seeds
 from jaxmotion.planning.graph_core import GraphPlannerConfig, plan_path_core
 from jaxmotion.planning.ik import IKConfig, _solve_one
-from jaxmotion.planning.trajopt import (TrajOptConfig, check_horizon, finish_trajectories, linear_seed,
-                                       optimize_trajectory, prepare_seeds, trajopt_stage, via_seed)
+from jaxmotion.planning.trajopt import (TrajOptConfig, TrajOptResult, check_horizon, finish_trajectories,
+                                       linear_seed, optimize_trajectory, prepare_seeds, trajopt_stage, via_seed)
 from jaxmotion.robot.kinematics import forward_kinematics
 from jaxmotion.robot.model import Robot
 from jaxmotion.world.world import World, stack_worlds
@@ -201,6 +201,18 @@ def _attempt(robot, world, start, goal_pose, goal_q, key, attempt, cfg: PlanConf
     return res, ik_ok, targets[0], source, graph_ok
 
 
+def _attempt_zeros(dof: int, cfg: PlanConfig, dtype):
+    """Zeros shaped as `_attempt`'s output, the attempt loop's initial carry (built directly: a
+    `jax.eval_shape` of `_attempt` would trace IK + trajopt once more, seconds per program)."""
+    T, n = cfg.trajopt.horizon, cfg.trajopt.max_output_steps
+    f = lambda *shape: jnp.zeros(shape, dtype)  # noqa: E731
+    b, i = jnp.zeros((), bool), jnp.zeros((), jnp.int32)
+    res = TrajOptResult(success=b, q=f(n, dof), qd=f(n, dof), qdd=f(n, dof), qddd=f(n, dof), length=i, dt=f(),
+                        coarse=f(T, dof), motion_time=f(), position_error=f(), rotation_error=f(), joint_error=f(),
+                        collision_free=b, within_limits=b, seed_index=i)
+    return res, b, f(dof), i, b
+
+
 def _make_plan(res, n, ik_ok, aimed, source, graph_ok, start_code, start_c, goal_ok, cfg: PlanConfig) -> MotionPlan:
     status = jnp.where(~goal_ok, st.INVALID_GOAL,
                        jnp.where(start_code != st.SUCCESS, start_code,
@@ -221,8 +233,7 @@ def _plan_one(robot: Robot, world: Optional[World], start, goal_pose, goal_q, ke
     start_code, start_c, goal_ok, goal_pose, goal_q = _prepare(robot, world, start, goal_pose, goal_q, cfg,
                                                                joint_goal)
     attempt = lambda k, i: _attempt(robot, world, start_c, goal_pose, goal_q, k, i, cfg, joint_goal)  # noqa: E731
-    shapes = jax.eval_shape(attempt, key, jnp.int32(0))
-    init = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+    init = _attempt_zeros(robot.dof, cfg, start_c.dtype)
     runnable = (start_code == st.SUCCESS) & goal_ok
 
     def cond(c):
@@ -407,9 +418,7 @@ def _plan_staged(robot, world, start, goal_pose, goal_q, key, cfg: PlanConfig, j
             if bool(res.success):
                 break
     if out is None:
-        shapes = jax.eval_shape(lambda kk, ii: _attempt(robot, world, start_c, goal_pose, goal_q, kk, ii, cfg,
-                                                        joint_goal), key, jnp.int32(0))
-        out = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+        out = _attempt_zeros(robot.dof, cfg, start_c.dtype)
     result = jax.block_until_ready(_t_make(out[0], jnp.int32(n), *out[1:], start_code, start_c, goal_ok, cfg=cfg))
     times["total"] = time.perf_counter() - t_all
     times["attempts"] = n
