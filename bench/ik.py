@@ -76,7 +76,8 @@ HEADER = ["world", "batch", "ms/batch", "solutions/s", "success %", "pos err med
 def _notes(cfg):
     from jaxmotion.robot.kinematics import fk_layout
 
-    return (f"FK layout: {fk_layout()}. IKConfig: {cfg.num_seeds} seeds, {cfg.lbfgs.max_iterations} L-BFGS iterations, particle warm start; "
+    return (f"FK layout: {fk_layout()}. IKConfig: {cfg.num_seeds} seeds, {cfg.lbfgs.max_iterations} L-BFGS iterations, particle warm start, "
+            f"{cfg.refine_iterations} Levenberg-Marquardt steps; "
             "bookshelf rows: collision-free IK in mbm_bookshelf_small_0 (world capacity = its obstacle counts; "
             "targets from collision-free random configurations), success includes collision-free; 'Pallas kernels': the same with IKConfig(collision_impl='kernel').\n"
             "References (published, RTX 4090, PyRoki's benchmark, not measured here): batch 1000 "
