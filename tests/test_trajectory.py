@@ -206,3 +206,34 @@ def test_trajopt_cost_sees_the_interpolated_trajectory(post_problem):
     assert float(np.asarray(new.coarse)[:, 1].min()) < 0.19  # drawn in past the post
     free, within = jax.jit(lambda x, dt, w: interpolated_feasible(x, dt, robot, w, cfg))(new.coarse, new.dt, world)
     assert bool(free) and bool(within)
+
+
+def test_pose_goal_end_held_at_its_ik_solution(tmp_path):
+    """A pose goal whose configuration sits 5 mm from an obstacle (inside the 2.5 cm activation
+    distance): with the seed's end free, the collision term pushes the tip off the goal (the
+    log-cosh terminal gradient is capped); held at the seed's end (an exact IK solution, the
+    default), trajopt reaches the goal pose."""
+    import jaxmotion as jm
+    from jaxmotion.planning.trajopt import linear_seed, optimize_trajectory
+    from jaxmotion.world import World, WorldCapacity
+
+    path = tmp_path / "slider.urdf"
+    path.write_text(SLIDER_URDF)
+    robot = jm.Robot.from_urdf(path, tool_frames=["tip"], spheres={"tip": [([0.0, 0.0, 0.0], 0.03)]})
+    start, goal = jnp.array([-1.0, 0.2]), jnp.array([0.5, 0.2])
+    tip = jm.forward_kinematics(robot, goal).tool_poses  # (1, 7)
+    # a 1 cm post 5 mm beyond the tip's sphere, radially outwards
+    c = np.asarray(tip[0, :3]) * (1.0 + (0.03 + 0.005 + 0.01) / 0.7)
+    world = World.from_obstacles({"sphere": [{"name": "post", "radius": 0.01, "position": c.tolist()}]},
+                                 WorldCapacity(cuboids=1, cylinders=0, capsules=0, spheres=1))
+    lbfgs = jm.LBFGSConfig(max_iterations=30, fixed_iterations=True, history=6, gradient_tol=1e-9,
+                           cost_delta_tol=0.0, line_search_scales=(0.01, 0.1, 0.3, 0.6, 1.0), step_clamp=0.2)
+    out = {}
+    for hold in (False, True):
+        cfg = jm.TrajOptConfig(horizon=10, lbfgs=lbfgs, stages=1, max_output_steps=120, hold_pose_goal_end=hold)
+        fn = jax.jit(lambda w: optimize_trajectory(robot, w, start, linear_seed(start, goal, cfg.horizon)[None],
+                                                   tip[None], goal, jax.random.PRNGKey(0), cfg, False))
+        out[hold] = fn(world)
+    assert float(out[False].position_error) > cfg.position_tolerance and not bool(out[False].success)
+    assert bool(out[True].success) and float(out[True].position_error) <= 1e-5
+    np.testing.assert_allclose(np.asarray(out[True].coarse[-1]), np.asarray(goal), atol=1e-6)

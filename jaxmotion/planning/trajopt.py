@@ -60,6 +60,9 @@ class TrajOptConfig:
     # > 0: world collision (and position limits) costed on the interpolated trajectory, this many
     # samples per waypoint segment (`interpolated_world_cost`); 0: swept cost on the waypoints
     interp_steps: int = 3
+    # pose goals: each seed's final waypoint is held where its seed ends (an IK solution) while it
+    # is optimised; False: free, pulled by the terminal pose cost
+    hold_pose_goal_end: bool = True
     interp_margin: float = 0.6  # clearance kept, per unit of a sphere's travel in one output step
     position_tolerance: float = 0.005
     rotation_tolerance: float = 0.05
@@ -221,12 +224,17 @@ def interpolated_feasible(traj, dt, robot: Robot, world: Optional[World], cfg: T
 
 def _optimize_seeds(seeds, dts, robot, world, start, goal_pose, goal_q, cfg, joint_goal, lbfgs_cfg, key):
     def one(x0, dt, k):
-        fun = lambda x: trajectory_cost(x, dt, robot, world, start, goal_pose, goal_q, cfg, joint_goal)  # noqa
+        gq, jg = goal_q, joint_goal
+        if cfg.hold_pose_goal_end and not joint_goal:
+            # pose goal: hold the seed's end (an IK solution, exact and collision-free) instead of
+            # letting the collision term push it off a goal that sits within the activation distance
+            gq, jg = x0[-1], True
+        fun = lambda x: trajectory_cost(x, dt, robot, world, start, goal_pose, gq, cfg, jg)  # noqa
         if cfg.particle is not None and cfg.particle.iterations > 0:
             x0 = particle_minimize(fun, x0, k, config=cfg.particle, lower=robot.lower, upper=robot.upper).x
         res = lbfgs_minimize(fun, x0, config=lbfgs_cfg, lower=robot.lower, upper=robot.upper)
         x = jnp.where(jnp.all(jnp.isfinite(res.x)), res.x, x0)
-        return _assemble(x, start, goal_q, joint_goal)
+        return _assemble(x, start, gq, jg)
 
     keys = jax.random.split(key, seeds.shape[0])
     return jax.vmap(one)(seeds, dts, keys)
