@@ -61,7 +61,8 @@ def main(argv=None) -> int:
              "(ms per call and per problem). The cost rows are one evaluation for all B x N seeds; the last column "
              "says how many such evaluations one attempt makes. The term rows take the gradient of the term alone "
              "(spheres held fixed for the collision terms, so FK is not in them).")
-    title, header = "Plan stages and cost terms by batch size", ["batch", "stage / term", "ms per call", "ms per problem", "evaluations"]
+    title = "Plan stages and cost terms by batch size"
+    header = ["batch", "stage / term", "ms per call", "ms per problem", "evaluations"]
     rows = LiveRows(args.name or "plan_profile", title, header, notes)
     for B in [int(s) for s in args.sizes.split(",")]:
         sel = order[:B]
@@ -74,11 +75,12 @@ def main(argv=None) -> int:
         ik = jax.jit(jax.vmap(lambda w, s, g, q, k: mg._ik_targets(robot, w, s, g, q, k, cfg, False)))
         targets, target_ok, _ = ik(worlds, starts, gp, gq, keys)
         seeds_fn = jax.jit(jax.vmap(lambda w, s, t, ok, k: to.prepare_seeds(
-            mg._seeds(robot, w, s, t, ok, jnp.int32(0), k, cfg)[0])))
+            mg._seeds(robot, w, s, t, ok, jnp.int32(0), k, cfg)[0], tc.seed_timing)))
         seeds = seeds_fn(worlds, starts, targets, target_ok, keys)
         dt0 = jnp.full(seeds.shape[:2], tc.initial_dt, seeds.dtype)
-        stage = jax.jit(jax.vmap(lambda w, s, x, d, g, q, k, i: to.trajopt_stage(robot, w, s, x, d, g, q, k, i, tc, False),
-                                 in_axes=(0, 0, 0, 0, 0, 0, 0, None)))
+        stage = jax.jit(jax.vmap(
+            lambda w, s, x, d, g, q, k, i: to.trajopt_stage(robot, w, s, x, d, g, q, k, i, tc, False),
+            in_axes=(0, 0, 0, 0, 0, 0, 0, None)))
         tr1, dt1 = stage(worlds, starts, seeds, dt0, gp, targets[:, 0], keys, jnp.int32(0))
         finish = jax.jit(jax.vmap(lambda w, x, d, g, q: to.finish_trajectories(robot, w, x, d, g, q, tc, False)))
 

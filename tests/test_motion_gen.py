@@ -7,6 +7,8 @@ batch (table scene x3, empty world) whose compiled program is reused for the Mot
 scenes, two joint-goal plans under a user's jit + vmap, and one plan with graph seeds to a goal set
 that `plan_timed` reproduces stage by stage."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -151,6 +153,22 @@ def test_deterministic_and_one_compile_per_shape(franka, empty, pose_batch):
         else:
             assert int(res2.status[i]) in (st.IK_FAIL, st.TRAJOPT_FAIL)
     assert np.all(np.isfinite(np.asarray(res2.q)))
+
+
+def test_compacted_retries_match_one_vmapped_loop(franka, table, empty, pose_batch):
+    """plan_batch retrying only the failed problems (here the unreachable goal, row 2, in a call of
+    ceil(4 x 0.5) = 2 problems) returns what the one vmapped attempts loop returned (pose_batch)."""
+    starts, goals, res = pose_batch
+    cfg = dataclasses.replace(CFG, retry_fraction=0.5, retry_min_batch=2)
+    assert cfg == CFG  # host-side fields: the same compiled first-attempt program
+    n0 = compile_count()
+    res2 = jm.plan_batch(franka, _batch_worlds(table, empty), jnp.asarray(starts), jnp.asarray(goals), cfg)
+    assert compile_count() == n0 + 1, "only the retry batch's shape should compile"
+    assert int(res2.attempts[2]) == CFG.max_attempts and int(res2.attempts[1]) == 0
+    for k in ("status", "attempts", "success", "length", "seed_source"):
+        np.testing.assert_array_equal(np.asarray(getattr(res2, k)), np.asarray(getattr(res, k)), err_msg=k)
+    for k in ("q", "motion_time", "position_error"):
+        np.testing.assert_allclose(np.asarray(getattr(res2, k)), np.asarray(getattr(res, k)), atol=1e-4, err_msg=k)
 
 
 def test_joint_goals_under_user_jit_and_vmap(franka, table):

@@ -180,7 +180,8 @@ def post_problem(tmp_path_factory):
                            cost_delta_tol=0.0, line_search_scales=(0.01, 0.1, 0.3, 0.6, 1.0), step_clamp=0.2)
 
     def run(**kw):
-        cfg = jm.TrajOptConfig(horizon=10, sweep_steps=1, lbfgs=lbfgs, stages=1, max_output_steps=120, **kw)
+        # 4 s of output: the swing takes 2.8-3.3 s (the interpolant's acceleration bound bends it)
+        cfg = jm.TrajOptConfig(horizon=10, sweep_steps=1, lbfgs=lbfgs, stages=1, max_output_steps=160, **kw)
         fn = jax.jit(lambda w, s, g: optimize_trajectory(robot, w, s, linear_seed(s, g, cfg.horizon)[None],
                                                          jnp.zeros((1, 1, 7)), g, jax.random.PRNGKey(0), cfg, True))
         return cfg, fn(world, start, goal)

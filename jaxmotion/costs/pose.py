@@ -74,12 +74,17 @@ def pose_cost_rt(R, t, goal_R, goal_t, position_weight, rotation_weight, positio
     return position_weight * pos + rotation_weight * rot
 
 
+def relative_rotation(R, goal_R):
+    """goal_R^T R (..., 3, 3), at full float32 precision (the small-angle errors live in its last bits)."""
+    return jnp.einsum("...ji,...jk->...ik", goal_R, R, precision=jax.lax.Precision.HIGHEST)
+
+
 def pose_errors_rt(R, t, goal_R, goal_t):
     """Position error (m) and geodesic angle (rad) from rotation matrices, (...)."""
     dp = t - goal_t
     pos = jnp.sqrt(jnp.sum(dp * dp, axis=-1) + 1e-30)
     # angle = atan2(sin, cos) of R_rel = goal_R^T R: exact at small angles in float32, unlike arccos
-    Rr = jnp.einsum("...ji,...jk->...ik", goal_R, R, precision=jax.lax.Precision.HIGHEST)
+    Rr = relative_rotation(R, goal_R)
     c = 0.5 * (Rr[..., 0, 0] + Rr[..., 1, 1] + Rr[..., 2, 2] - 1.0)
     s = 0.5 * jnp.sqrt((Rr[..., 2, 1] - Rr[..., 1, 2]) ** 2 + (Rr[..., 0, 2] - Rr[..., 2, 0]) ** 2
                        + (Rr[..., 1, 0] - Rr[..., 0, 1]) ** 2 + 1e-30)

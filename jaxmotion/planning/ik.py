@@ -22,7 +22,7 @@ from jaxmotion import status as st
 from jaxmotion._pytree import pytree_dataclass
 from jaxmotion.costs.backend import check_impl, self_cost, world_cost
 from jaxmotion.costs.collision import self_collision_distance, sphere_world_distance
-from jaxmotion.costs.pose import bound_cost, cspace_distance, pose_cost_rt, pose_errors_rt
+from jaxmotion.costs.pose import bound_cost, cspace_distance, pose_cost_rt, pose_errors_rt, relative_rotation
 from jaxmotion.geometry.rotation import quat_normalize, quat_to_matrix
 from jaxmotion.optim import LBFGSConfig, ParticleConfig, lbfgs_minimize, particle_minimize
 from jaxmotion.planning.sampling import sample_configurations
@@ -127,10 +127,16 @@ def _ik_cost(q, robot: Robot, world: Optional[World], goals, retract, cfg: IKCon
     return cost
 
 
+def scaled_pose_error(pe, re, cfg):
+    """Pose error in units of cfg's tolerances (position + rotation; an IKConfig or TrajOptConfig):
+    ranks seeds and goals."""
+    return pe / cfg.position_tolerance + re / cfg.rotation_tolerance
+
+
 def _evaluate(robot: Robot, world: Optional[World], q, goals, cfg: IKConfig):
     """Per seed: success flags, errors, goal index, status."""
     _, pe, re, spheres = _goal_terms(robot, q, goals, cfg)
-    g = jnp.argmin(pe / cfg.position_tolerance + re / cfg.rotation_tolerance)
+    g = jnp.argmin(scaled_pose_error(pe, re, cfg))
     pe, re = pe[g], re[g]
     reached = (pe <= cfg.position_tolerance) & (re <= cfg.rotation_tolerance)
     in_limits = jnp.all((q >= robot.lower - 1e-6) & (q <= robot.upper + 1e-6))
@@ -149,7 +155,7 @@ def _pose_residual(robot: Robot, q, goals):
     of goal_R^T R - I (whose squared norm, 4 (1 - cos angle), grows with the angle up to pi)."""
     R, t, _ = frames_and_spheres_xla(robot, q, robot.tool_links, spheres=False)
     gR, gt = goal_frames(goals)
-    Rr = jnp.einsum("...ji,...jk->...ik", gR, R, precision=jax.lax.Precision.HIGHEST)
+    Rr = relative_rotation(R, gR)
     dR = (Rr - jnp.eye(3, dtype=Rr.dtype)).reshape(Rr.shape[:-2] + (9,))
     return jnp.concatenate([t - gt, dR], -1).reshape(-1)
 
@@ -214,14 +220,12 @@ def _solve_one(robot: Robot, world: Optional[World], goals, key, seed_q, retract
         q_ref = jax.vmap(lambda q, gi: refine_pose(robot, q, goals[gi], cfg.refine_iterations,
                                                    cfg.refine_damping))(q_all, g)
         out = evaluate(q_ref)
-        err0 = pe / cfg.position_tolerance + re / cfg.rotation_tolerance
-        err1 = out[1] / cfg.position_tolerance + out[2] / cfg.rotation_tolerance
-        keep = out[0] | (~ok & (err1 <= err0))
+        keep = out[0] | (~ok & (scaled_pose_error(out[1], out[2], cfg) <= scaled_pose_error(pe, re, cfg)))
         q_all = jnp.where(keep[:, None], q_ref, q_all)
         ok, pe, re, g, status = (jnp.where(keep, a, b) for a, b in zip(out, (ok, pe, re, g, status)))
     # the seed's selection: successful seeds, precise ones first, by distance to retract; else by pose error
     dist = cspace_distance(q_all, retract)
-    err = pe / cfg.position_tolerance + re / cfg.rotation_tolerance
+    err = scaled_pose_error(pe, re, cfg)
     precise = (pe <= cfg.precise_position) & (re <= cfg.precise_rotation)
     score = jnp.where(ok, dist + 1e3 * ~precise, 1e6 + err + 1e3 * (status != st.POSE_NOT_REACHED))
     best = jnp.argmin(score)

@@ -7,6 +7,7 @@ problems (different starts, goals and worlds of one capacity) in one call.
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Optional
 
 import jax
@@ -73,6 +74,13 @@ class PlanConfig:
     # from this attempt on (0-based), one seed comes from the geometric planner (-1: never)
     graph_seeds_after: int = -1
     graph: GraphPlannerConfig = GraphPlannerConfig()
+    # plan_batch of B >= retry_min_batch problems (outside jit): attempt 1 for all of them, then the
+    # failed ones gathered into calls of ceil(B * retry_fraction) problems for the remaining attempts.
+    # Under vmap a while loop runs every problem until the slowest is done, so a batch with a few hard
+    # problems would pay max_attempts for all. 0: one vmapped loop (also what plan_batch does under
+    # jit). Host-side only, so left out of the hash: changing them reuses the compiled programs
+    retry_fraction: float = dataclasses.field(default=0.25, compare=False)
+    retry_min_batch: int = dataclasses.field(default=32, compare=False)
 
 
 @pytree_dataclass
@@ -202,15 +210,9 @@ def _attempt(robot, world, start, goal_pose, goal_q, key, attempt, cfg: PlanConf
 
 
 def _attempt_zeros(dof: int, cfg: PlanConfig, dtype):
-    """Zeros shaped as `_attempt`'s output, the attempt loop's initial carry (built directly: a
-    `jax.eval_shape` of `_attempt` would trace IK + trajopt once more, seconds per program)."""
-    T, n = cfg.trajopt.horizon, cfg.trajopt.max_output_steps
-    f = lambda *shape: jnp.zeros(shape, dtype)  # noqa: E731
-    b, i = jnp.zeros((), bool), jnp.zeros((), jnp.int32)
-    res = TrajOptResult(success=b, q=f(n, dof), qd=f(n, dof), qdd=f(n, dof), qddd=f(n, dof), length=i, dt=f(),
-                        coarse=f(T, dof), motion_time=f(), position_error=f(), rotation_error=f(), joint_error=f(),
-                        collision_free=b, within_limits=b, seed_index=i)
-    return res, b, f(dof), i, b
+    """Zeros shaped as `_attempt`'s output, the attempt loop's initial carry."""
+    b = jnp.zeros((), bool)
+    return TrajOptResult.zeros(cfg.trajopt, dof, dtype), b, jnp.zeros((dof,), dtype), jnp.zeros((), jnp.int32), b
 
 
 def _make_plan(res, n, ik_ok, aimed, source, graph_ok, start_code, start_c, goal_ok, cfg: PlanConfig) -> MotionPlan:
@@ -229,29 +231,34 @@ def _make_plan(res, n, ik_ok, aimed, source, graph_ok, start_code, start_c, goal
 
 
 def _plan_one(robot: Robot, world: Optional[World], start, goal_pose, goal_q, key, cfg: PlanConfig,
-              joint_goal: bool) -> MotionPlan:
+              joint_goal: bool, attempts=None) -> MotionPlan:
+    """Attempts `attempts = (first, last)` (traced int32; default all of them) until one succeeds;
+    attempt i draws its keys from fold_in(key, i), so a retry from attempt i on (`plan_batch`'s
+    compacted retries) continues the same sequence."""
     start_code, start_c, goal_ok, goal_pose, goal_q = _prepare(robot, world, start, goal_pose, goal_q, cfg,
                                                                joint_goal)
-    attempt = lambda k, i: _attempt(robot, world, start_c, goal_pose, goal_q, k, i, cfg, joint_goal)  # noqa: E731
+    attempt = lambda i: _attempt(robot, world, start_c, goal_pose, goal_q, jax.random.fold_in(key, i), i,  # noqa: E731
+                                 cfg, joint_goal)
     init = _attempt_zeros(robot.dof, cfg, start_c.dtype)
     runnable = (start_code == st.SUCCESS) & goal_ok
+    first, last = (0, cfg.max_attempts) if attempts is None else attempts
+    last = jnp.minimum(last, cfg.max_attempts)
 
     def cond(c):
-        i, out, _ = c
-        return runnable & (i < cfg.max_attempts) & ~out[0].success
+        i, out = c
+        return runnable & (i < last) & ~out[0].success
 
     def body(c):
-        i, _, k = c
-        k, sub = jax.random.split(k)
-        return i + 1, attempt(sub, i), k
+        i, _ = c
+        return i + 1, attempt(i)
 
-    n, out, _ = jax.lax.while_loop(cond, body, (jnp.int32(0), init, key))
+    n, out = jax.lax.while_loop(cond, body, (jnp.asarray(first, jnp.int32), init))
     return _make_plan(*out[:1], n, *out[1:], start_code, start_c, goal_ok, cfg)
 
 
 def _plan_batch(robot, worlds, starts, goal_poses, goal_qs, keys, cfg: PlanConfig, joint_goal: bool,
-                batched_world: bool):
-    fn = lambda w, s, gp, gq, k: _plan_one(robot, w, s, gp, gq, k, cfg, joint_goal)  # noqa: E731
+                batched_world: bool, attempts=None):
+    fn = lambda w, s, gp, gq, k: _plan_one(robot, w, s, gp, gq, k, cfg, joint_goal, attempts)  # noqa: E731
     return jax.vmap(fn, in_axes=(0 if batched_world else None, 0, 0, 0, 0))(worlds, starts, goal_poses, goal_qs, keys)
 
 
@@ -300,10 +307,29 @@ def plan_batch(robot: Robot, world, start, goal, config: PlanConfig = PlanConfig
         key: PRNG key; problem b uses fold_in(key, b).
     Returns:
         MotionPlan with leading axis B.
+    Outside jit, a batch of at least `config.retry_min_batch` problems runs its first attempt for all
+    and its further attempts only for those that failed (`PlanConfig.retry_fraction`): the same plans
+    as one vmapped loop, up to floating-point differences between programs of other batch sizes.
     """
     start, gp, gq, joint_goal, world, batched_world, key = _batch_inputs(robot, world, start, goal, key)
-    keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(start.shape[0]))
-    return _plan_batch_jit(robot, world, start, gp, gq, keys, config, joint_goal, batched_world)
+    B = start.shape[0]
+    keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(B))
+    run = lambda w, s, p, q, k, a: _plan_batch_jit(robot, w, s, p, q, k, config, joint_goal, batched_world,  # noqa
+                                                   jnp.asarray(a, jnp.int32))
+    m = math.ceil(B * config.retry_fraction)
+    if (config.max_attempts < 2 or config.retry_fraction <= 0 or B < max(config.retry_min_batch, 2) or m >= B
+            or any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves((start, gp, gq, world, key)))):
+        return run(world, start, gp, gq, keys, (0, config.max_attempts))
+    res = run(world, start, gp, gq, keys, (0, 1))
+    retry = np.flatnonzero(np.isin(np.asarray(res.status), (st.IK_FAIL, st.TRAJOPT_FAIL)))
+    for c in range(0, len(retry), m):
+        idx = retry[c:c + m]
+        pad = np.concatenate([idx, np.full(m - len(idx), idx[-1])])  # one shape: one compile
+        take = lambda a: a[pad]  # noqa: E731
+        w = jax.tree_util.tree_map(take, world) if batched_world else world
+        sub = run(w, start[pad], gp[pad], gq[pad], keys[pad], (1, config.max_attempts))
+        res = jax.tree_util.tree_map(lambda a, b: a.at[idx].set(b[:len(idx)]), res, sub)
+    return res
 
 
 def _batch_inputs(robot: Robot, world, start, goal, key):
@@ -360,13 +386,14 @@ def plan(robot: Robot, world: Optional[World], start, goal, config: PlanConfig =
 _t_prepare = jax.jit(_prepare, static_argnames=("cfg", "joint_goal"))
 _t_ik = jax.jit(_ik_targets, static_argnames=("cfg", "joint_goal"))
 _t_seeds = jax.jit(lambda robot, world, start, targets, target_ok, attempt, k_graph, cfg: prepare_seeds(
-    _seeds(robot, world, start, targets, target_ok, attempt, k_graph, cfg)[0]), static_argnames=("cfg",))
+    _seeds(robot, world, start, targets, target_ok, attempt, k_graph, cfg)[0], cfg.trajopt.seed_timing),
+    static_argnames=("cfg",))
 _t_graph_ok = jax.jit(lambda robot, world, start, targets, target_ok, attempt, k_graph, cfg: _seeds(
     robot, world, start, targets, target_ok, attempt, k_graph, cfg)[1], static_argnames=("cfg",))
 _t_stage = jax.jit(trajopt_stage, static_argnames=("cfg", "joint_goal"))
 _t_finish = jax.jit(finish_trajectories, static_argnames=("cfg", "joint_goal"))
 _t_make = jax.jit(_make_plan, static_argnames=("cfg",))
-_t_keys = jax.jit(lambda k: (lambda k2, sub: (k2, _attempt_keys(sub)))(*jax.random.split(k)))
+_t_keys = jax.jit(lambda k, i: _attempt_keys(jax.random.fold_in(k, i)))
 
 
 def _timed(fn, *args, **kwargs):
@@ -393,9 +420,8 @@ def _plan_staged(robot, world, start, goal_pose, goal_q, key, cfg: PlanConfig, j
     check_horizon(tc)
     out, n = None, 0
     if bool(start_code == st.SUCCESS) and bool(goal_ok):
-        k = key
         for i in range(cfg.max_attempts):
-            k, (k_ik, k_traj, k_graph) = _t_keys(k)
+            k_ik, k_traj, k_graph = _t_keys(key, jnp.int32(i))
             (targets, target_ok, ik_ok), dt = _timed(_t_ik, robot, world, start_c, goal_pose, goal_q, k_ik,
                                                      cfg=cfg, joint_goal=joint_goal)
             add("ik", dt)

@@ -23,14 +23,28 @@ _PAD = 3
 HOLD = 2  # waypoints after the start (and before the end) held equal to it: the stencil's rest
 
 
-def hold_ends(q, hold: int = HOLD):
-    """Resample a path (T, dof) onto T - 2 hold knots (linear in index) and repeat its first and
-    last waypoint `hold` more times: the same path, starting and ending at rest in stencil terms."""
+SEED_TIMINGS = ("minimum_jerk", "linear")
+
+
+def hold_ends(q, hold: int = HOLD, timing: str = "linear"):
+    """Resample a path (T, dof) onto T - 2 hold knots and repeat its first and last waypoint `hold`
+    more times: the same path, starting and ending at rest in stencil terms.
+
+    timing: how the knots advance along the path's index: "linear" (uniformly: constant speed, then a
+    stop at each held end) or "minimum_jerk" (the rest-to-rest quintic 10 s^3 - 15 s^4 + 6 s^5: slow
+    near the ends, 1.875x the mean speed midway). A straight-line seed retimed to its limits is then
+    limited by its peak speed, not by the stop into a held end (with linear timing that stop is an
+    acceleration spike that stretched MotionBenchMaker plans 3-4x)."""
     T = q.shape[0]
     m = T - 2 * hold
     if m < 2:
         raise ValueError(f"horizon {T} too short to hold {hold} waypoints at each end")
-    u = jnp.linspace(0.0, T - 1.0, m, dtype=q.dtype)
+    if timing not in SEED_TIMINGS:
+        raise ValueError(f"timing must be one of {SEED_TIMINGS}, got {timing!r}")
+    s = jnp.linspace(0.0, 1.0, m, dtype=q.dtype)
+    if timing == "minimum_jerk":
+        s = s * s * s * (10.0 + s * (-15.0 + 6.0 * s))
+    u = (T - 1.0) * s
     i = jnp.clip(jnp.floor(u).astype(jnp.int32), 0, T - 2)
     f = (u - i)[:, None]
     mid = q[i] * (1 - f) + q[i + 1] * f
@@ -110,19 +124,29 @@ def interpolate(q, dt, out_dt, n_out: int):
     return _sample_quintic(q, *_knot_derivatives(q, dt), dt, out_dt, n_out)
 
 
-def sample_segments(q, dt, steps: int):
+def sample_segments(q, dt, steps: int, derivatives: bool = False):
     """The interpolant of `interpolate` (same knot derivatives, same quintics) at `steps` evenly spaced
     times per segment, t = (k + j / steps) dt, and at the last knot: ((T - 1) * steps + 1, dof).
 
     A fixed number of samples whatever dt is (output samples per segment are dt / out_dt), so trajopt's
-    cost can evaluate, and differentiate through, what the returned trajectory does between waypoints."""
+    cost can evaluate, and differentiate through, what the returned trajectory does between waypoints.
+    With `derivatives`, returns (positions, velocities, accelerations, jerks) at those samples (zero
+    at the last knot, where the interpolant rests)."""
     T, dof = q.shape
     kv, ka = _knot_derivatives(q, dt)
     c = _quintic_coeffs(q[:-1], kv[:-1], ka[:-1], q[1:], kv[1:], ka[1:], dt)  # each (T-1, dof)
     c0, c1, c2, c3, c4, c5 = (x[:, None, :] for x in c)
     tau = (jnp.arange(steps, dtype=q.dtype) * (dt / steps))[None, :, None]  # (1, steps, 1)
     pos = c0 + tau * (c1 + tau * (c2 + tau * (c3 + tau * (c4 + tau * c5))))  # (T-1, steps, dof)
-    return jnp.concatenate([pos.reshape((T - 1) * steps, dof), q[-1:]], axis=0)
+    flat = lambda x, last: jnp.concatenate([x.reshape((T - 1) * steps, dof), last], axis=0)  # noqa: E731
+    pos = flat(pos, q[-1:])
+    if not derivatives:
+        return pos
+    zero = jnp.zeros_like(q[-1:])
+    vel = c1 + tau * (2 * c2 + tau * (3 * c3 + tau * (4 * c4 + tau * 5 * c5)))
+    acc = 2 * c2 + tau * (6 * c3 + tau * (12 * c4 + tau * 20 * c5))
+    jerk = 6 * c3 + tau * (24 * c4 + tau * 60 * c5)
+    return pos, flat(vel, zero), flat(acc, zero), flat(jerk, zero)
 
 
 def _sample_quintic(q, v, a, dt, out_dt, n_out: int):

@@ -3,15 +3,17 @@
 Variables: T joint waypoints (T, dof) at a uniform dt; waypoints 0..HOLD are the start and the
 last HOLD + 1 equal the final waypoint (for a joint goal, the goal), so the trajectory starts and
 ends at rest in the stencils' terms, which is what the interpolation imposes (see
-`trajectory.hold_ends`); seeds are resampled onto that layout. Costs: terminal pose (log-cosh) or terminal joint
-goal, acceleration and jerk l2 on 5-point-stencil derivatives, position / velocity / acceleration /
-jerk bound costs, self-collision, and world collision on the interpolated trajectory that is
-returned (`interp_steps` samples per segment of its quintics, spheres inflated by the clearance the
+`trajectory.hold_ends`); seeds are resampled onto that layout, timed along their paths by a
+rest-to-rest minimum-jerk profile. Costs: terminal pose (log-cosh) or terminal joint goal,
+acceleration and jerk l2 on 5-point-stencil derivatives, position / velocity / acceleration / jerk
+bound costs (on the stencils and, with interp_steps > 0, on the returned interpolant's samples),
+self-collision, and world collision on the interpolated trajectory that is returned
+(`interp_steps` samples per segment of its quintics, spheres inflated by the clearance the
 between-sample check needs; position limits there too) or, with interp_steps = 0, swept world
-collision on the waypoints with the speed metric. All seeds are
-optimised in parallel (optional particle warm start + L-BFGS). Time discretisation: optimise at a
-large dt, retime to the limits, re-optimise at the new dt, retime exactly on the interpolated
-trajectory, interpolate to the output dt.
+collision on the waypoints with the speed metric. All seeds are optimised in parallel (optional
+particle warm start + L-BFGS). Time discretisation: optimise at a large dt, retime to the limits
+on the interpolant (times `finetune_dt_scale`), re-optimise at the new dt, retime exactly on the
+interpolated trajectory, interpolate to the output dt.
 """
 
 from __future__ import annotations
@@ -27,9 +29,9 @@ from jaxmotion.costs.backend import check_impl, self_cost, swept_cost, world_cos
 from jaxmotion.costs.collision import self_collision_distance, sphere_world_distance
 from jaxmotion.costs.pose import bound_cost, pose_cost_rt, pose_errors_rt
 from jaxmotion.optim import LBFGSConfig, ParticleConfig, lbfgs_minimize, particle_minimize
-from jaxmotion.planning.trajectory import (HOLD, held, hold_ends, interpolate, interpolated_limit_ratio, limit_ratio,
+from jaxmotion.planning.trajectory import (HOLD, SEED_TIMINGS, held, hold_ends, interpolate, interpolated_limit_ratio,
                                           sample_segments, stencil_derivatives)
-from jaxmotion.planning.ik import goal_frames
+from jaxmotion.planning.ik import goal_frames, scaled_pose_error
 from jaxmotion.robot.kinematics import tool_frames_and_spheres
 from jaxmotion.robot.model import Robot
 from jaxmotion.world.world import World
@@ -72,6 +74,17 @@ class TrajOptConfig:
                                      gradient_tol=1e-9, cost_delta_tol=0.0,
                                      line_search_scales=(0.01, 0.1, 0.3, 0.6, 1.0), step_clamp=0.2)
     stages: int = 2  # optimise at initial_dt, then re-optimise at the retimed dt
+    # the retimed dt is scaled by this before the next stage (cuRobo's finetune_dt_scale): below 1 the
+    # next stage starts past the limits and its bound costs reshape the trajectory into a faster one
+    # (the final retime restores the limits exactly); 1: re-optimise at the limit-tight dt
+    finetune_dt_scale: float = 1.0
+    # how a seed's knots advance along its path (`trajectory.hold_ends`): "minimum_jerk" (rest-to-rest
+    # quintic timing) or "linear" (constant speed with a stop at each end)
+    seed_timing: str = "minimum_jerk"
+    # first stage whose cost bounds the interpolant's acceleration and jerk (`trajectory_cost`). In
+    # stage 0, whose dt is far below the limits, they also reshape the path into a faster one: 14
+    # MotionBenchMaker joint goals on the CPU config, motion time 5.69 -> 4.21 s at 11/14 either way
+    interp_bounds_from_stage: int = 0
     particle: Optional[ParticleConfig] = None
     # collision costs: "auto" (the Pallas kernels on a GPU where they measured faster: world and swept
     # terms, self-collision from 8192 configurations; the jnp reference elsewhere), "kernel" or
@@ -80,6 +93,8 @@ class TrajOptConfig:
 
     def __post_init__(self):
         check_impl(self.collision_impl)
+        if self.seed_timing not in SEED_TIMINGS:
+            raise ValueError(f"seed_timing must be one of {SEED_TIMINGS}, got {self.seed_timing!r}")
 
 
 @pytree_dataclass
@@ -109,13 +124,24 @@ class TrajOptResult:
     within_limits: jax.Array
     seed_index: jax.Array
 
+    @staticmethod
+    def zeros(cfg: TrajOptConfig, dof: int, dtype) -> "TrajOptResult":
+        """A failed, all-zero result of `optimize_trajectory`'s shapes (e.g. a loop's initial carry;
+        built directly, as a `jax.eval_shape` would trace the whole optimisation once more)."""
+        T, n = cfg.horizon, cfg.max_output_steps
+        f = lambda *shape: jnp.zeros(shape, dtype)  # noqa: E731
+        b, i = jnp.zeros((), bool), jnp.zeros((), jnp.int32)
+        return TrajOptResult(success=b, q=f(n, dof), qd=f(n, dof), qdd=f(n, dof), qddd=f(n, dof), length=i,
+                             dt=f(), coarse=f(T, dof), motion_time=f(), position_error=f(), rotation_error=f(),
+                             joint_error=f(), collision_free=b, within_limits=b, seed_index=i)
+
 
 def _assemble(x, start, goal_q, joint_goal: bool):
     return held(x, start, goal_q if joint_goal else x[-1])
 
 
 def trajectory_cost(x, dt, robot: Robot, world: Optional[World], start, goal_pose, goal_q,
-                    cfg: TrajOptConfig, joint_goal: bool):
+                    cfg: TrajOptConfig, joint_goal: bool, interp_bounds=1.0):
     """Cost of one seed x (T, dof) at timestep dt.
 
     With `cfg.interp_steps = m > 0` the world-collision and position-limit terms also see the
@@ -126,7 +152,8 @@ def trajectory_cost(x, dt, robot: Robot, world: Optional[World], start, goal_pos
     traj = _assemble(x, start, goal_q, joint_goal)
     vel, acc, jerk = stencil_derivatives(traj, dt)
     m = cfg.interp_steps
-    qs = sample_segments(traj, dt, m) if m > 0 else None  # ((T-1) m + 1, dof); qs[::m] == traj
+    # ((T-1) m + 1, dof) samples of the returned interpolant and its derivatives; qs[::m] == traj
+    qs, vs, accs, jerks = sample_segments(traj, dt, m, derivatives=True) if m > 0 else (None,) * 4
     if qs is not None and world is not None:
         R, t, samples = tool_frames_and_spheres(robot, qs)
         R, t, spheres = R[::m], t[::m], samples[::m]
@@ -149,6 +176,12 @@ def trajectory_cost(x, dt, robot: Robot, world: Optional[World], start, goal_pos
     cost += cfg.bound_weight * jnp.sum(lim)
     if qs is not None:  # the interpolant can pass a limit between waypoints that keep to it
         cost += cfg.bound_weight * 100.0 / m * jnp.sum(bound_cost(qs, lo, up))
+        # and its acceleration and jerk can exceed the stencil's: where a moving knot meets a held end
+        # (zero velocity there, not the stencil's), the last segment brakes hard; that spike set the
+        # final retime of MotionBenchMaker plans at 3x the stencil's acceleration. Weighted by
+        # `interp_bounds` (trajopt_stage: 1 from stage `interp_bounds_from_stage` on, else 0)
+        lim_s = bound_cost(accs / am, -1.0, 1.0) + bound_cost(jerks / jm, -1.0, 1.0)
+        cost += interp_bounds * cfg.bound_weight / m * jnp.sum(lim_s)
     cost += cfg.self_collision_weight * jnp.sum(self_cost(spheres, robot.self_collision_pairs,
                                                          robot.self_collision_buffer, cfg.collision_impl))
     if world is not None:
@@ -186,7 +219,7 @@ def evaluate_trajectory(traj, dt, robot: Robot, world: Optional[World], goal_pos
     gR, gt = goal_frames(goal_pose)
     pe, re = pose_errors_rt(R[-1][None], t[-1][None], gR, gt)  # (G, n_tools)
     pe, re = jnp.max(pe, -1), jnp.max(re, -1)
-    g = jnp.argmin(pe / cfg.position_tolerance + re / cfg.rotation_tolerance)
+    g = jnp.argmin(scaled_pose_error(pe, re, cfg))
     pe, re = pe[g], re[g]
     je = jnp.max(jnp.abs(traj[-1] - goal_q))
     reached = (je <= cfg.joint_tolerance) if joint_goal else (
@@ -222,14 +255,15 @@ def interpolated_feasible(traj, dt, robot: Robot, world: Optional[World], cfg: T
     return samples_feasible(interpolate(traj, dt, cfg.output_dt, cfg.max_output_steps)[0], robot, world)
 
 
-def _optimize_seeds(seeds, dts, robot, world, start, goal_pose, goal_q, cfg, joint_goal, lbfgs_cfg, key):
+def _optimize_seeds(seeds, dts, robot, world, start, goal_pose, goal_q, cfg, joint_goal, lbfgs_cfg, key,
+                    interp_bounds=1.0):
     def one(x0, dt, k):
         gq, jg = goal_q, joint_goal
         if cfg.hold_pose_goal_end and not joint_goal:
             # pose goal: hold the seed's end (an IK solution, exact and collision-free) instead of
             # letting the collision term push it off a goal that sits within the activation distance
             gq, jg = x0[-1], True
-        fun = lambda x: trajectory_cost(x, dt, robot, world, start, goal_pose, gq, cfg, jg)  # noqa
+        fun = lambda x: trajectory_cost(x, dt, robot, world, start, goal_pose, gq, cfg, jg, interp_bounds)  # noqa
         if cfg.particle is not None and cfg.particle.iterations > 0:
             x0 = particle_minimize(fun, x0, k, config=cfg.particle, lower=robot.lower, upper=robot.upper).x
         res = lbfgs_minimize(fun, x0, config=lbfgs_cfg, lower=robot.lower, upper=robot.upper)
@@ -246,20 +280,24 @@ def check_horizon(cfg: TrajOptConfig) -> None:
                          f"waypoints each), got {cfg.horizon}")
 
 
-def prepare_seeds(seeds):
-    """Seeds (N, T, dof) resampled onto the held layout (start / end repeated HOLD times)."""
-    return jax.vmap(hold_ends)(seeds)
+def prepare_seeds(seeds, timing: str = "linear"):
+    """Seeds (N, T, dof) resampled onto the held layout (start / end repeated HOLD times), with the
+    knots timed along each seed's path by `timing` (`trajectory.hold_ends`)."""
+    return jax.vmap(lambda q: hold_ends(q, timing=timing))(seeds)
 
 
 def trajopt_stage(robot: Robot, world: Optional[World], start, traj, dt, goal_pose, goal_q, key, i,
                   cfg: TrajOptConfig, joint_goal: bool):
-    """Stage i: optimise all seeds (N, T, dof) at their dts (N,), then retime each to its limits on the
-    stencil derivatives. Returns (optimised trajectories, new dts)."""
+    """Stage i: optimise all seeds (N, T, dof) at their dts (N,), then retime each to its limits on its
+    interpolant, times `cfg.finetune_dt_scale`. Returns (optimised trajectories, new dts)."""
     vmax, amax, jmax = robot.velocity_limit, robot.acceleration_limit, robot.jerk_limit
     traj = _optimize_seeds(traj, dt, robot, world, start, goal_pose, goal_q, cfg, joint_goal, cfg.lbfgs,
-                           jax.random.fold_in(key, i))
-    ratio = jax.vmap(lambda x, d: limit_ratio(x, d, vmax, amax, jmax))(traj, dt)
-    return traj, jnp.clip(dt * ratio, cfg.min_dt, cfg.max_dt)
+                           jax.random.fold_in(key, i), jnp.where(i >= cfg.interp_bounds_from_stage, 1.0, 0.0))
+    # retimed on the interpolant (what finish_trajectories retimes too), not the waypoint stencils,
+    # which miss its braking into a held end
+    ratio = jax.vmap(lambda x, d: interpolated_limit_ratio(x, d, cfg.output_dt, cfg.max_output_steps, vmax, amax,
+                                                           jmax))(traj, dt)
+    return traj, jnp.clip(dt * ratio * cfg.finetune_dt_scale, cfg.min_dt, cfg.max_dt)
 
 
 def finish_trajectories(robot: Robot, world: Optional[World], traj2, dt1, goal_pose, goal_q,
@@ -273,8 +311,9 @@ def finish_trajectories(robot: Robot, world: Optional[World], traj2, dt1, goal_p
     dt2 = jnp.maximum(dt1 * ratio2 * cfg.retime_margin, cfg.min_dt)
     reached, free, within, pe, re, je = jax.vmap(
         lambda x, dt: evaluate_trajectory(x, dt, robot, world, goal_pose, goal_q, cfg, joint_goal))(traj2, dt2)
-    # every seed interpolated once (N, n_out, dof): its samples are checked, the chosen seed's returned
-    q, qd, qdd, qddd, length = jax.vmap(lambda x, dt: interpolate(x, dt, cfg.output_dt, n_out))(traj2, dt2)
+    # every seed's interpolated positions (N, n_out, dof) are checked; only the chosen seed's
+    # derivatives are needed (interpolated again below, so XLA drops them for the others)
+    q = jax.vmap(lambda x, dt: interpolate(x, dt, cfg.output_dt, n_out)[0])(traj2, dt2)
     path_free, path_within = jax.vmap(lambda x: samples_feasible(x, robot, world))(q)
     free, within = free & path_free, within & path_within
     T = cfg.horizon
@@ -283,13 +322,14 @@ def finish_trajectories(robot: Robot, world: Optional[World], traj2, dt1, goal_p
     ok = reached & free & within & fits & jnp.isfinite(dt2)
     # the seed's blend of pose error, jerk and motion time, feasible seeds first
     jerk = jax.vmap(lambda x, dt: jnp.max(jnp.abs(stencil_derivatives(x, dt)[2]) / jmax))(traj2, dt2)
-    err = (je / cfg.joint_tolerance) if joint_goal else (pe / cfg.position_tolerance + re / cfg.rotation_tolerance)
+    err = (je / cfg.joint_tolerance) if joint_goal else scaled_pose_error(pe, re, cfg)
     score = motion_time + 0.1 * jerk + 0.1 * err
     score = jnp.where(ok, score, 1e6 + err + 1e3 * (~free))
     score = jnp.where(jnp.isfinite(score), score, jnp.inf)
     best = jnp.argmin(score)
-    return TrajOptResult(success=ok[best], q=q[best], qd=qd[best], qdd=qdd[best], qddd=qddd[best],
-                         length=length[best], dt=dt2[best], coarse=traj2[best],
+    qb, qd, qdd, qddd, length = interpolate(traj2[best], dt2[best], cfg.output_dt, n_out)
+    return TrajOptResult(success=ok[best], q=qb, qd=qd, qdd=qdd, qddd=qddd,
+                         length=length, dt=dt2[best], coarse=traj2[best],
                          motion_time=motion_time[best], position_error=pe[best], rotation_error=re[best],
                          joint_error=je[best], collision_free=free[best], within_limits=within[best],
                          seed_index=best.astype(jnp.int32))
@@ -299,13 +339,14 @@ def optimize_trajectory(robot: Robot, world: Optional[World], start, seeds, goal
                         cfg: TrajOptConfig, joint_goal: bool) -> TrajOptResult:
     """Optimise all seeds (N, T, dof) for one problem, with dt re-optimisation; pick the best.
 
-    goal_pose: (G, n_tools, 7) goal set (G = 1 for one pose; ignored for a joint goal); goal_q: (dof,) (ignored for a pose goal).
+    goal_pose: (G, n_tools, 7) goal set (G = 1 for one pose; ignored for a joint goal); goal_q: (dof,)
+    (ignored for a pose goal).
     Seeds are resampled onto the held layout (`prepare_seeds`); their ends are replaced by the start
     and (joint goals) the goal.
     """
     check_horizon(cfg)
     N = seeds.shape[0]
-    seeds = prepare_seeds(seeds)
+    seeds = prepare_seeds(seeds, cfg.seed_timing)
     dt0 = jnp.full((N,), cfg.initial_dt, seeds.dtype)
 
     # the stages share one traced body (half the program to compile): optimise at the large dt,
