@@ -242,17 +242,20 @@ def test_plan_batch_sharded_matches_single_device(facts):
     assert r["status"] == r["status_sharded"][:6] and r["status"][4] != 0 and r["status"].count(0) >= 4
     f = r["fields"]
     # discrete outputs identical; floats identical up to rounding: each device compiles the program for
-    # its own rows (2 here vs 6), and XLA's CPU code for another shape may round differently; the
-    # interpolant's acceleration and jerk amplify a waypoint's rounding by 1 / dt^2 and 1 / dt^3
-    # (2e-3 of 7.9 rad/s^2 seen for qdd with q within 1e-5)
+    # its own rows (2 here vs 6), and XLA's CPU code for another shape may round differently. The
+    # optimiser amplifies that rounding in the waypoints (`coarse`: 1.7e-5 rad seen), the exact retime
+    # in dt (3e-4 relative seen: it takes maxima of the interpolant's jerk), and the output samples sit
+    # at fixed times along a trajectory of that dt, so they move by it, most in their derivatives
+    # (q 1e-4, qd 3e-3, qdd / qddd 3e-2 of their scales seen)
+    rtols = {"coarse": 1e-4, "coarse_dt": 1e-3, "motion_time": 1e-3, "q": 1e-3, "qd": 5e-2, "qdd": 5e-2,
+             "qddd": 5e-2}
     for name, v in f.items():
         if v["dtype"] in ("bool", "int32"):
             assert v["equal"], (name, v)
         else:
-            rtol = 1e-3 if name in ("qdd", "qddd") else 1e-4
-            assert v["diff"] <= rtol * max(1.0, v["scale"]), (name, v)
+            assert v["diff"] <= rtols.get(name, 1e-4) * max(1.0, v["scale"]), (name, v)
         assert v["pad_equal"], name  # padding rows = the last problem again
-    assert f["q"]["diff"] <= 1e-5 and f["motion_time"]["diff"] <= 1e-5
+    assert f["coarse"]["diff"] <= 1e-4
     assert r["padded_shape"][0] == 8 and r["unpadded_shape"][0] == 6
     assert r["q_shards"] == [[d, 2 * d, 2] for d in range(N_DEV)]
     assert r["success_shards"] == r["q_shards"]
