@@ -238,3 +238,45 @@ def test_pose_goal_end_held_at_its_ik_solution(tmp_path):
     assert float(out[False].position_error) > cfg.position_tolerance and not bool(out[False].success)
     assert bool(out[True].success) and float(out[True].position_error) <= 1e-5
     np.testing.assert_allclose(np.asarray(out[True].coarse[-1]), np.asarray(goal), atol=1e-6)
+
+
+def test_finetune_dt_scale_scales_the_next_stage_dt(post_problem):
+    """`finetune_dt_scale` (cuRobo's finetune): the dt a stage hands to the next is its retimed dt times
+    the scale (below 1: the next stage starts past the limits)."""
+    import jaxmotion as jm
+    from jaxmotion.planning.trajopt import linear_seed, prepare_seeds, trajopt_stage
+
+    robot, _, _ = post_problem
+    start, goal = jnp.array([-1.2, 0.2]), jnp.array([1.2, 0.2])
+    lbfgs = jm.LBFGSConfig(max_iterations=2, fixed_iterations=True, history=2)
+    traj = prepare_seeds(linear_seed(start, goal, 10)[None], "minimum_jerk")
+    dts = {}
+    for scale in (1.0, 0.5):
+        cfg = jm.TrajOptConfig(horizon=10, lbfgs=lbfgs, finetune_dt_scale=scale)
+        _, dt = trajopt_stage(robot, None, start, traj, jnp.array([0.15]), jnp.zeros((1, 1, 7)), goal,
+                              jax.random.PRNGKey(0), 0, cfg, True)
+        dts[scale] = float(dt[0])
+    assert dts[1.0] > 4 * 0.01  # well above min_dt: not clipped
+    np.testing.assert_allclose(dts[0.5], 0.5 * dts[1.0], rtol=1e-6)
+    with pytest.raises(ValueError, match="seed_timing"):
+        jm.TrajOptConfig(seed_timing="cubic")
+
+
+def test_minimum_jerk_timing_is_slow_at_the_ends_and_keeps_the_path():
+    """hold_ends(timing="minimum_jerk") walks a straight path with the rest-to-rest quintic profile:
+    same held ends, knots on the path in order, steps 1.875x the mean midway and small at the ends."""
+    a, b = np.zeros(3), np.array([1.0, -2.0, 0.5])
+    line = jnp.asarray(np.linspace(a, b, 32), jnp.float32)
+    h = np.asarray(hold_ends(line, timing="minimum_jerk"))
+    lin = np.asarray(hold_ends(line))
+    np.testing.assert_array_equal(h[:HOLD + 1], lin[:HOLD + 1])
+    np.testing.assert_array_equal(h[-HOLD - 1:], lin[-HOLD - 1:])
+    s = (h - a) @ (b - a) / ((b - a) @ (b - a))  # position along the path, 0..1
+    np.testing.assert_allclose(h, a + s[:, None] * (b - a), atol=1e-5)  # on the line
+    steps = np.diff(s[HOLD:len(s) - HOLD])
+    assert np.all(steps >= 0)
+    mean = 1.0 / len(steps)
+    assert steps.max() == pytest.approx(1.875 * mean, rel=0.05)
+    assert steps[0] < 0.1 * mean and steps[-1] < 0.1 * mean
+    with pytest.raises(ValueError, match="timing"):
+        hold_ends(line, timing="cubic")
