@@ -99,6 +99,17 @@ def _quintic_coeffs(p0, v0, a0, p1, v1, a1, h):
     return c0, c1, c2, c3, c4, c5
 
 
+def _quintic_eval(c, tau):
+    """Position, velocity, acceleration and jerk of the quintic with coefficients c (`_quintic_coeffs`)
+    at times tau from its segment's start (broadcast against the coefficients)."""
+    c0, c1, c2, c3, c4, c5 = c
+    pos = c0 + tau * (c1 + tau * (c2 + tau * (c3 + tau * (c4 + tau * c5))))
+    vel = c1 + tau * (2 * c2 + tau * (3 * c3 + tau * (4 * c4 + tau * 5 * c5)))
+    acc = 2 * c2 + tau * (6 * c3 + tau * (12 * c4 + tau * 20 * c5))
+    jerk = 6 * c3 + tau * (24 * c4 + tau * 60 * c5)
+    return pos, vel, acc, jerk
+
+
 def _knot_derivatives(q, dt):
     """The interpolant's knot velocities and accelerations (T, dof): the stencil's, zero at both ends
     and at held knots (within HOLD of an end and equal to it, per joint)."""
@@ -135,17 +146,13 @@ def sample_segments(q, dt, steps: int, derivatives: bool = False):
     T, dof = q.shape
     kv, ka = _knot_derivatives(q, dt)
     c = _quintic_coeffs(q[:-1], kv[:-1], ka[:-1], q[1:], kv[1:], ka[1:], dt)  # each (T-1, dof)
-    c0, c1, c2, c3, c4, c5 = (x[:, None, :] for x in c)
     tau = (jnp.arange(steps, dtype=q.dtype) * (dt / steps))[None, :, None]  # (1, steps, 1)
-    pos = c0 + tau * (c1 + tau * (c2 + tau * (c3 + tau * (c4 + tau * c5))))  # (T-1, steps, dof)
+    pos, vel, acc, jerk = _quintic_eval([x[:, None, :] for x in c], tau)  # each (T-1, steps, dof)
     flat = lambda x, last: jnp.concatenate([x.reshape((T - 1) * steps, dof), last], axis=0)  # noqa: E731
     pos = flat(pos, q[-1:])
     if not derivatives:
         return pos
     zero = jnp.zeros_like(q[-1:])
-    vel = c1 + tau * (2 * c2 + tau * (3 * c3 + tau * (4 * c4 + tau * 5 * c5)))
-    acc = 2 * c2 + tau * (6 * c3 + tau * (12 * c4 + tau * 20 * c5))
-    jerk = 6 * c3 + tau * (24 * c4 + tau * 60 * c5)
     return pos, flat(vel, zero), flat(acc, zero), flat(jerk, zero)
 
 
@@ -157,11 +164,8 @@ def _sample_quintic(q, v, a, dt, out_dt, n_out: int):
     t = jnp.minimum(t, duration)
     seg = jnp.clip(jnp.floor(t / dt).astype(jnp.int32), 0, T - 2)
     tau = (t - seg * dt)[:, None]
-    c0, c1, c2, c3, c4, c5 = _quintic_coeffs(q[seg], v[seg], a[seg], q[seg + 1], v[seg + 1], a[seg + 1], dt)
-    pos = c0 + tau * (c1 + tau * (c2 + tau * (c3 + tau * (c4 + tau * c5))))
-    vel = c1 + tau * (2 * c2 + tau * (3 * c3 + tau * (4 * c4 + tau * 5 * c5)))
-    acc = 2 * c2 + tau * (6 * c3 + tau * (12 * c4 + tau * 20 * c5))
-    jerk = 6 * c3 + tau * (24 * c4 + tau * 60 * c5)
+    pos, vel, acc, jerk = _quintic_eval(
+        _quintic_coeffs(q[seg], v[seg], a[seg], q[seg + 1], v[seg + 1], a[seg + 1], dt), tau)
     n_valid = jnp.minimum(jnp.ceil(duration / out_dt - 1e-6).astype(jnp.int32) + 1, n_out)
     done = (jnp.arange(n_out) >= n_valid - 1)[:, None]
     vel, acc, jerk = (jnp.where(done, 0.0, x) for x in (vel, acc, jerk))
