@@ -119,7 +119,11 @@ def plan_config(name: str):
     import jaxmotion as jm
 
     if name == "default":
-        return jm.PlanConfig(), "default PlanConfig()"
+        return jm.PlanConfig(), "default PlanConfig() (geometric-planner seeds from attempt 2)"
+    if name == "nograph":  # the default before geometric-planner seeds were on (commit 612f54b and earlier)
+        return jm.PlanConfig(graph_seeds_after=-1), "PlanConfig(graph_seeds_after=-1): no geometric-planner seeds"
+    if name == "graph0":
+        return jm.PlanConfig(graph_seeds_after=0), "PlanConfig(graph_seeds_after=0): geometric-planner seeds in every attempt"
     if name == "cpu":  # the small configuration of tests/test_motion_gen.py
         lb = jm.LBFGSConfig
         cfg = jm.PlanConfig(
@@ -128,15 +132,15 @@ def plan_config(name: str):
             trajopt=jm.TrajOptConfig(horizon=24, sweep_steps=1, lbfgs=lb(
                 max_iterations=30, fixed_iterations=True, history=6, gradient_tol=1e-9, cost_delta_tol=0.0,
                 line_search_scales=(0.01, 0.1, 0.3, 0.6, 1.0), step_clamp=0.2)),
-            max_attempts=2, num_goal_seeds=2)
+            max_attempts=2, num_goal_seeds=2, graph_seeds_after=-1)
         return cfg, ("CPU-sized PlanConfig (tests/test_motion_gen.py's: 8 IK seeds x 60 L-BFGS iterations, "
                      "horizon 24, 30 trajopt iterations, world cost on the default 3 interpolated samples per segment, "
-                     "2 goal seeds, 2 attempts)")
+                     "2 goal seeds, 2 attempts, no geometric-planner seeds)")
     if name == "wide":  # more trajopt seeds per attempt, geometric-planner seeds from the second attempt
         cfg = jm.PlanConfig(num_goal_seeds=8, num_via_seeds=2, graph_seeds_after=1)
         return cfg, ("wide PlanConfig(num_goal_seeds=8, num_via_seeds=2, graph_seeds_after=1): 10 trajopt seeds, "
                      "plus a geometric-planner seed from attempt 2 on")
-    raise SystemExit(f"unknown --config {name!r} (default, cpu, wide)")
+    raise SystemExit(f"unknown --config {name!r} (default, nograph, graph0, cpu, wide)")
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -449,7 +453,7 @@ def build_parser():
     ap.add_argument("--devices", type=int, default=1,
                     help="batched: split each plan_batch call over this many local devices "
                          "(jaxmotion.plan_batch_sharded; 1: plain plan_batch)")
-    ap.add_argument("--config", default=None, choices=["default", "cpu", "wide"],
+    ap.add_argument("--config", default=None, choices=["default", "nograph", "graph0", "cpu", "wide"],
                     help="PlanConfig: default (GPU), the small CPU one (default with --quick) or wide (more seeds)")
     ap.add_argument("--no-ompl", action="store_true")
     ap.add_argument("--ompl-workers", type=int, default=None, help="default: cores - 2")

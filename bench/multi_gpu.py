@@ -62,7 +62,7 @@ def quick_config():
         trajopt=jm.TrajOptConfig(horizon=16, stages=1, max_output_steps=160, lbfgs=lb(
             max_iterations=15, fixed_iterations=True, history=4, gradient_tol=1e-9, cost_delta_tol=0.0,
             line_search_scales=(0.01, 0.1, 0.3, 0.6, 1.0), step_clamp=0.2)),
-        max_attempts=1, num_goal_seeds=1, num_via_seeds=1)
+        max_attempts=1, num_goal_seeds=1, num_via_seeds=1, graph_seeds_after=-1)
 
 
 def main(argv=None) -> int:

@@ -120,7 +120,7 @@ def _worker(out_path: str, dump_dir: str) -> None:
         trajopt=jm.TrajOptConfig(horizon=16, stages=1, max_output_steps=160, lbfgs=lb(
             max_iterations=15, fixed_iterations=True, history=4, gradient_tol=1e-9, cost_delta_tol=0.0,
             line_search_scales=(0.01, 0.1, 0.3, 0.6, 1.0), step_clamp=0.2)),
-        max_attempts=1, num_goal_seeds=1, num_via_seeds=1)
+        max_attempts=1, num_goal_seeds=1, num_via_seeds=1, graph_seeds_after=-1)
     p = scene.problems
     starts = np.array([p[i % len(p)]["start"] for i in range(6)], np.float32)
     goal_q = np.array([p[(i + 1) % len(p)]["goal"] for i in range(6)], np.float32)

@@ -59,7 +59,7 @@ class PlanConfig:
     the best target. The planner runs inside the one jitted program. Its cost: a planner query per
     attempt, and because the attempt index is data (and a `cond` under `vmap`, as in `plan_batch`,
     computes both branches) attempts before k still run it with every goal masked out, which stops
-    it after its start / goal checks. With k = -1 (the default) none of it is compiled.
+    it after its start / goal checks. With k = -1 none of it is compiled.
     """
 
     ik: IKConfig = IKConfig(num_seeds=32)
@@ -71,8 +71,11 @@ class PlanConfig:
     num_via_seeds: int = 1  # seeds through the retract configuration
     max_attempts: int = 3
     start_limit_tolerance: float = 1e-4  # rad a start may sit outside its limits (then clipped)
-    # from this attempt on (0-based), one seed comes from the geometric planner (-1: never)
-    graph_seeds_after: int = -1
+    # from this attempt on (0-based), one seed comes from the geometric planner (-1: never). From the
+    # second attempt by default: straight and retract seeds that start through an obstacle (a goal
+    # under a table) stay stuck in it, while the planner's path goes around (MotionBenchMaker
+    # table_under_pick on the CPU: 4 of 4 first-attempt TRAJOPT_FAILs feasible with its seed)
+    graph_seeds_after: int = 1
     graph: GraphPlannerConfig = GraphPlannerConfig()
     # plan_batch of B >= retry_min_batch problems (outside jit): attempt 1 for all of them, then the
     # failed ones gathered into calls of ceil(B * retry_fraction) problems for the remaining attempts.
