@@ -58,7 +58,10 @@ class IKConfig:
     # Levenberg-Marquardt polish of every seed on the pose residual after L-BFGS (0: off): the
     # log-cosh cost's gradient vanishes with the error, so L-BFGS leaves ~1 mm on a few % of
     # problems; Gauss-Newton steps on the pose residual take those to float32 precision
-    refine_iterations: int = 6
+    # 12, not 6: on 16 MotionBenchMaker goals that failed IK in 3 attempts on the H100 run (CPU, 3 keys)
+    # 6 steps solved 8/7/8 of them, 12 steps 11/10/12 (20 and 40: no better). A variant whose residual
+    # also held the spheres' penetration hinges solved fewer (9/9/12): closer to obstacles but short of the pose
+    refine_iterations: int = 12
     refine_damping: float = 1.0  # LM damping: lambda = refine_damping x |residual|^2, added to J^T J
     # among successful seeds, those this close to the goal (m, rad) are preferred (then by distance
     # to the retract configuration): the pose error comes first, a seed stuck at a joint limit 1 mm
