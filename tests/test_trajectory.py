@@ -6,8 +6,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxmotion.planning.trajectory import HOLD, held, hold_ends, interpolate, interpolated_limit_ratio, \
-    stencil_derivatives
+from jaxmotion.planning.trajectory import HOLD, TRAPEZOID_RAMP, held, hold_ends, interpolate, \
+    interpolated_limit_ratio, respace, stencil_derivatives, timing_profile
 
 
 def _smooth_path(T=16, dof=3, seed=0):
@@ -280,3 +280,59 @@ def test_minimum_jerk_timing_is_slow_at_the_ends_and_keeps_the_path():
     assert steps[0] < 0.1 * mean and steps[-1] < 0.1 * mean
     with pytest.raises(ValueError, match="timing"):
         hold_ends(line, timing="cubic")
+
+
+@pytest.mark.parametrize("timing", ["linear", "minimum_jerk", "trapezoid"])
+def test_timing_profiles_run_rest_to_rest_at_their_peak_speed(timing):
+    """timing_profile goes 0 -> 1 monotonically; its speed (finite differences) peaks at 1, 1.875 and
+    1 / (1 - ramp) times the mean, and (but for linear) starts and ends at rest."""
+    s = jnp.linspace(0.0, 1.0, 401)
+    p = np.asarray(timing_profile(s, timing), np.float64)
+    assert p[0] == pytest.approx(0.0, abs=1e-6) and p[-1] == pytest.approx(1.0, abs=1e-6)
+    v = np.diff(p) / np.diff(np.asarray(s, np.float64))
+    assert np.all(v >= -1e-3)
+    peak = {"linear": 1.0, "minimum_jerk": 1.875, "trapezoid": 1.0 / (1.0 - TRAPEZOID_RAMP)}[timing]
+    assert v.max() == pytest.approx(peak, rel=1e-2)
+    if timing != "linear":
+        assert v[0] < 0.02 * peak and v[-1] < 0.02 * peak
+
+
+def test_respace_keeps_the_path_and_follows_the_timing():
+    """A held trajectory that crawls along half its path and hurries through the rest, respaced: the
+    held ends stay, every knot lies on the polyline through the original knots, in order, and the knot
+    steps (arc length in time at the velocity limits) follow the trapezoid profile."""
+    rng = np.random.default_rng(3)
+    corners = rng.normal(size=(4, 3))
+    u = np.linspace(0, 1, 28) ** 3 * 3  # uneven progress along a 3-segment polyline
+    path = np.stack([corners[min(int(x), 2)] + (x - min(int(x), 2)) * (corners[min(int(x), 2) + 1] - corners[min(int(x), 2)])
+                     for x in u])
+    q = np.concatenate([np.repeat(path[:1], HOLD, 0), path, np.repeat(path[-1:], HOLD, 0)]).astype(np.float32)
+    vmax = np.array([2.0, 1.0, 3.0], np.float32)
+    r = np.asarray(jax.jit(lambda x: respace(x, 1.0 / vmax))(jnp.asarray(q)))
+    assert r.shape == q.shape
+    np.testing.assert_array_equal(r[:HOLD + 1], q[:HOLD + 1])
+    np.testing.assert_array_equal(r[-HOLD - 1:], q[-HOLD - 1:])
+
+    def arc_position(x):  # (distance to the polyline, arc length along it at the nearest point)
+        best, at, acc = np.inf, 0.0, 0.0
+        for a, b in zip(path[:-1], path[1:]):
+            d = (b - a) / vmax
+            if not d @ d:
+                continue
+            t = np.clip((x - a) / vmax @ d / (d @ d), 0, 1)
+            dist = np.linalg.norm(a + t * (b - a) - x)
+            if dist < best:
+                best, at = dist, acc + t * np.linalg.norm(d)
+            acc += np.linalg.norm(d)
+        return best, at, acc
+
+    pos = np.array([arc_position(x) for x in r[HOLD:len(r) - HOLD]])
+    assert pos[:, 0].max() < 1e-4  # on the path
+    steps = np.diff(pos[:, 1])
+    assert np.all(steps >= -1e-5)
+    want = np.diff(np.asarray(timing_profile(jnp.linspace(0.0, 1.0, len(pos)), "trapezoid"))) * pos[0, 2]
+    np.testing.assert_allclose(steps, want, atol=2e-4 * pos[0, 2])
+    import jaxmotion as jm
+
+    with pytest.raises(ValueError, match="respace_timing"):
+        jm.TrajOptConfig(respace_timing="cubic")

@@ -23,33 +23,69 @@ _PAD = 3
 HOLD = 2  # waypoints after the start (and before the end) held equal to it: the stencil's rest
 
 
-SEED_TIMINGS = ("minimum_jerk", "linear")
+SEED_TIMINGS = ("minimum_jerk", "trapezoid", "linear")
+TRAPEZOID_RAMP = 0.2  # "trapezoid" timing: share of the motion spent in each of its two speed ramps
+
+
+def timing_profile(s, timing: str):
+    """Progress along a path (0 -> 1) at uniformly spaced times s in [0, 1], for a timing:
+    "linear" (s), "minimum_jerk" (the rest-to-rest quintic 10 s^3 - 15 s^4 + 6 s^5: peak speed 1.875x
+    the mean) or "trapezoid" (speed ramped up and down by half cosines over TRAPEZOID_RAMP of the
+    time each, constant between: peak speed 1 / (1 - ramp) = 1.25x the mean)."""
+    if timing not in SEED_TIMINGS:
+        raise ValueError(f"timing must be one of {SEED_TIMINGS}, got {timing!r}")
+    if timing == "linear":
+        return s
+    if timing == "minimum_jerk":
+        return s * s * s * (10.0 + s * (-15.0 + 6.0 * s))
+    r = TRAPEZOID_RAMP
+    ramp = lambda x: 0.5 * x - (0.5 * r / jnp.pi) * jnp.sin(jnp.pi * x / r)  # noqa: E731  integral of the ramp up
+    up = jnp.where(s < r, ramp(jnp.minimum(s, r)), 0.5 * r + (s - r))
+    down = (1.0 - r) - ramp(jnp.minimum(1.0 - s, r))
+    return jnp.where(s > 1.0 - r, down, up) / (1.0 - r)
+
+
+def _held_layout(q, u, hold: int):
+    """Knots at fractional path indices u (m,) of q (T, dof), ends exact, each end repeated `hold` times."""
+    T = q.shape[0]
+    i = jnp.clip(jnp.floor(u).astype(jnp.int32), 0, T - 2)
+    f = (u - i)[:, None]
+    mid = q[i] * (1 - f) + q[i + 1] * f
+    mid = mid.at[0].set(q[0]).at[-1].set(q[-1])
+    return jnp.concatenate([jnp.repeat(q[:1], hold, 0), mid, jnp.repeat(q[-1:], hold, 0)], axis=0)
 
 
 def hold_ends(q, hold: int = HOLD, timing: str = "linear"):
     """Resample a path (T, dof) onto T - 2 hold knots and repeat its first and last waypoint `hold`
     more times: the same path, starting and ending at rest in stencil terms.
 
-    timing: how the knots advance along the path's index: "linear" (uniformly: constant speed, then a
-    stop at each held end) or "minimum_jerk" (the rest-to-rest quintic 10 s^3 - 15 s^4 + 6 s^5: slow
-    near the ends, 1.875x the mean speed midway). A straight-line seed retimed to its limits is then
-    limited by its peak speed, not by the stop into a held end (with linear timing that stop is an
-    acceleration spike that stretched MotionBenchMaker plans 3-4x)."""
+    timing (`timing_profile`): how the knots advance along the path's index. A straight-line seed
+    retimed to its limits is then limited by its peak speed, not by the stop into a held end (with
+    linear timing that stop is an acceleration spike that stretched MotionBenchMaker plans 3-4x)."""
     T = q.shape[0]
     m = T - 2 * hold
     if m < 2:
         raise ValueError(f"horizon {T} too short to hold {hold} waypoints at each end")
-    if timing not in SEED_TIMINGS:
-        raise ValueError(f"timing must be one of {SEED_TIMINGS}, got {timing!r}")
-    s = jnp.linspace(0.0, 1.0, m, dtype=q.dtype)
-    if timing == "minimum_jerk":
-        s = s * s * s * (10.0 + s * (-15.0 + 6.0 * s))
-    u = (T - 1.0) * s
-    i = jnp.clip(jnp.floor(u).astype(jnp.int32), 0, T - 2)
-    f = (u - i)[:, None]
-    mid = q[i] * (1 - f) + q[i + 1] * f
-    mid = mid.at[0].set(q[0]).at[-1].set(q[-1])
-    return jnp.concatenate([jnp.repeat(q[:1], hold, 0), mid, jnp.repeat(q[-1:], hold, 0)], axis=0)
+    s = timing_profile(jnp.linspace(0.0, 1.0, m, dtype=q.dtype), timing)
+    return _held_layout(q, (T - 1.0) * s, hold)
+
+
+def respace(q, scale, hold: int = HOLD, timing: str = "trapezoid"):
+    """Re-time a held trajectory (T, dof) along its own path: knots placed at the arc lengths that
+    `timing` reaches at uniform times, arc length measured in time at the velocity limits
+    (sum over knot steps of |dq / vmax|, `scale` = 1 / vmax (dof,)). The path is the polyline through
+    the knots; the held ends stay. An optimised trajectory that crawls through part of its path (the
+    collision term's speed-scaled margin rewards slowness near obstacles) and hurries through the
+    rest is retimed by its fastest part; respaced, its speed follows the profile everywhere."""
+    T = q.shape[0]
+    m = T - 2 * hold
+    core = q[hold:T - hold]  # the moving knots, ends included
+    step = jnp.sqrt(jnp.sum(((core[1:] - core[:-1]) * scale) ** 2, -1) + 1e-24)  # (m-1,)
+    arc = jnp.concatenate([jnp.zeros((1,), q.dtype), jnp.cumsum(step)])
+    target = timing_profile(jnp.linspace(0.0, 1.0, m, dtype=q.dtype), timing) * arc[-1]
+    j = jnp.clip(jnp.searchsorted(arc, target, side="right") - 1, 0, m - 2)
+    f = jnp.clip((target - arc[j]) / step[j], 0.0, 1.0)
+    return _held_layout(core, j + f, hold)
 
 
 def held(q, start, end, hold: int = HOLD):

@@ -30,7 +30,7 @@ from jaxmotion.costs.collision import self_collision_distance, sphere_world_dist
 from jaxmotion.costs.pose import bound_cost, pose_cost_rt, pose_errors_rt
 from jaxmotion.optim import LBFGSConfig, ParticleConfig, lbfgs_minimize, particle_minimize
 from jaxmotion.planning.trajectory import (HOLD, SEED_TIMINGS, held, hold_ends, interpolate, interpolated_limit_ratio,
-                                          sample_segments, stencil_derivatives)
+                                          respace, sample_segments, stencil_derivatives)
 from jaxmotion.planning.ik import goal_frames, scaled_pose_error
 from jaxmotion.robot.kinematics import tool_frames_and_spheres
 from jaxmotion.robot.model import Robot
@@ -78,9 +78,16 @@ class TrajOptConfig:
     # next stage starts past the limits and its bound costs reshape the trajectory into a faster one
     # (the final retime restores the limits exactly); 1: re-optimise at the limit-tight dt
     finetune_dt_scale: float = 1.0
-    # how a seed's knots advance along its path (`trajectory.hold_ends`): "minimum_jerk" (rest-to-rest
-    # quintic timing) or "linear" (constant speed with a stop at each end)
-    seed_timing: str = "minimum_jerk"
+    # how a seed's knots advance along its path (`trajectory.hold_ends`, `timing_profile`): "trapezoid"
+    # (half-cosine speed ramps, 1.25x the mean speed at the peak), "minimum_jerk" (rest-to-rest quintic,
+    # 1.875x) or "linear" (constant speed with a stop at each end)
+    seed_timing: str = "trapezoid"
+    # after every stage but the last, the optimised knots are re-spaced along their own path with this
+    # timing (`trajectory.respace`; "none": off) before the retime: the next stage starts from a
+    # trajectory whose speed follows the profile instead of one that crawls where the speed-scaled
+    # collision margin made it slow, which then set the whole motion's dt.
+    # bench/results/trajopt_timing_cpu.md has the CPU comparison behind both defaults
+    respace_timing: str = "trapezoid"
     # first stage whose cost bounds the interpolant's acceleration and jerk (`trajectory_cost`). In
     # stage 0, whose dt is far below the limits, they also reshape the path into a faster one: 14
     # MotionBenchMaker joint goals on the CPU config, motion time 5.69 -> 4.21 s at 11/14 either way
@@ -95,6 +102,8 @@ class TrajOptConfig:
         check_impl(self.collision_impl)
         if self.seed_timing not in SEED_TIMINGS:
             raise ValueError(f"seed_timing must be one of {SEED_TIMINGS}, got {self.seed_timing!r}")
+        if self.respace_timing not in SEED_TIMINGS + ("none",):
+            raise ValueError(f"respace_timing must be 'none' or one of {SEED_TIMINGS}, got {self.respace_timing!r}")
 
 
 @pytree_dataclass
@@ -280,7 +289,7 @@ def check_horizon(cfg: TrajOptConfig) -> None:
                          f"waypoints each), got {cfg.horizon}")
 
 
-def prepare_seeds(seeds, timing: str = "linear"):
+def prepare_seeds(seeds, timing: str = "trapezoid"):
     """Seeds (N, T, dof) resampled onto the held layout (start / end repeated HOLD times), with the
     knots timed along each seed's path by `timing` (`trajectory.hold_ends`)."""
     return jax.vmap(lambda q: hold_ends(q, timing=timing))(seeds)
@@ -293,6 +302,9 @@ def trajopt_stage(robot: Robot, world: Optional[World], start, traj, dt, goal_po
     vmax, amax, jmax = robot.velocity_limit, robot.acceleration_limit, robot.jerk_limit
     traj = _optimize_seeds(traj, dt, robot, world, start, goal_pose, goal_q, cfg, joint_goal, cfg.lbfgs,
                            jax.random.fold_in(key, i), jnp.where(i >= cfg.interp_bounds_from_stage, 1.0, 0.0))
+    if cfg.respace_timing != "none" and cfg.stages > 1:
+        spaced = jax.vmap(lambda x: respace(x, 1.0 / vmax, timing=cfg.respace_timing))(traj)
+        traj = jnp.where(i < cfg.stages - 1, spaced, traj)
     # retimed on the interpolant (what finish_trajectories retimes too), not the waypoint stencils,
     # which miss its braking into a held end
     ratio = jax.vmap(lambda x, d: interpolated_limit_ratio(x, d, cfg.output_dt, cfg.max_output_steps, vmax, amax,

@@ -1,0 +1,112 @@
+"""Benchmark: trajectory-timing variants of the planner side by side on MotionBenchMaker problems.
+
+Each variant is a set of `TrajOptConfig` overrides on one PlanConfig (`bench.motion_gen --config`),
+run as one `plan_batch` call over the first problems of every scene, then checked by the mesh
+validator (`jaxmotion.validate`). Reports per variant: success, validated plans, motion time, max
+acceleration / jerk. The baseline variant is the peer: the timing before the change being judged.
+
+    python -m bench.trajopt_timing --config cpu --per-scene 2 --goal joint \\
+        --variant "previous=seed_timing=minimum_jerk,respace_timing=none" --variant "default=" \\
+        --variant "finetune 0.85=finetune_dt_scale=0.85"
+
+Writes bench/results/trajopt_timing[_cpu].md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def parse_variant(spec: str, base_trajopt):
+    """'name=field=value,field=value' -> (name, overrides dict typed as the TrajOptConfig's fields)."""
+    name, _, rest = spec.partition("=")
+    kw = {}
+    for item in filter(None, rest.split(",")):
+        k, _, v = item.partition("=")
+        if not hasattr(base_trajopt, k):
+            raise SystemExit(f"unknown TrajOptConfig field {k!r} in --variant {spec!r}")
+        kw[k] = type(getattr(base_trajopt, k))(v)
+    return name, kw
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--config", default="cpu", help="bench.motion_gen's --config")
+    ap.add_argument("--per-scene", type=int, default=2)
+    ap.add_argument("--goal", default="joint", choices=["joint", "pose"])
+    ap.add_argument("--variant", action="append", required=True, help="name=field=value,... (TrajOptConfig)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--name", default=None)
+    args = ap.parse_args(argv)
+
+    import jaxmotion as jm
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from bench._common import device_name, write_table
+    from bench.motion_gen import capacity_for, load_dataset, plan_config
+    from jaxmotion.validate import FCL_AVAILABLE, MeshValidator, validate
+    from jaxmotion.world import World, stack_worlds
+
+    base, label = plan_config(args.config)
+    variants = [parse_variant(v, base.trajopt) for v in args.variant]
+    robot = jm.load_robot("franka_panda")
+    problems, allp = load_dataset("mbm", args.per_scene, cage_fix=True)
+    cap = capacity_for(allp)
+    worlds = [World.from_obstacles(p["obstacles"], cap) for p in problems]
+    W = stack_worlds(worlds)
+    starts = jnp.asarray([p["start"] for p in problems], jnp.float32)
+    goal_q = jnp.asarray([p["goal"] for p in problems], jnp.float32)
+    fk = jax.jit(lambda q: jm.forward_kinematics(robot, q).tool_poses[..., 0, :])
+    goal_pose = fk(goal_q)
+    goals = jm.JointGoal(goal_q) if args.goal == "joint" else goal_pose
+    validator = MeshValidator(robot) if FCL_AVAILABLE else None
+    n = len(problems)
+    rows = []
+    for name, kw in variants:
+        cfg = dataclasses.replace(base, trajopt=dataclasses.replace(base.trajopt, **kw))
+        t0 = time.perf_counter()
+        res = jax.block_until_ready(jm.plan_batch(robot, W, starts, goals, cfg, jax.random.PRNGKey(args.seed)))
+        wall = time.perf_counter() - t0
+        ok = np.asarray(res.success)
+        valid = []
+        for i in np.flatnonzero(ok):
+            if validator is None:
+                break
+            plan_i = jax.tree_util.tree_map(lambda a: a[i], res)
+            g = jm.JointGoal(goal_q[i]) if args.goal == "joint" else np.asarray(goal_pose[i])
+            valid.append(validate(plan_i, robot, worlds[i], goal=g, start=np.asarray(starts[i]),
+                                  validator=validator).valid)
+        mt = np.asarray(res.motion_time)[ok]
+        length = np.asarray(res.length)
+        acc = [float(np.max(np.abs(np.asarray(res.qdd[i])[:length[i]]))) for i in np.flatnonzero(ok)]
+        jerk = [float(np.max(np.abs(np.asarray(res.qddd[i])[:length[i]]))) for i in np.flatnonzero(ok)]
+        mean = lambda x: f"{np.mean(x):.3g}" if len(x) else "-"  # noqa: E731
+        rows.append([name, ", ".join(f"{k}={v}" for k, v in kw.items()) or "(config as is)",
+                     f"{ok.sum()}/{n}", f"{sum(valid)}/{n}" if validator else "not run",
+                     mean(mt), f"{np.median(mt):.3g}" if len(mt) else "-", mean(acc), mean(jerk), f"{wall:.0f}"])
+        print(rows[-1], flush=True)
+    on_cpu = jax.default_backend() == "cpu"
+    notes = (f"Measured on {device_name()}. Config: {label}, TrajOptConfig overrides per variant. "
+             f"{n} MotionBenchMaker problems (the first {args.per_scene} of each scene), "
+             f"{args.goal} goals, one plan_batch call per variant (key {args.seed}). Success: the planner's "
+             "flag; validated: the mesh validator passes (meshes at the output dt and at 1 ms, limits, goal). "
+             "Motion time, max |acceleration| (rad/s^2) and max |jerk| (rad/s^3, at the output samples) are "
+             "over successful plans. Wall time includes the variant's compile. A small sample with one key: "
+             "differences of one problem are noise.")
+    write_table(args.name or ("trajopt_timing_cpu" if on_cpu else "trajopt_timing"),
+                "Trajectory-timing variants on MotionBenchMaker",
+                ["variant", "overrides", "success", "validated", "motion time mean (s)", "median (s)",
+                 "max acc mean", "max jerk mean", "wall (s)"], rows, notes)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
