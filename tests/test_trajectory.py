@@ -301,11 +301,12 @@ def test_respace_keeps_the_path_and_follows_the_timing():
     """A held trajectory that crawls along half its path and hurries through the rest, respaced: the
     held ends stay, every knot lies on the polyline through the original knots, in order, and the knot
     steps (arc length in time at the velocity limits) follow the trapezoid profile."""
+    import jaxmotion as jm
+
     rng = np.random.default_rng(3)
     corners = rng.normal(size=(4, 3))
     u = np.linspace(0, 1, 28) ** 3 * 3  # uneven progress along a 3-segment polyline
-    path = np.stack([corners[min(int(x), 2)] + (x - min(int(x), 2)) * (corners[min(int(x), 2) + 1] - corners[min(int(x), 2)])
-                     for x in u])
+    path = np.stack([np.interp(u, np.arange(4), corners[:, k]) for k in range(3)], axis=-1)
     q = np.concatenate([np.repeat(path[:1], HOLD, 0), path, np.repeat(path[-1:], HOLD, 0)]).astype(np.float32)
     vmax = np.array([2.0, 1.0, 3.0], np.float32)
     r = np.asarray(jax.jit(lambda x: respace(x, 1.0 / vmax))(jnp.asarray(q)))
@@ -332,7 +333,5 @@ def test_respace_keeps_the_path_and_follows_the_timing():
     assert np.all(steps >= -1e-5)
     want = np.diff(np.asarray(timing_profile(jnp.linspace(0.0, 1.0, len(pos)), "trapezoid"))) * pos[0, 2]
     np.testing.assert_allclose(steps, want, atol=2e-4 * pos[0, 2])
-    import jaxmotion as jm
-
     with pytest.raises(ValueError, match="respace_timing"):
         jm.TrajOptConfig(respace_timing="cubic")

@@ -215,14 +215,15 @@ def interpolated_limit_ratio(q, dt, out_dt, n_out, vmax, amax, jmax):
     retimed by this ratio meets the acceleration and jerk limits between samples too."""
     kv, ka = _knot_derivatives(q, dt)
     v = _sample_quintic(q, kv, ka, dt, out_dt, n_out)[1]
-    _, _, c2, c3, c4, c5 = _quintic_coeffs(q[:-1], kv[:-1], ka[:-1], q[1:], kv[1:], ka[1:], dt)  # (T-1, dof)
+    coeffs = _quintic_coeffs(q[:-1], kv[:-1], ka[:-1], q[1:], kv[1:], ka[1:], dt)  # each (T-1, dof)
+    _, _, c2, c3, c4, c5 = coeffs
     # jerk 6 c3 + 24 c4 t + 60 c5 t^2 on [0, dt]: ends and vertex
     safe = lambda x: jnp.where(jnp.abs(x) > 1e-30, x, 1e-30)  # noqa: E731
     tv = jnp.clip(-c4 / (5 * safe(c5)), 0.0, dt)
-    jerk = lambda t: 6 * c3 + t * (24 * c4 + t * 60 * c5)  # noqa: E731
+    jerk = lambda t: _quintic_eval(coeffs, t)[3]  # noqa: E731
     jm = jnp.maximum(jnp.maximum(jnp.abs(jerk(0.0)), jnp.abs(jerk(dt))), jnp.abs(jerk(tv)))
     # acceleration 2 c2 + 6 c3 t + 12 c4 t^2 + 20 c5 t^3: ends and the real roots of the jerk in [0, dt]
-    acc = lambda t: 2 * c2 + t * (6 * c3 + t * (12 * c4 + t * 20 * c5))  # noqa: E731
+    acc = lambda t: _quintic_eval(coeffs, t)[2]  # noqa: E731
     A, Bq, C = 60 * c5, 24 * c4, 6 * c3
     disc = jnp.maximum(Bq * Bq - 4 * A * C, 0.0)
     sq = jnp.sqrt(disc)
