@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -51,8 +53,8 @@ def main(argv=None) -> int:
     import numpy as np
 
     from bench._common import device_name, write_table
-    from bench.motion_gen import capacity_for, load_dataset, plan_config
-    from jaxmotion.validate import FCL_AVAILABLE, MeshValidator, validate
+    from bench.motion_gen import capacity_for, load_dataset, plan_config, run_validation, trajectory_metrics
+    from jaxmotion.validate import FCL_AVAILABLE, world_arrays
     from jaxmotion.world import World, stack_worlds
 
     base, label = plan_config(args.config)
@@ -67,7 +69,9 @@ def main(argv=None) -> int:
     fk = jax.jit(lambda q: jm.forward_kinematics(robot, q).tool_poses[..., 0, :])
     goal_pose = fk(goal_q)
     goals = jm.JointGoal(goal_q) if args.goal == "joint" else goal_pose
-    validator = MeshValidator(robot) if FCL_AVAILABLE else None
+    warr = [world_arrays(w) for w in worlds]
+    on_cpu = jax.default_backend() == "cpu"
+    workers = 1 if on_cpu else max(1, (os.cpu_count() or 2) - 2)  # bench.motion_gen's validation workers
     n = len(problems)
     rows = []
     for name, kw in variants:
@@ -76,24 +80,23 @@ def main(argv=None) -> int:
         res = jax.block_until_ready(jm.plan_batch(robot, W, starts, goals, cfg, jax.random.PRNGKey(args.seed)))
         wall = time.perf_counter() - t0
         ok = np.asarray(res.success)
-        valid = []
-        for i in np.flatnonzero(ok):
-            if validator is None:
-                break
-            plan_i = jax.tree_util.tree_map(lambda a: a[i], res)
-            g = jm.JointGoal(goal_q[i]) if args.goal == "joint" else np.asarray(goal_pose[i])
-            valid.append(validate(plan_i, robot, worlds[i], goal=g, start=np.asarray(starts[i]),
-                                  validator=validator).valid)
+        length = np.maximum(np.asarray(res.length), 1)
+        trajs = {i: tuple(np.asarray(getattr(res, k))[i, :length[i]] for k in ("q", "qd", "qdd", "qddd"))
+                 for i in np.flatnonzero(ok)}
+        metrics = [trajectory_metrics(*t) for t in trajs.values()]
+        valid = {}
+        if FCL_AVAILABLE:
+            goal_arr = np.asarray(goal_q if args.goal == "joint" else goal_pose)
+            jobs = [(i, t, float(res.dt[i]), warr[i], args.goal, goal_arr[i], np.asarray(starts[i]))
+                    for i, t in trajs.items()]
+            valid, _ = run_validation(jobs, workers, {}, math.inf)
         mt = np.asarray(res.motion_time)[ok]
-        length = np.asarray(res.length)
-        acc = [float(np.max(np.abs(np.asarray(res.qdd[i])[:length[i]]))) for i in np.flatnonzero(ok)]
-        jerk = [float(np.max(np.abs(np.asarray(res.qddd[i])[:length[i]]))) for i in np.flatnonzero(ok)]
         mean = lambda x: f"{np.mean(x):.3g}" if len(x) else "-"  # noqa: E731
         rows.append([name, ", ".join(f"{k}={v}" for k, v in kw.items()) or "(config as is)",
-                     f"{ok.sum()}/{n}", f"{sum(valid)}/{n}" if validator else "not run",
-                     mean(mt), f"{np.median(mt):.3g}" if len(mt) else "-", mean(acc), mean(jerk), f"{wall:.0f}"])
+                     f"{ok.sum()}/{n}", f"{sum(r['valid'] for r in valid.values())}/{n}" if FCL_AVAILABLE else "not run",
+                     mean(mt), f"{np.median(mt):.3g}" if len(mt) else "-", mean([m["max_acc"] for m in metrics]),
+                     mean([m["max_jerk"] for m in metrics]), f"{wall:.0f}"])
         print(rows[-1], flush=True)
-    on_cpu = jax.default_backend() == "cpu"
     notes = (f"Measured on {device_name()}. Config: {label}, TrajOptConfig overrides per variant. "
              f"{n} MotionBenchMaker problems (the first {args.per_scene} of each scene), "
              f"{args.goal} goals, one plan_batch call per variant (key {args.seed}). Success: the planner's "
