@@ -81,6 +81,9 @@ def test_bad_goals_are_clear_errors(franka):
         jm.solve_ik(franka, jnp.array([jnp.nan, 0, 0.5, 1, 0, 0, 0]), config=CFG)
     with pytest.raises(ValueError, match="shape"):
         jm.solve_ik(franka, jnp.zeros(6), config=CFG)
+    with pytest.raises(ValueError, match="pose_first_fraction"):
+        jm.IKConfig(pose_first_fraction=1.0)
+    assert jm.IKConfig(lbfgs=jm.LBFGSConfig(max_iterations=1)).pose_first_iterations() == 0
 
 
 @pytest.fixture(scope="module")

@@ -3,7 +3,9 @@
 Per problem: N quasi-random seeds within the joint limits, a particle (MPPI-style) warm start, then
 batched L-BFGS on the log-cosh pose cost + joint-limit cost (+ retract regularisation, + self and
 world collision), then a few Levenberg-Marquardt steps per seed on the pose residual alone
-(`refine_pose`; kept only where they do not cost a success). The best seed is picked by the seed
+(`refine_pose`; kept only where they do not cost a success). With a world, the warm start and the
+first part of L-BFGS leave the collision costs out, and a polish follows them
+(`IKConfig.pose_first_fraction`): the seeds reach the goal pose first, then get pushed clear. The best seed is picked by the seed
 paper's rule, pose error then distance: among successful seeds the one closest to the retract (or
 current) configuration, those within `precise_position` / `precise_rotation` of the goal first;
 otherwise the smallest pose error.
@@ -63,6 +65,14 @@ class IKConfig:
     # also held the spheres' penetration hinges solved fewer (9/9/12): closer to obstacles but short of the pose
     refine_iterations: int = 12
     refine_damping: float = 1.0  # LM damping: lambda = refine_damping x |residual|^2, added to J^T J
+    # with a world: this fraction of the L-BFGS iterations (and the particle warm start) first runs on
+    # the pose and limit costs only, then the seeds are polished (refine_iterations) and the rest of
+    # the iterations run on the full cost. The collision cost's gradient (up to 50 per sphere) dwarfs
+    # the log-cosh pose gradient (~|error|), so seeds started away from the goal stall at obstacles
+    # mm to cm short of it; started at the goal pose they only need pushing clear of contact. On 100
+    # MotionBenchMaker pose goals (CPU, 3 keys) 0.5 solved 96/99/99 against 95/93/95 with 0, and 15/18/16
+    # against 13/16/14 of the 20 goals that failed IK in all 3 attempts on the H100 run of 53fec85
+    pose_first_fraction: float = 0.5
     # among successful seeds, those this close to the goal (m, rad) are preferred (then by distance
     # to the retract configuration): the pose error comes first, a seed stuck at a joint limit 1 mm
     # off loses to one that converged
@@ -79,6 +89,12 @@ class IKConfig:
         if self.refine_iterations < 0 or not self.refine_damping > 0:
             raise ValueError(f"IKConfig: refine_iterations must be >= 0 and refine_damping > 0, got "
                              f"{self.refine_iterations}, {self.refine_damping}")
+        if not 0.0 <= self.pose_first_fraction < 1.0:
+            raise ValueError(f"IKConfig: pose_first_fraction must be in [0, 1), got {self.pose_first_fraction}")
+
+    def pose_first_iterations(self) -> int:
+        """L-BFGS iterations on the pose cost alone before the full cost (with a world)."""
+        return min(int(round(self.pose_first_fraction * self.lbfgs.max_iterations)), self.lbfgs.max_iterations - 1)
 
 
 @pytree_dataclass
@@ -207,21 +223,33 @@ def _solve_one(robot: Robot, world: Optional[World], goals, key, seed_q, retract
         n = min(seed_q.shape[0], cfg.num_seeds)
         seeds = seeds.at[:n].set(jnp.clip(seed_q[:n], robot.lower, robot.upper))
     fun = lambda q: _ik_cost(q, robot, world, goals, retract, cfg)  # noqa: E731
+    n_first = cfg.pose_first_iterations() if world is not None else 0
+    # phase 1 (with a world): pose and limits only, see IKConfig.pose_first_fraction
+    fun1 = (lambda q: _ik_cost(q, robot, None, goals, retract, cfg)) if n_first else fun  # noqa: E731
+    lbfgs = lambda f, s, n: lbfgs_minimize(f, s, config=dataclasses.replace(cfg.lbfgs, max_iterations=n),  # noqa: E731
+                                           lower=robot.lower, upper=robot.upper).x
+    polish = jax.vmap(lambda q, gi: refine_pose(robot, q, goals[gi], cfg.refine_iterations,  # noqa: E731
+                                                cfg.refine_damping))
     if cfg.particle is not None and cfg.particle.iterations > 0:
         keys = jax.random.split(k_particle, cfg.num_seeds)
-        warm = jax.vmap(lambda s, k: particle_minimize(fun, s, k, config=cfg.particle, lower=robot.lower,
+        warm = jax.vmap(lambda s, k: particle_minimize(fun1, s, k, config=cfg.particle, lower=robot.lower,
                                                        upper=robot.upper))(seeds, keys)
         seeds = warm.x
-    res = jax.vmap(lambda s: lbfgs_minimize(fun, s, config=cfg.lbfgs, lower=robot.lower,
-                                            upper=robot.upper))(seeds)
-    q_all = jnp.where(jnp.isfinite(res.x), res.x, seeds)
+    if n_first:
+        first = jax.vmap(lambda s: lbfgs(fun1, s, n_first))(seeds)
+        first = jnp.where(jnp.isfinite(first), first, seeds)
+        if cfg.refine_iterations:  # to the nearest goal of a goal set
+            _, pe1, re1, _ = jax.vmap(lambda q: _goal_terms(robot, q, goals, cfg))(first)
+            first = polish(first, jnp.argmin(scaled_pose_error(pe1, re1, cfg), -1))
+        seeds = jnp.where(jnp.all(jnp.isfinite(first), -1, keepdims=True), first, seeds)
+    x = jax.vmap(lambda s: lbfgs(fun, s, cfg.lbfgs.max_iterations - n_first))(seeds)
+    q_all = jnp.where(jnp.isfinite(x), x, seeds)
     evaluate = jax.vmap(lambda q: _evaluate(robot, world, q, goals, cfg))
     ok, pe, re, g, status = evaluate(q_all)
     if cfg.refine_iterations:
         # polish each seed towards the goal it is nearest; keep the polish unless it loses a
         # success (a step into collision) or, for a failed seed, raises the pose error
-        q_ref = jax.vmap(lambda q, gi: refine_pose(robot, q, goals[gi], cfg.refine_iterations,
-                                                   cfg.refine_damping))(q_all, g)
+        q_ref = polish(q_all, g)
         out = evaluate(q_ref)
         keep = out[0] | (~ok & (scaled_pose_error(out[1], out[2], cfg) <= scaled_pose_error(pe, re, cfg)))
         q_all = jnp.where(keep[:, None], q_ref, q_all)
