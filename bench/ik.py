@@ -4,6 +4,7 @@ figures (RTX 4090) are quoted as references only.
 
     python -m bench.ik            # GPU sizes
     python -m bench.ik --quick    # CPU smoke run
+    python -m bench.ik --mbm 1    # collision-free IK on the 700 MotionBenchMaker goals (ik_mbm.md)
 """
 
 from __future__ import annotations
@@ -29,8 +30,13 @@ def main(argv=None):
     ap.add_argument("--sizes", default=None, help="comma-separated batch sizes (default 1,10,100,1000,2000)")
     ap.add_argument("--no-world", action="store_true", help="only the rows without a world")
     ap.add_argument("--name", default=None, help="result name (default ik; ik_cpu on a CPU)")
+    ap.add_argument("--mbm", type=int, default=0, metavar="K",
+                    help="instead: collision-free IK on every K-th MotionBenchMaker goal, each in its own world")
+    ap.add_argument("--repeat", type=int, default=5, help="--mbm: timed calls")
     args = ap.parse_args(argv)
     robot = jm.load_robot("franka_panda")
+    if args.mbm:
+        return _mbm(robot, args)
     sizes = [1, 10] if args.quick else ([1, 10, 100] if args.cpu else [1, 10, 100, 1000, 2000])
     if args.sizes:
         sizes = [int(v) for v in args.sizes.split(",")]
@@ -107,6 +113,56 @@ def _pinocchio_rows(robot, n, rows):
     pct = lambda a, p: float(np.percentile(a, p)) if a.size else float("nan")  # noqa: E731
     rows.append([f"pinocchio DLS IK, CPU, 1 problem/call (none, {n} problems)", 1, t * 1e3, 1 / t, 100 * ok.mean(),
                  pct(pe, 50), pct(pe, 98), pct(re, 50), pct(re, 98)])
+
+
+MBM_HEADER = ["config", "problems", "ms/batch", "success %", "bookshelf_small", "bookshelf_tall", "bookshelf_thin",
+              "box", "cage", "table_pick", "table_under_pick", "pos err p98 mm", "rot err p98 rad"]
+
+
+def _mbm(robot, args):
+    """Collision-free IK on MotionBenchMaker goals (FK of each problem's goal joints, panda_hand), every
+    problem in its own world, all in one vmapped call; the default IKConfig and the one without the
+    pose-first phase. The goal joints themselves are a collision-free solution of every valid problem."""
+    import jax.numpy as jnp
+
+    import jaxmotion as jm
+    from bench._common import device_name
+    from bench.motion_gen import capacity_for, load_dataset
+    from jaxmotion.world.world import World, stack_worlds
+
+    problems, allp = load_dataset("mbm", None, cage_fix=True)
+    problems = problems[::args.mbm]
+    cap = capacity_for(allp)
+    worlds = stack_worlds([World.from_obstacles(p["obstacles"], cap) for p in problems])
+    goal_q = jnp.asarray(np.array([p["goal"] for p in problems], np.float32))
+    goals = jax.jit(lambda q: jm.forward_kinematics(robot, q).tool_poses[:, 0])(goal_q)
+    scenes = [p["scene"] for p in problems]
+    keys = jax.random.split(jax.random.PRNGKey(args.mbm), len(problems))
+    name = args.name or ("ik_mbm_cpu" if jax.default_backend() == "cpu" else "ik_mbm")
+    title = "Collision-free IK on MotionBenchMaker goals: Franka panda_hand, one world per problem"
+    notes = (f"Every {args.mbm}-th of the 700 MotionBenchMaker problems (cage Cube1 shrunk 4 cm per edge, as in "
+             f"bench/motion_gen.py), goal = FK of its goal joints; one WorldCapacity for all ({cap}); "
+             "`jax.vmap` of `solve_ik` over (world, goal, key), one call for all problems, the median of "
+             f"{args.repeat} warm calls on {device_name()}. Success: 5 mm / 0.05 rad, within limits, self- and "
+             "world-collision-free under the sphere model (the goal joints are a solution of every problem "
+             "valid under it). Scene columns: success % per scene. Errors over successes.")
+    rows = LiveRows(name, title, MBM_HEADER, notes)
+    base = jm.IKConfig()
+    for label, cfg in [(f"default (pose_first_fraction={base.pose_first_fraction})", base),
+                       ("pose_first_fraction=0 (collision costs from the start)",
+                        dataclasses.replace(base, pose_first_fraction=0.0))]:
+        fn = jax.jit(jax.vmap(lambda w, g, k: jm.solve_ik(robot, g, w, cfg, key=k)))
+        t = time_fn(fn, worlds, goals, keys, warmup=1, repeat=args.repeat, min_time=0.0)["median"]
+        res = fn(worlds, goals, keys)
+        ok = np.asarray(res.success)
+        per = [100 * ok[m].mean() if m.any() else "-" for m in (np.array(scenes) == sc for sc in MBM_HEADER[4:11])]
+        pe = np.asarray(res.position_error)[ok] * 1e3
+        re = np.asarray(res.rotation_error)[ok]
+        rows.append([label, len(problems), t * 1e3, 100 * ok.mean()] + per +
+                    [float(np.percentile(pe, 98)) if pe.size else float("nan"),
+                     float(np.percentile(re, 98)) if re.size else float("nan")])
+    write_table(name, title, MBM_HEADER, rows, notes=notes)
+    return 0
 
 
 if __name__ == "__main__":
