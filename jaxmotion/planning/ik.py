@@ -5,10 +5,10 @@ batched L-BFGS on the log-cosh pose cost + joint-limit cost (+ retract regularis
 world collision), then a few Levenberg-Marquardt steps per seed on the pose residual alone
 (`refine_pose`; kept only where they do not cost a success). With a world, the warm start and the
 first part of L-BFGS leave the collision costs out, and a polish follows them
-(`IKConfig.pose_first_fraction`): the seeds reach the goal pose first, then get pushed clear. The best seed is picked by the seed
-paper's rule, pose error then distance: among successful seeds the one closest to the retract (or
-current) configuration, those within `precise_position` / `precise_rotation` of the goal first;
-otherwise the smallest pose error.
+(`IKConfig.pose_first_fraction`): the seeds reach the goal pose first, then get pushed clear.
+The best seed is picked by the seed paper's rule, pose error then distance: among successful seeds
+the one closest to the retract (or current) configuration, those within `precise_position` /
+`precise_rotation` of the goal first; otherwise the smallest pose error.
 """
 
 from __future__ import annotations
@@ -69,9 +69,9 @@ class IKConfig:
     # the pose and limit costs only, then the seeds are polished (refine_iterations) and the rest of
     # the iterations run on the full cost. The collision cost's gradient (up to 50 per sphere) dwarfs
     # the log-cosh pose gradient (~|error|), so seeds started away from the goal stall at obstacles
-    # mm to cm short of it; started at the goal pose they only need pushing clear of contact. On 100
-    # MotionBenchMaker pose goals (CPU, 3 keys) 0.5 solved 96/99/99 against 95/93/95 with 0, and 15/18/16
-    # against 13/16/14 of the 20 goals that failed IK in all 3 attempts on the H100 run of 53fec85
+    # mm to cm short of it; started at the goal pose they only need pushing clear of contact.
+    # bench/results/ik_mbm_cpu.md (every 7th MotionBenchMaker goal): 100% against 97% with 0, in half
+    # the time (phase 1 has no collision terms)
     pose_first_fraction: float = 0.5
     # among successful seeds, those this close to the goal (m, rad) are preferred (then by distance
     # to the retract configuration): the pose error comes first, a seed stuck at a joint limit 1 mm
