@@ -12,8 +12,8 @@ self-collision, and world collision on the interpolated trajectory that is retur
 between-sample check needs; position limits there too) or, with interp_steps = 0, swept world
 collision on the waypoints with the speed metric. All seeds are optimised in parallel (optional
 particle warm start + L-BFGS). Time discretisation: optimise at a large dt, retime to the limits
-on the interpolant (times `finetune_dt_scale`), re-optimise at the new dt, retime exactly on the
-interpolated trajectory, interpolate to the output dt.
+on the interpolant (times `finetune_dt_scale`), re-optimise at the new dt (`stages` - 1 times),
+retime exactly on the interpolated trajectory, interpolate to the output dt.
 """
 
 from __future__ import annotations
@@ -73,11 +73,14 @@ class TrajOptConfig:
     lbfgs: LBFGSConfig = LBFGSConfig(max_iterations=60, fixed_iterations=True, history=6,
                                      gradient_tol=1e-9, cost_delta_tol=0.0,
                                      line_search_scales=(0.01, 0.1, 0.3, 0.6, 1.0), step_clamp=0.2)
-    stages: int = 2  # optimise at initial_dt, then re-optimise at the retimed dt
+    stages: int = 3  # optimise at initial_dt, then re-optimise at the retimed dt (twice)
     # the retimed dt is scaled by this before the next stage (cuRobo's finetune_dt_scale): below 1 the
     # next stage starts past the limits and its bound costs reshape the trajectory into a faster one
-    # (the final retime restores the limits exactly); 1: re-optimise at the limit-tight dt
-    finetune_dt_scale: float = 1.0
+    # (the final retime restores the limits exactly); 1: re-optimise at the limit-tight dt.
+    # 3 stages at 0.8 (not 2 at 1.0): motion time -20% at the same success in two CPU runs of
+    # bench/results/trajopt_timing_cpu_stages.md (joint and pose goals); 2 stages at 0.8 lost a problem
+    # in the pose run, 0.7 lost two. The third stage costs a third more trajopt iterations
+    finetune_dt_scale: float = 0.8
     # how a seed's knots advance along its path (`trajectory.hold_ends`, `timing_profile`): "trapezoid"
     # (half-cosine speed ramps, 1.25x the mean speed at the peak), "minimum_jerk" (rest-to-rest quintic,
     # 1.875x) or "linear" (constant speed with a stop at each end)
