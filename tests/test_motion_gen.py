@@ -30,7 +30,10 @@ CFG = jm.PlanConfig(ik=jm.IKConfig(num_seeds=8, lbfgs=jm.LBFGSConfig(max_iterati
                                                                     step_clamp=0.3)),
                     trajopt=jm.TrajOptConfig(horizon=24, sweep_steps=1, lbfgs=jm.LBFGSConfig(
                         max_iterations=30, fixed_iterations=True, history=6, gradient_tol=1e-9, cost_delta_tol=0.0,
-                        line_search_scales=(0.01, 0.1, 0.3, 0.6, 1.0), step_clamp=0.2)),
+                        line_search_scales=(0.01, 0.1, 0.3, 0.6, 1.0), step_clamp=0.2),
+                        # two dt stages at finetune 1.0, not the default three at 0.8: the third stage took
+                        # the 2-core suite from 14.4 to 19.2 min; the stage loop is the same code either way
+                        stages=2, finetune_dt_scale=1.0),
                     max_attempts=2, num_goal_seeds=2, graph_seeds_after=-1)
 # geometric-planner seeds from the first attempt on, a small planner (as tests/test_graph.py's Franka case)
 GRAPH_CFG = jm.PlanConfig(ik=CFG.ik, trajopt=CFG.trajopt, max_attempts=1, num_goal_seeds=1, num_via_seeds=0,
