@@ -124,7 +124,7 @@ def plan_config(name: str):
         return jm.PlanConfig(graph_seeds_after=-1), "PlanConfig(graph_seeds_after=-1): no geometric-planner seeds"
     if name == "graph0":
         return jm.PlanConfig(graph_seeds_after=0), "PlanConfig(graph_seeds_after=0): geometric-planner seeds in every attempt"
-    if name == "cpu":  # the small configuration of tests/test_motion_gen.py
+    if name == "cpu":  # tests/test_motion_gen.py's small configuration, but the default trajopt stages
         lb = jm.LBFGSConfig
         cfg = jm.PlanConfig(
             ik=jm.IKConfig(num_seeds=8, lbfgs=lb(max_iterations=60, fixed_iterations=True, history=6, gradient_tol=1e-10,
@@ -135,7 +135,8 @@ def plan_config(name: str):
             max_attempts=2, num_goal_seeds=2, graph_seeds_after=-1)
         return cfg, ("CPU-sized PlanConfig (tests/test_motion_gen.py's: 8 IK seeds x 60 L-BFGS iterations, "
                      "horizon 24, 30 trajopt iterations, world cost on the default 3 interpolated samples per segment, "
-                     "2 goal seeds, 2 attempts, no geometric-planner seeds)")
+                     f"2 goal seeds, 2 attempts, no geometric-planner seeds; {cfg.trajopt.stages} trajopt dt stages at "
+                     f"finetune_dt_scale {cfg.trajopt.finetune_dt_scale}, where the tests keep 2 at 1.0)")
     if name == "wide":  # more trajopt seeds per attempt, geometric-planner seeds from the second attempt
         cfg = jm.PlanConfig(num_goal_seeds=8, num_via_seeds=2, graph_seeds_after=1)
         return cfg, ("wide PlanConfig(num_goal_seeds=8, num_via_seeds=2, graph_seeds_after=1): 10 trajopt seeds, "

@@ -237,11 +237,10 @@ def _solve_one(robot: Robot, world: Optional[World], goals, key, seed_q, retract
         seeds = warm.x
     if n_first:
         first = jax.vmap(lambda s: lbfgs(fun1, s, n_first))(seeds)
-        first = jnp.where(jnp.isfinite(first), first, seeds)
-        if cfg.refine_iterations:  # to the nearest goal of a goal set
-            _, pe1, re1, _ = jax.vmap(lambda q: _goal_terms(robot, q, goals, cfg))(first)
-            first = polish(first, jnp.argmin(scaled_pose_error(pe1, re1, cfg), -1))
-        seeds = jnp.where(jnp.all(jnp.isfinite(first), -1, keepdims=True), first, seeds)
+        seeds = jnp.where(jnp.isfinite(first), first, seeds)
+        if cfg.refine_iterations:  # towards each seed's nearest goal (refine_pose drops non-finite steps)
+            _, pe1, re1, _ = jax.vmap(lambda q: _goal_terms(robot, q, goals, cfg))(seeds)
+            seeds = polish(seeds, jnp.argmin(scaled_pose_error(pe1, re1, cfg), -1))
     x = jax.vmap(lambda s: lbfgs(fun, s, cfg.lbfgs.max_iterations - n_first))(seeds)
     q_all = jnp.where(jnp.isfinite(x), x, seeds)
     evaluate = jax.vmap(lambda q: _evaluate(robot, world, q, goals, cfg))
