@@ -81,8 +81,9 @@ def main(argv=None) -> int:
         stage = jax.jit(jax.vmap(
             lambda w, s, x, d, g, q, k, i: to.trajopt_stage(robot, w, s, x, d, g, q, k, i, tc, False),
             in_axes=(0, 0, 0, 0, 0, 0, 0, None)))
-        tr1, dt1 = stage(worlds, starts, seeds, dt0, gp, targets[:, 0], keys, jnp.int32(0))
-        finish = jax.jit(jax.vmap(lambda w, x, d, g, q: to.finish_trajectories(robot, w, x, d, g, q, tc, False)))
+        tr1, dt1, opt1 = stage(worlds, starts, seeds, dt0, gp, targets[:, 0], keys, jnp.int32(0))
+        finish = jax.jit(jax.vmap(lambda w, x, d, x0, d0, g, q: to.finish_stages(robot, w, x, d, x0, d0, g, q, tc,
+                                                                                 False)))
 
         def row(name, sec, evals=None):
             rows.append([B, name, sec["median"] * 1e3, sec["median"] * 1e3 / B, evals if evals else "-"])
@@ -93,7 +94,7 @@ def main(argv=None) -> int:
                                        repeat=5, min_time=0.0))
         row("trajopt stage 2", time_fn(stage, worlds, starts, tr1, dt1, gp, targets[:, 0], keys, jnp.int32(1),
                                        repeat=5, min_time=0.0))
-        row("finish (retime, check, interpolate)", time_fn(finish, worlds, tr1, dt1, gp, targets[:, 0],
+        row("finish (retime, check, interpolate)", time_fn(finish, worlds, opt1, dt0, seeds, dt0, gp, targets[:, 0],
                                                             repeat=5, min_time=0.0))
 
         # the cost's terms, with gradients, for all B x N seeds

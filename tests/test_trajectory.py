@@ -148,6 +148,26 @@ def test_sample_segments_is_the_returned_interpolant():
     np.testing.assert_allclose(np.asarray(qs), np.asarray(q), atol=1e-5)
 
 
+
+def test_segment_end_jerks_are_the_interpolants_left_limits():
+    """`segment_end_jerks` (bounded by trajopt's cost): each segment's jerk as it reaches its end knot,
+    the finite difference of the returned interpolant's acceleration just before every knot, where
+    the samples of `sample_segments` (right limits) differ from it."""
+    from jaxmotion.planning.trajectory import sample_segments, segment_end_jerks
+
+    h = hold_ends(_smooth_path(T=12, seed=3))
+    dt, k = 0.2, 400
+    T = h.shape[0]
+    ends = np.asarray(jax.jit(segment_end_jerks)(h, dt))
+    assert ends.shape == (T - 1, h.shape[1])
+    qdd = np.asarray(jax.jit(interpolate, static_argnums=(2, 3))(h, dt, dt / k, (T - 1) * k + 1)[2], np.float64)
+    i = np.arange(1, T) * k  # sample index of knot j + 1; the two samples before it lie in segment j
+    fd = (qdd[i - 1] - qdd[i - 2]) / (dt / k)  # at 1.5 / k of a segment before its end
+    scale = np.abs(ends).max()
+    np.testing.assert_allclose(fd, ends, atol=0.03 * scale)
+    right = np.asarray(sample_segments(h, dt, 3, derivatives=True)[3])[3::3]  # jerk at knots 1.., from the right
+    assert np.abs(right - ends).max() > 0.3 * scale  # the jump the samples miss
+
 # A two-joint arm (turn about z, then reach along the arm) with one sphere at the tip, and a thin post
 # on the tip's arc between two coarse waypoints: small enough to trace fast on a CPU.
 SLIDER_URDF = """<?xml version="1.0"?>
@@ -209,6 +229,23 @@ def test_trajopt_cost_sees_the_interpolated_trajectory(post_problem):
     assert bool(free) and bool(within)
 
 
+def test_final_choice_falls_back_to_the_previous_stage(post_problem):
+    """`finish_stages`: where the last stage's trajectory collides (the straight swing through the post)
+    and the previous stage's is free, the free one is returned, whichever of the two is listed first;
+    seed_index stays a seed's."""
+    from jaxmotion.planning.trajopt import finish_stages
+
+    robot, world, run = post_problem
+    cfg, free = run()
+    _, hits = run(interp_steps=0)
+    assert bool(free.success) and not bool(hits.collision_free)
+    fn = jax.jit(lambda a, da, b, db: finish_stages(robot, world, a[None], da[None], b[None], db[None],
+                                                    jnp.zeros((1, 1, 7)), jnp.array([1.2, 0.2]), cfg, True))
+    for out in (fn(hits.coarse, hits.dt, free.coarse, free.dt), fn(free.coarse, free.dt, hits.coarse, hits.dt)):
+        assert bool(out.success) and int(out.seed_index) == 0
+        np.testing.assert_allclose(np.asarray(out.coarse), np.asarray(free.coarse), atol=1e-6)
+
+
 def test_pose_goal_end_held_at_its_ik_solution(tmp_path):
     """A pose goal whose configuration sits 5 mm from an obstacle (inside the 2.5 cm activation
     distance): with the seed's end free, the collision term pushes the tip off the goal (the
@@ -231,7 +268,8 @@ def test_pose_goal_end_held_at_its_ik_solution(tmp_path):
                            cost_delta_tol=0.0, line_search_scales=(0.01, 0.1, 0.3, 0.6, 1.0), step_clamp=0.2)
     out = {}
     for hold in (False, True):
-        cfg = jm.TrajOptConfig(horizon=10, lbfgs=lbfgs, stages=1, max_output_steps=120, hold_pose_goal_end=hold)
+        # two stages: with one, the seed itself (which ends on the goal and here is free) is the fallback
+        cfg = jm.TrajOptConfig(horizon=10, lbfgs=lbfgs, stages=2, max_output_steps=120, hold_pose_goal_end=hold)
         fn = jax.jit(lambda w: optimize_trajectory(robot, w, start, linear_seed(start, goal, cfg.horizon)[None],
                                                    tip[None], goal, jax.random.PRNGKey(0), cfg, False))
         out[hold] = fn(world)
@@ -253,7 +291,7 @@ def test_finetune_dt_scale_scales_the_next_stage_dt(post_problem):
     dts = {}
     for scale in (1.0, 0.5):
         cfg = jm.TrajOptConfig(horizon=10, lbfgs=lbfgs, finetune_dt_scale=scale)
-        _, dt = trajopt_stage(robot, None, start, traj, jnp.array([0.15]), jnp.zeros((1, 1, 7)), goal,
+        _, dt, _ = trajopt_stage(robot, None, start, traj, jnp.array([0.15]), jnp.zeros((1, 1, 7)), goal,
                               jax.random.PRNGKey(0), 0, cfg, True)
         dts[scale] = float(dt[0])
     assert dts[1.0] > 4 * 0.01  # well above min_dt: not clipped

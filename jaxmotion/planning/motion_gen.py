@@ -20,7 +20,7 @@ from jaxmotion.costs.collision import self_collision_distance, sphere_world_dist
 from jaxmotion.planning.graph import collision_free_fn, path_seeds
 from jaxmotion.planning.graph_core import GraphPlannerConfig, plan_path_core
 from jaxmotion.planning.ik import IKConfig, _solve_one
-from jaxmotion.planning.trajopt import (TrajOptConfig, TrajOptResult, check_horizon, finish_trajectories,
+from jaxmotion.planning.trajopt import (TrajOptConfig, TrajOptResult, check_horizon, finish_stages,
                                        linear_seed, optimize_trajectory, prepare_seeds, trajopt_stage, via_seed)
 from jaxmotion.robot.kinematics import forward_kinematics
 from jaxmotion.robot.model import Robot
@@ -394,7 +394,7 @@ _t_seeds = jax.jit(lambda robot, world, start, targets, target_ok, attempt, k_gr
 _t_graph_ok = jax.jit(lambda robot, world, start, targets, target_ok, attempt, k_graph, cfg: _seeds(
     robot, world, start, targets, target_ok, attempt, k_graph, cfg)[1], static_argnames=("cfg",))
 _t_stage = jax.jit(trajopt_stage, static_argnames=("cfg", "joint_goal"))
-_t_finish = jax.jit(finish_trajectories, static_argnames=("cfg", "joint_goal"))
+_t_finish = jax.jit(finish_stages, static_argnames=("cfg", "joint_goal"))
 _t_make = jax.jit(_make_plan, static_argnames=("cfg",))
 _t_keys = jax.jit(lambda k, i: _attempt_keys(jax.random.fold_in(k, i)))
 
@@ -434,13 +434,14 @@ def _plan_staged(robot, world, start, goal_pose, goal_q, key, cfg: PlanConfig, j
             graph_ok = (_t_graph_ok(robot, world, start_c, targets, target_ok, attempt, k_graph, cfg=cfg)
                         if cfg.graph_seeds_after >= 0 else jnp.asarray(False))
             dts = jnp.full((traj.shape[0],), tc.initial_dt, traj.dtype)
-            dt1 = dts
+            last, last_dt = traj, dts
             for s in range(tc.stages):
-                dt1 = dts
-                (traj, dts), dt = _timed(_t_stage, robot, world, start_c, traj, dts, goal_pose, targets[0], k_traj,
-                                         jnp.int32(s), cfg=tc, joint_goal=joint_goal)
+                prev, prev_dt, last_dt = last, last_dt, dts
+                (traj, dts, last), dt = _timed(_t_stage, robot, world, start_c, traj, dts, goal_pose, targets[0],
+                                               k_traj, jnp.int32(s), cfg=tc, joint_goal=joint_goal)
                 add(f"trajopt_stage{s + 1}", dt)
-            res, dt = _timed(_t_finish, robot, world, traj, dt1, goal_pose, targets[0], cfg=tc, joint_goal=joint_goal)
+            res, dt = _timed(_t_finish, robot, world, last, last_dt, prev, prev_dt, goal_pose, targets[0], cfg=tc,
+                             joint_goal=joint_goal)
             add("finish", dt)
             source = jnp.asarray(_seed_layout(cfg), jnp.int32)[res.seed_index]
             out, n = (res, ik_ok, targets[0], source, graph_ok), i + 1

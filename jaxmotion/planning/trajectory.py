@@ -192,6 +192,16 @@ def sample_segments(q, dt, steps: int, derivatives: bool = False):
     return pos, flat(vel, zero), flat(acc, zero), flat(jerk, zero)
 
 
+def segment_end_jerks(q, dt):
+    """Jerk of each segment of the interpolant of `interpolate` at its end, the left limit at knots
+    1..T-1: (T-1, dof). The jerk is discontinuous at knots, and `sample_segments`' samples (t = (k + j /
+    steps) dt, j < steps) see only the right limits, so a cost on them misses where a moving segment
+    brakes into a held knot: that spike set the final retime of most optimised MotionBenchMaker plans."""
+    kv, ka = _knot_derivatives(q, dt)
+    c = _quintic_coeffs(q[:-1], kv[:-1], ka[:-1], q[1:], kv[1:], ka[1:], dt)
+    return _quintic_eval(c, dt)[3]
+
+
 def _sample_quintic(q, v, a, dt, out_dt, n_out: int):
     """The quintic Hermite through knots (q, v, a) at `dt`, sampled at `out_dt` (see `interpolate`)."""
     T = q.shape[0]

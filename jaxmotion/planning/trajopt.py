@@ -30,7 +30,8 @@ from jaxmotion.costs.collision import self_collision_distance, sphere_world_dist
 from jaxmotion.costs.pose import bound_cost, pose_cost_rt, pose_errors_rt
 from jaxmotion.optim import LBFGSConfig, ParticleConfig, lbfgs_minimize, particle_minimize
 from jaxmotion.planning.trajectory import (HOLD, SEED_TIMINGS, held, hold_ends, interpolate, interpolated_limit_ratio,
-                                          respace, sample_segments, stencil_derivatives)
+                                          respace, sample_segments, segment_end_jerks,
+                                          stencil_derivatives)
 from jaxmotion.planning.ik import goal_frames, scaled_pose_error
 from jaxmotion.robot.kinematics import tool_frames_and_spheres
 from jaxmotion.robot.model import Robot
@@ -153,7 +154,7 @@ def _assemble(x, start, goal_q, joint_goal: bool):
 
 
 def trajectory_cost(x, dt, robot: Robot, world: Optional[World], start, goal_pose, goal_q,
-                    cfg: TrajOptConfig, joint_goal: bool, interp_bounds=1.0):
+                    cfg: TrajOptConfig, joint_goal: bool, interp_bounds=1.0, end_jerk_bounds=1.0):
     """Cost of one seed x (T, dof) at timestep dt.
 
     With `cfg.interp_steps = m > 0` the world-collision and position-limit terms also see the
@@ -192,8 +193,14 @@ def trajectory_cost(x, dt, robot: Robot, world: Optional[World], start, goal_pos
         # (zero velocity there, not the stencil's), the last segment brakes hard; that spike set the
         # final retime of MotionBenchMaker plans at 3x the stencil's acceleration. Weighted by
         # `interp_bounds` (trajopt_stage: 1 from stage `interp_bounds_from_stage` on, else 0)
-        lim_s = bound_cost(accs / am, -1.0, 1.0) + bound_cost(jerks / jm, -1.0, 1.0)
-        cost += interp_bounds * cfg.bound_weight / m * jnp.sum(lim_s)
+        lim_s = jnp.sum(bound_cost(accs / am, -1.0, 1.0) + bound_cost(jerks / jm, -1.0, 1.0))
+        # the samples hold each segment's jerk from the right; its left limit at the segment's end is
+        # bounded too, weighted by `end_jerk_bounds` (trajopt_stage: from the second stage on, where dt
+        # is near the limits; in the first, at an arbitrary dt, the spike into the held end only says
+        # how long the motion must be, which the retime sets). Unseen, that braking set the final
+        # retime of 12 of 14 CPU-config MotionBenchMaker plans, at about twice the largest sampled jerk
+        lim_s += end_jerk_bounds * jnp.sum(bound_cost(segment_end_jerks(traj, dt) / jm, -1.0, 1.0))
+        cost += interp_bounds * cfg.bound_weight / m * lim_s
     cost += cfg.self_collision_weight * jnp.sum(self_cost(spheres, robot.self_collision_pairs,
                                                          robot.self_collision_buffer, cfg.collision_impl))
     if world is not None:
@@ -268,14 +275,15 @@ def interpolated_feasible(traj, dt, robot: Robot, world: Optional[World], cfg: T
 
 
 def _optimize_seeds(seeds, dts, robot, world, start, goal_pose, goal_q, cfg, joint_goal, lbfgs_cfg, key,
-                    interp_bounds=1.0):
+                    interp_bounds=1.0, end_jerk_bounds=1.0):
     def one(x0, dt, k):
         gq, jg = goal_q, joint_goal
         if cfg.hold_pose_goal_end and not joint_goal:
             # pose goal: hold the seed's end (an IK solution, exact and collision-free) instead of
             # letting the collision term push it off a goal that sits within the activation distance
             gq, jg = x0[-1], True
-        fun = lambda x: trajectory_cost(x, dt, robot, world, start, goal_pose, gq, cfg, jg, interp_bounds)  # noqa
+        fun = lambda x: trajectory_cost(x, dt, robot, world, start, goal_pose, gq, cfg, jg, interp_bounds,  # noqa
+                                        end_jerk_bounds)
         if cfg.particle is not None and cfg.particle.iterations > 0:
             x0 = particle_minimize(fun, x0, k, config=cfg.particle, lower=robot.lower, upper=robot.upper).x
         res = lbfgs_minimize(fun, x0, config=lbfgs_cfg, lower=robot.lower, upper=robot.upper)
@@ -301,10 +309,12 @@ def prepare_seeds(seeds, timing: str = "trapezoid"):
 def trajopt_stage(robot: Robot, world: Optional[World], start, traj, dt, goal_pose, goal_q, key, i,
                   cfg: TrajOptConfig, joint_goal: bool):
     """Stage i: optimise all seeds (N, T, dof) at their dts (N,), then retime each to its limits on its
-    interpolant, times `cfg.finetune_dt_scale`. Returns (optimised trajectories, new dts)."""
+    interpolant, times `cfg.finetune_dt_scale`. Returns (the next stage's trajectories: the optimised
+    ones, re-spaced before a next stage, new dts, the optimised trajectories as they are)."""
     vmax, amax, jmax = robot.velocity_limit, robot.acceleration_limit, robot.jerk_limit
-    traj = _optimize_seeds(traj, dt, robot, world, start, goal_pose, goal_q, cfg, joint_goal, cfg.lbfgs,
-                           jax.random.fold_in(key, i), jnp.where(i >= cfg.interp_bounds_from_stage, 1.0, 0.0))
+    traj = optimised = _optimize_seeds(traj, dt, robot, world, start, goal_pose, goal_q, cfg, joint_goal, cfg.lbfgs,
+                                       jax.random.fold_in(key, i), jnp.where(i >= cfg.interp_bounds_from_stage, 1.0, 0.0),
+                                       jnp.where(i >= 1, 1.0, 0.0))
     if cfg.respace_timing != "none" and cfg.stages > 1:
         spaced = jax.vmap(lambda x: respace(x, 1.0 / vmax, timing=cfg.respace_timing))(traj)
         traj = jnp.where(i < cfg.stages - 1, spaced, traj)
@@ -312,7 +322,18 @@ def trajopt_stage(robot: Robot, world: Optional[World], start, traj, dt, goal_po
     # which miss its braking into a held end
     ratio = jax.vmap(lambda x, d: interpolated_limit_ratio(x, d, cfg.output_dt, cfg.max_output_steps, vmax, amax,
                                                            jmax))(traj, dt)
-    return traj, jnp.clip(dt * ratio * cfg.finetune_dt_scale, cfg.min_dt, cfg.max_dt)
+    return traj, jnp.clip(dt * ratio * cfg.finetune_dt_scale, cfg.min_dt, cfg.max_dt), optimised
+
+
+def finish_stages(robot: Robot, world: Optional[World], last, last_dt, prev, prev_dt, goal_pose, goal_q,
+                  cfg: TrajOptConfig, joint_goal: bool) -> TrajOptResult:
+    """`finish_trajectories` over the last stage's optimised trajectories (N, T, dof) at the dts they
+    were optimised at (N,) and the previous stage's (with one stage: the seeds). Re-optimised at a dt
+    below its limits, a seed can end in collision where the slower trajectory it came from was free;
+    the final choice takes the fastest feasible of both. seed_index is the seed's, in [0, N)."""
+    res = finish_trajectories(robot, world, jnp.concatenate([last, prev]), jnp.concatenate([last_dt, prev_dt]),
+                              goal_pose, goal_q, cfg, joint_goal)
+    return res.replace(seed_index=res.seed_index % last.shape[0])
 
 
 def finish_trajectories(robot: Robot, world: Optional[World], traj2, dt1, goal_pose, goal_q,
@@ -367,12 +388,13 @@ def optimize_trajectory(robot: Robot, world: Optional[World], start, seeds, goal
     # the stages share one traced body (half the program to compile): optimise at the large dt,
     # retime each seed to its limits, then re-optimise at the new dt (jerk is in the cost)
     def stage(i, carry):
-        traj, dt, _ = carry
-        traj, new_dt = trajopt_stage(robot, world, start, traj, dt, goal_pose, goal_q, key, i, cfg, joint_goal)
-        return traj, new_dt, dt
+        traj, dt, last, last_dt, _, _ = carry
+        nxt, new_dt, optimised = trajopt_stage(robot, world, start, traj, dt, goal_pose, goal_q, key, i, cfg,
+                                               joint_goal)
+        return nxt, new_dt, optimised, dt, last, last_dt
 
-    traj2, _, dt1 = jax.lax.fori_loop(0, cfg.stages, stage, (seeds, dt0, dt0))
-    return finish_trajectories(robot, world, traj2, dt1, goal_pose, goal_q, cfg, joint_goal)
+    _, _, last, last_dt, prev, prev_dt = jax.lax.fori_loop(0, cfg.stages, stage, (seeds, dt0) * 3)
+    return finish_stages(robot, world, last, last_dt, prev, prev_dt, goal_pose, goal_q, cfg, joint_goal)
 
 
 def linear_seed(start, goal, T: int):
