@@ -149,6 +149,30 @@ def test_sample_segments_is_the_returned_interpolant():
 
 
 
+def test_trimmed_interpolation_drops_the_held_standstill():
+    """`interpolate(trim_rest=True)` (what trajopt returns): the same motion without the standstill on
+    the held knots, starting at the start and ending at the end, at rest; `moving_duration` is its
+    length. A trajectory without repeated ends is not trimmed."""
+    from jaxmotion.planning.trajectory import moving_duration, rest_knots
+
+    h = hold_ends(_smooth_path())
+    T, dt, k = h.shape[0], 0.1, 4
+    fn = jax.jit(interpolate, static_argnums=(2, 3, 4))
+    full = fn(h, dt, dt / k, (T - 1) * k + 1, False)
+    trim = fn(h, dt, dt / k, (T - 1) * k + 1, True)
+    assert tuple(int(x) for x in rest_knots(h)) == (HOLD, HOLD)
+    n = int(trim[4])
+    assert n == (T - 1 - 2 * HOLD) * k + 1 and int(full[4]) == (T - 1) * k + 1
+    np.testing.assert_allclose(float(moving_duration(h, dt)), (n - 1) * dt / k, rtol=1e-6)
+    for a, b in zip(full[:4], trim[:4]):
+        np.testing.assert_allclose(np.asarray(b)[:n], np.asarray(a)[HOLD * k:HOLD * k + n], atol=1e-4)
+    np.testing.assert_allclose(np.asarray(trim[0])[[0, n - 1]], np.asarray(h)[[0, -1]], atol=1e-6)
+    assert np.abs(np.asarray(trim[1])[[0, n - 1]]).max() < 1e-5
+    p = _smooth_path()
+    assert tuple(int(x) for x in rest_knots(p)) == (0, 0)
+    np.testing.assert_allclose(np.asarray(fn(p, dt, dt / k, 80, True)[0]), np.asarray(fn(p, dt, dt / k, 80, False)[0]))
+
+
 def test_segment_end_jerks_are_the_interpolants_left_limits():
     """`segment_end_jerks` (bounded by trajopt's cost): each segment's jerk as it reaches its end knot,
     the finite difference of the returned interpolant's acceleration just before every knot, where

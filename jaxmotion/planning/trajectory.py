@@ -157,7 +157,21 @@ def _knot_derivatives(q, dt):
     return jnp.where(rest, 0.0, v), jnp.where(rest, 0.0, a)
 
 
-def interpolate(q, dt, out_dt, n_out: int):
+def rest_knots(q, hold: int = HOLD):
+    """(lead, trail) () int32: how many knots after the first (before the last), up to `hold`, equal it
+    in every joint. The interpolant rests on those segments: a held trajectory of T knots moves
+    only during its middle T - 1 - lead - trail segments."""
+    same = lambda a, ref: jnp.sum(jnp.cumprod(jnp.all(a == ref, axis=-1).astype(jnp.int32)))  # noqa: E731
+    return same(q[1:hold + 1], q[0]), same(q[-hold - 1:-1][::-1], q[-1])
+
+
+def moving_duration(q, dt, hold: int = HOLD):
+    """Duration (s) of the interpolant of q (T, dof) at dt without the rests at its ends (`rest_knots`)."""
+    lead, trail = rest_knots(q, hold)
+    return (q.shape[0] - 1 - lead - trail) * dt
+
+
+def interpolate(q, dt, out_dt, n_out: int, trim_rest: bool = False):
     """Quintic-Hermite interpolation of a coarse trajectory to `n_out` samples at `out_dt`.
 
     Knot velocities / accelerations come from the stencils, forced to zero at both ends and at the
@@ -165,10 +179,13 @@ def interpolate(q, dt, out_dt, n_out: int):
     rest (position, velocity and acceleration continuous) and never passes its end points: a
     trajectory whose ends are held (`hold_ends` / `held`, as trajopt's are) rests there and then
     moves off without first stepping back. Samples past the end hold the final state.
+    `trim_rest`: the samples start and end where the motion does (`rest_knots`), not with the
+    standstill of the held knots (2 of trajopt's 31 segments at each end, an eighth of the motion time).
 
     Returns q, qd, qdd, qddd (n_out, dof) and the number of valid samples.
     """
-    return _sample_quintic(q, *_knot_derivatives(q, dt), dt, out_dt, n_out)
+    span = rest_knots(q) if trim_rest else (0, 0)
+    return _sample_quintic(q, *_knot_derivatives(q, dt), dt, out_dt, n_out, span)
 
 
 def sample_segments(q, dt, steps: int, derivatives: bool = False):
@@ -202,17 +219,17 @@ def segment_end_jerks(q, dt):
     return _quintic_eval(c, dt)[3]
 
 
-def _sample_quintic(q, v, a, dt, out_dt, n_out: int):
-    """The quintic Hermite through knots (q, v, a) at `dt`, sampled at `out_dt` (see `interpolate`)."""
+def _sample_quintic(q, v, a, dt, out_dt, n_out: int, span=(0, 0)):
+    """The quintic Hermite through knots (q, v, a) at `dt`, sampled at `out_dt` from knot span[0] to
+    knot T - 1 - span[1] (see `interpolate`)."""
     T = q.shape[0]
-    duration = (T - 1) * dt
-    t = jnp.arange(n_out, dtype=q.dtype) * out_dt
-    t = jnp.minimum(t, duration)
+    t0, t1 = span[0] * dt, (T - 1 - span[1]) * dt
+    t = jnp.minimum(t0 + jnp.arange(n_out, dtype=q.dtype) * out_dt, t1)
     seg = jnp.clip(jnp.floor(t / dt).astype(jnp.int32), 0, T - 2)
     tau = (t - seg * dt)[:, None]
     pos, vel, acc, jerk = _quintic_eval(
         _quintic_coeffs(q[seg], v[seg], a[seg], q[seg + 1], v[seg + 1], a[seg + 1], dt), tau)
-    n_valid = jnp.minimum(jnp.ceil(duration / out_dt - 1e-6).astype(jnp.int32) + 1, n_out)
+    n_valid = jnp.minimum(jnp.ceil((t1 - t0) / out_dt - 1e-6).astype(jnp.int32) + 1, n_out)
     done = (jnp.arange(n_out) >= n_valid - 1)[:, None]
     vel, acc, jerk = (jnp.where(done, 0.0, x) for x in (vel, acc, jerk))
     return pos, vel, acc, jerk, n_valid

@@ -30,7 +30,7 @@ from jaxmotion.costs.collision import self_collision_distance, sphere_world_dist
 from jaxmotion.costs.pose import bound_cost, pose_cost_rt, pose_errors_rt
 from jaxmotion.optim import LBFGSConfig, ParticleConfig, lbfgs_minimize, particle_minimize
 from jaxmotion.planning.trajectory import (HOLD, SEED_TIMINGS, held, hold_ends, interpolate, interpolated_limit_ratio,
-                                          respace, sample_segments, segment_end_jerks,
+                                          moving_duration, respace, sample_segments, segment_end_jerks,
                                           stencil_derivatives)
 from jaxmotion.planning.ik import goal_frames, scaled_pose_error
 from jaxmotion.robot.kinematics import tool_frames_and_spheres
@@ -271,7 +271,7 @@ def interpolated_feasible(traj, dt, robot: Robot, world: Optional[World], cfg: T
     """`samples_feasible` of the trajectory that `interpolate` returns for the waypoints traj (T, dof)
     at dt, not only of its waypoints: between them the quintic can cut through an obstacle the
     waypoints clear."""
-    return samples_feasible(interpolate(traj, dt, cfg.output_dt, cfg.max_output_steps)[0], robot, world)
+    return samples_feasible(interpolate(traj, dt, cfg.output_dt, cfg.max_output_steps, True)[0], robot, world)
 
 
 def _optimize_seeds(seeds, dts, robot, world, start, goal_pose, goal_q, cfg, joint_goal, lbfgs_cfg, key,
@@ -349,11 +349,10 @@ def finish_trajectories(robot: Robot, world: Optional[World], traj2, dt1, goal_p
         lambda x, dt: evaluate_trajectory(x, dt, robot, world, goal_pose, goal_q, cfg, joint_goal))(traj2, dt2)
     # every seed's interpolated positions (N, n_out, dof) are checked; only the chosen seed's
     # derivatives are needed (interpolated again below, so XLA drops them for the others)
-    q = jax.vmap(lambda x, dt: interpolate(x, dt, cfg.output_dt, n_out)[0])(traj2, dt2)
+    q = jax.vmap(lambda x, dt: interpolate(x, dt, cfg.output_dt, n_out, True)[0])(traj2, dt2)
     path_free, path_within = jax.vmap(lambda x: samples_feasible(x, robot, world))(q)
     free, within = free & path_free, within & path_within
-    T = cfg.horizon
-    motion_time = (T - 1) * dt2
+    motion_time = jax.vmap(moving_duration)(traj2, dt2)  # the held ends' standstill trimmed
     fits = motion_time <= (n_out - 1) * cfg.output_dt
     ok = reached & free & within & fits & jnp.isfinite(dt2)
     # the seed's blend of pose error, jerk and motion time, feasible seeds first
@@ -363,7 +362,7 @@ def finish_trajectories(robot: Robot, world: Optional[World], traj2, dt1, goal_p
     score = jnp.where(ok, score, 1e6 + err + 1e3 * (~free))
     score = jnp.where(jnp.isfinite(score), score, jnp.inf)
     best = jnp.argmin(score)
-    qb, qd, qdd, qddd, length = interpolate(traj2[best], dt2[best], cfg.output_dt, n_out)
+    qb, qd, qdd, qddd, length = interpolate(traj2[best], dt2[best], cfg.output_dt, n_out, True)
     return TrajOptResult(success=ok[best], q=qb, qd=qd, qdd=qdd, qddd=qddd,
                          length=length, dt=dt2[best], coarse=traj2[best],
                          motion_time=motion_time[best], position_error=pe[best], rotation_error=re[best],
