@@ -18,7 +18,7 @@ import jaxmotion as jm
 from jaxmotion import status as st
 from jaxmotion.planning.graph_core import GraphPlannerConfig
 from jaxmotion.planning.motion_gen import SEED_GRAPH, SEED_LINE, compile_count
-from jaxmotion.planning.trajectory import interpolated_limit_ratio
+from jaxmotion.planning.trajectory import HOLD, interpolated_limit_ratio
 from jaxmotion.world import read_scene
 
 # small sizes for a CPU suite (the benchmarks use the defaults): a world capacity that fits the bundled
@@ -95,10 +95,13 @@ def _check_feasible(robot, world, res, i, start, goal_pose=None, goal_q=None):
     use = float(_RATIO(coarse, cdt, cdt / k, (coarse.shape[0] - 1) * k + 1, robot.velocity_limit,
                        robot.acceleration_limit, robot.jerk_limit))
     assert 0.9 <= use <= 1.0 + 1e-3, use
-    # no jerk spike at the ends: the interpolation's at-rest ends match the optimiser's (held waypoints),
-    # so the first / last samples are not what limits the motion (they were at the jerk limit before)
-    j = np.max(np.abs(qddd) / jl, axis=1)
-    assert max(j[:3].max(), j[-3:].max()) <= 0.8, (j[:3], j[-3:])
+    # at rest at both ends, and the held knots' standstill is not part of the returned motion: it moves
+    # from the first sample on and lasts the coarse trajectory's moving segments
+    assert np.abs(qd[[0, -1]]).max() < 1e-4 and np.abs(qdd[[0, -1]]).max() < 1e-3
+    assert np.abs(q[1] - q[0]).max() > 1e-6
+    mt, out_dt = float(res.motion_time[i]), float(np.asarray(res.dt).reshape(-1)[0])
+    np.testing.assert_allclose(mt, (coarse.shape[0] - 1 - 2 * HOLD) * cdt, rtol=1e-5)
+    assert (n - 2) * out_dt < mt <= (n - 1) * out_dt + 1e-5
     assert np.all(q >= np.asarray(robot.lower) - 1e-5) and np.all(q <= np.asarray(robot.upper) + 1e-5)
     np.testing.assert_allclose(q[0], start, atol=1e-5)
     for end in (0, -1):
