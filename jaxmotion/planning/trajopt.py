@@ -13,7 +13,8 @@ between-sample check needs; position limits there too) or, with interp_steps = 0
 collision on the waypoints with the speed metric. All seeds are optimised in parallel (optional
 particle warm start + L-BFGS). Time discretisation: optimise at a large dt, retime to the limits
 on the interpolant (times `finetune_dt_scale`), re-optimise at the new dt (`stages` - 1 times),
-retime exactly on the interpolated trajectory, interpolate to the output dt.
+retime the last two stages' trajectories exactly on their interpolants, pick the best feasible one
+(`finish_stages`), interpolate it to the output dt without the held ends' standstill.
 """
 
 from __future__ import annotations
@@ -312,9 +313,9 @@ def trajopt_stage(robot: Robot, world: Optional[World], start, traj, dt, goal_po
     interpolant, times `cfg.finetune_dt_scale`. Returns (the next stage's trajectories: the optimised
     ones, re-spaced before a next stage, new dts, the optimised trajectories as they are)."""
     vmax, amax, jmax = robot.velocity_limit, robot.acceleration_limit, robot.jerk_limit
+    interp_bounds = jnp.where(i >= cfg.interp_bounds_from_stage, 1.0, 0.0)
     traj = optimised = _optimize_seeds(traj, dt, robot, world, start, goal_pose, goal_q, cfg, joint_goal, cfg.lbfgs,
-                                       jax.random.fold_in(key, i), jnp.where(i >= cfg.interp_bounds_from_stage, 1.0, 0.0),
-                                       jnp.where(i >= 1, 1.0, 0.0))
+                                       jax.random.fold_in(key, i), interp_bounds, jnp.where(i >= 1, 1.0, 0.0))
     if cfg.respace_timing != "none" and cfg.stages > 1:
         spaced = jax.vmap(lambda x: respace(x, 1.0 / vmax, timing=cfg.respace_timing))(traj)
         traj = jnp.where(i < cfg.stages - 1, spaced, traj)
