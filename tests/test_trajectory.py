@@ -148,7 +148,6 @@ def test_sample_segments_is_the_returned_interpolant():
     np.testing.assert_allclose(np.asarray(qs), np.asarray(q), atol=1e-5)
 
 
-
 def test_trimmed_interpolation_drops_the_held_standstill():
     """`interpolate(trim_rest=True)` (what trajopt returns): the same motion without the standstill on
     the held knots, starting at the start and ending at the end, at rest; `moving_duration` is its
@@ -191,6 +190,7 @@ def test_segment_end_jerks_are_the_interpolants_left_limits():
     np.testing.assert_allclose(fd, ends, atol=0.03 * scale)
     right = np.asarray(sample_segments(h, dt, 3, derivatives=True)[3])[3::3]  # jerk at knots 1.., from the right
     assert np.abs(right - ends).max() > 0.3 * scale  # the jump the samples miss
+
 
 # A two-joint arm (turn about z, then reach along the arm) with one sphere at the tip, and a thin post
 # on the tip's arc between two coarse waypoints: small enough to trace fast on a CPU.

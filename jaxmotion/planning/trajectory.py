@@ -157,6 +157,13 @@ def _knot_derivatives(q, dt):
     return jnp.where(rest, 0.0, v), jnp.where(rest, 0.0, a)
 
 
+def _segment_coeffs(q, dt):
+    """The interpolant's knot derivatives (`_knot_derivatives`) and the quintic coefficients of its
+    T - 1 segments, each (T-1, dof): (kv, ka, coeffs)."""
+    kv, ka = _knot_derivatives(q, dt)
+    return kv, ka, _quintic_coeffs(q[:-1], kv[:-1], ka[:-1], q[1:], kv[1:], ka[1:], dt)
+
+
 def rest_knots(q, hold: int = HOLD):
     """(lead, trail) () int32: how many knots after the first (before the last), up to `hold`, equal it
     in every joint. The interpolant rests on those segments: a held trajectory of T knots moves
@@ -197,8 +204,7 @@ def sample_segments(q, dt, steps: int, derivatives: bool = False):
     With `derivatives`, returns (positions, velocities, accelerations, jerks) at those samples (zero
     at the last knot, where the interpolant rests)."""
     T, dof = q.shape
-    kv, ka = _knot_derivatives(q, dt)
-    c = _quintic_coeffs(q[:-1], kv[:-1], ka[:-1], q[1:], kv[1:], ka[1:], dt)  # each (T-1, dof)
+    c = _segment_coeffs(q, dt)[2]
     tau = (jnp.arange(steps, dtype=q.dtype) * (dt / steps))[None, :, None]  # (1, steps, 1)
     pos, vel, acc, jerk = _quintic_eval([x[:, None, :] for x in c], tau)  # each (T-1, steps, dof)
     flat = lambda x, last: jnp.concatenate([x.reshape((T - 1) * steps, dof), last], axis=0)  # noqa: E731
@@ -214,9 +220,7 @@ def segment_end_jerks(q, dt):
     1..T-1: (T-1, dof). The jerk is discontinuous at knots, and `sample_segments`' samples (t = (k + j /
     steps) dt, j < steps) see only the right limits, so a cost on them misses where a moving segment
     brakes into a held knot: that spike set the final retime of most optimised MotionBenchMaker plans."""
-    kv, ka = _knot_derivatives(q, dt)
-    c = _quintic_coeffs(q[:-1], kv[:-1], ka[:-1], q[1:], kv[1:], ka[1:], dt)
-    return _quintic_eval(c, dt)[3]
+    return _quintic_eval(_segment_coeffs(q, dt)[2], dt)[3]
 
 
 def _sample_quintic(q, v, a, dt, out_dt, n_out: int, span=(0, 0)):
@@ -240,9 +244,8 @@ def interpolated_limit_ratio(q, dt, out_dt, n_out, vmax, amax, jmax):
     knots, acceleration and jerk at their exact maxima on every segment (jerk is quadratic per segment:
     its ends and vertex; acceleration is cubic: its ends and the jerk's roots), so that a trajectory
     retimed by this ratio meets the acceleration and jerk limits between samples too."""
-    kv, ka = _knot_derivatives(q, dt)
+    kv, ka, coeffs = _segment_coeffs(q, dt)
     v = _sample_quintic(q, kv, ka, dt, out_dt, n_out)[1]
-    coeffs = _quintic_coeffs(q[:-1], kv[:-1], ka[:-1], q[1:], kv[1:], ka[1:], dt)  # each (T-1, dof)
     _, _, c2, c3, c4, c5 = coeffs
     # jerk 6 c3 + 24 c4 t + 60 c5 t^2 on [0, dt]: ends and vertex
     safe = lambda x: jnp.where(jnp.abs(x) > 1e-30, x, 1e-30)  # noqa: E731
