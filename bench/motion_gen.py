@@ -84,8 +84,36 @@ def load_robometrics(path: str | Path = ROBOMETRICS) -> list[dict]:
     return out
 
 
-def load_dataset(dataset: str, limit: int | None, cage_fix: bool):
-    """(problems for this run, all problems of the data set) - the capacity covers all of them."""
+def select_problems(spec: str, n_all: int) -> list[int]:
+    """Data-set positions (0-based, as the results CSV's `problem` column of an all-problem run) from
+    "3,17,40-45", or from a results CSV: the valid problems it records as failed (any goal or mode)."""
+    if spec.endswith(".csv"):
+        with open(spec, newline="") as f:
+            rows = list(csv.DictReader(f))
+        if not rows or "problem" not in rows[0]:
+            raise SystemExit(f"--problems {spec}: not a motion_gen results CSV (no 'problem' column)")
+        col = "position" if "position" in rows[0] else "problem"  # older CSVs: all-problem runs, the same
+        out = sorted({int(r[col]) for r in rows if r["valid"] == "True" and r["success"] != "True"})
+    else:
+        out = []
+        for part in filter(None, spec.split(",")):
+            a, _, b = part.partition("-")
+            try:
+                out += list(range(int(a), int(b or a) + 1))
+            except ValueError:
+                raise SystemExit(f"--problems: {part!r} is not an index or a range a-b") from None
+        out = sorted(set(out))
+    bad = [i for i in out if not 0 <= i < n_all]
+    if bad:
+        raise SystemExit(f"--problems: {bad[:5]} outside the data set's 0..{n_all - 1}")
+    if not out:
+        raise SystemExit(f"--problems {spec}: selects no problem")
+    return out
+
+
+def load_dataset(dataset: str, limit: int | None, cage_fix: bool, only: str | None = None):
+    """(problems for this run, all problems of the data set) - the capacity covers all of them.
+    `only`: a --problems selection (applied instead of `limit`)."""
     from bench.graph import load_problems
 
     if dataset == "mbm":
@@ -94,6 +122,10 @@ def load_dataset(dataset: str, limit: int | None, cage_fix: bool):
         allp = load_robometrics()
     else:
         raise SystemExit(f"unknown dataset {dataset!r} (mbm, robometrics)")
+    for k, p in enumerate(allp):
+        p["position"] = k
+    if only is not None:
+        return [allp[i] for i in select_problems(only, len(allp))], allp
     if limit is None:
         return allp, allp
     seen: dict = {}
@@ -190,7 +222,8 @@ def plan_records(res, idx, problems, goal_mode, mode, times, valid, codes):
     for r, i in enumerate(idx):
         n = max(1, int(arr["length"][r]))
         q, qd, qdd, qddd = (traj[k][r, :n] for k in ("q", "qd", "qdd", "qddd"))
-        rec = dict(scene=problems[i]["scene"], index=int(problems[i]["index"]), problem=i, goal=goal_mode, mode=mode,
+        rec = dict(scene=problems[i]["scene"], index=int(problems[i]["index"]), problem=i,
+                   position=int(problems[i].get("position", i)), goal=goal_mode, mode=mode,
                    valid=bool(valid[i]), start_status=jm_status.name(int(codes[i, 0])),
                    goal_status=jm_status.name(int(codes[i, 1])), success=bool(arr["success"][r]),
                    status=jm_status.name(int(arr["status"][r])), plan_time=float(times[r]),
@@ -430,7 +463,7 @@ def make_plots(name, results_dir: Path, runs, ompl_times, scenes) -> list[Path]:
     return paths
 
 
-CSV_FIELDS = ["scene", "index", "problem", "goal", "mode", "valid", "start_status", "goal_status", "valid_mesh",
+CSV_FIELDS = ["scene", "index", "problem", "position", "goal", "mode", "valid", "start_status", "goal_status", "valid_mesh",
               "success", "status", "plan_time", "attempts", "length", "dt", "motion_time", "path_length", "max_jerk",
               "max_acc", "mean_vel", "position_error", "rotation_error", "joint_error", "validated", "false_success",
               "val_world_collision_free", "val_self_collision_free", "val_within_limits", "val_goal_reached",
@@ -446,6 +479,9 @@ def build_parser():
     ap.add_argument("--robot", default="franka_panda",
                     help="Panda robot config (a bundled name or a yml): its spheres plan; the validator checks its meshes")
     ap.add_argument("--limit", type=int, default=None, help="problems per scene (default: all)")
+    ap.add_argument("--problems", default=None,
+                    help="only these data-set positions (\"3,17,40-45\"), or the valid problems a results CSV "
+                         "records as failed (a path ending .csv); replaces --limit")
     ap.add_argument("--mode", default="both", choices=["latency", "batched", "both"])
     ap.add_argument("--goal", default="both", choices=["pose", "joint", "both"])
     ap.add_argument("--chunk", type=int, default=0,
@@ -506,7 +542,11 @@ def main(argv=None) -> int:
         Path(os.environ["OUT"]).mkdir(parents=True, exist_ok=True)
     cfg, cfg_label = plan_config(args.config or ("cpu" if args.quick else "default"))
     limit = 1 if args.quick and args.limit is None else args.limit
-    problems, allp = load_dataset(args.dataset, limit, cage_fix=not args.no_cage_fix)
+    if args.problems is not None:
+        limit = None
+    selection = (f"--problems {args.problems}" if args.problems is not None
+                 else "all" if limit is None else f"first {limit} per scene")
+    problems, allp = load_dataset(args.dataset, limit, cage_fix=not args.no_cage_fix, only=args.problems)
     if args.quick:
         problems = problems[:2]
     n = len(problems)
@@ -629,7 +669,8 @@ def main(argv=None) -> int:
 
     # ---- latency
     if "latency" in timing_modes:
-        keys = list(jax.random.split(jax.random.fold_in(key0, 7), n))
+        # one key per data-set position: a --problems rerun plans each problem with the full run's key
+        keys = [jax.random.fold_in(jax.random.fold_in(key0, 7), p.get("position", i)) for i, p in enumerate(problems)]
         dev_starts = [jnp.asarray(s) for s in starts]
         for goal_mode in goal_modes:
             label = f"latency {goal_mode}"
@@ -827,7 +868,7 @@ def main(argv=None) -> int:
     notes = (f"Measured on {where}. Franka Panda, robot config {args.robot!r} ({robot.n_spheres} spheres + "
              f"self-collision for planning), {n} "
              f"{'MotionBenchMaker' if args.dataset == 'mbm' else 'robometrics demo'} problems "
-             f"({'all' if limit is None else f'first {limit} per scene'}{', --quick' if args.quick else ''}); "
+             f"({selection}{', --quick' if args.quick else ''}); "
              f"{int(valid.sum())} valid under the sphere model (start and goal in limits and collision-free). "
              f"{'Cage Cube1 shrunk 4 cm per edge. ' if args.dataset == 'mbm' and not args.no_cage_fix else ''}"
              f"One WorldCapacity for all worlds: {cap}. Config: {cfg_label}. Pose goals: panda_hand pose "

@@ -47,6 +47,22 @@ def test_loaders_and_one_capacity():
     np.testing.assert_allclose(tool[:3], rm[0]["goal_pose"][:3], atol=2e-3)
 
 
+def test_problem_selection(tmp_path):
+    sel, allp = mg.load_dataset("mbm", 2, cage_fix=True, only="3,150-151,3")
+    assert [p["position"] for p in sel] == [3, 150, 151] and sel[1] is allp[150]
+    assert sel[1]["scene"] == "bookshelf_tall"  # 100 problems per scene, in file order
+    csv_path = tmp_path / "r.csv"  # failed valid problems of an earlier run; invalid and successful ones not
+    csv_path.write_text("scene,index,problem,position,valid,success\nbox,1,0,300,True,False\nbox,2,1,301,True,True\n"
+                        "box,3,2,302,False,False\nbox,1,0,300,True,False\n")
+    assert mg.select_problems(str(csv_path), 700) == [300]
+    old = tmp_path / "old.csv"  # CSVs from before the position column: all-problem runs, problem = position
+    old.write_text("scene,index,problem,valid,success\nbox,5,304,True,False\n")
+    assert mg.select_problems(str(old), 700) == [304]
+    for bad in ("700", "x", "4-b", ","):
+        with pytest.raises(SystemExit):
+            mg.select_problems(bad, 700)
+
+
 def test_trajectory_metrics():
     t = np.linspace(0, 1, 11)[:, None]
     q = np.hstack([t, 2 * t])  # straight line, length sqrt(5)
