@@ -352,11 +352,14 @@ class _Reader:
         return self.vals[k]
 
 
-def _walk(spec: _Spec, lanes: _Lanes, q, leaf, visit):
+def _walk(spec: _Spec, lanes: _Lanes, q, leaf, visit, only=None):
     """Unrolled FK: frames[i] = (R 3x3 nested lists, t 3 list); `visit(i, frames, axis)` after
-    each link (axis: the joint axis in the link frame, None for a fixed joint)."""
+    each link (axis: the joint axis in the link frame, None for a fixed joint). `only`: a set of
+    links closed under parents (None: all)."""
     frames = {}
     for i in range(spec.n_links):
+        if only is not None and i not in only:
+            continue
         p = spec.parent[i]
         if p < 0:
             R = [[1.0 if a == b else 0.0 for b in range(3)] for a in range(3)]

@@ -31,6 +31,7 @@ from jaxmotion.planning.sampling import sample_configurations
 from jaxmotion.robot.kinematics import fk_layout, frames_and_spheres_xla, tool_frames_and_spheres
 from jaxmotion.robot.model import Robot
 from jaxmotion.world.world import World
+from jaxmotion_kernels.pose_lm import pose_lm
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,9 +84,23 @@ class IKConfig:
     # terms, self-collision from 8192 configurations; the jnp reference elsewhere), "kernel" or
     # "reference"; see costs/backend.py and bench/results/collision.md
     collision_impl: str = "auto"
+    # > 0: the pose phase is this many Levenberg-Marquardt steps from the raw seeds (each seed aimed
+    # at goal i % G of a goal set), in place of the particle warm start and (with a world) the
+    # pose-first L-BFGS iterations and their polish; without a world it is the whole solve. It runs
+    # in one kernel launch on a GPU (`jaxmotion_kernels.pose_lm`), where the L-BFGS iterations are
+    # dozens of small launches each. 0: the particle + L-BFGS pose phase
+    lm_iterations: int = 0
+    lm_step_clamp: float = 0.3  # rad (or m) per joint per LM step of the pose phase
+    # the LM steps (pose phase and polish): "auto" (the kernel on a GPU), "kernel" or "reference".
+    # "reference" by default until the kernel has been compiled and timed on a GPU (bench.ik --lm)
+    lm_impl: str = "reference"
 
     def __post_init__(self):
         check_impl(self.collision_impl)
+        check_impl(self.lm_impl)
+        if self.lm_iterations < 0 or not self.lm_step_clamp > 0:
+            raise ValueError(f"IKConfig: lm_iterations must be >= 0 and lm_step_clamp > 0, got "
+                             f"{self.lm_iterations}, {self.lm_step_clamp}")
         if self.refine_iterations < 0 or not self.refine_damping > 0:
             raise ValueError(f"IKConfig: refine_iterations must be >= 0 and refine_damping > 0, got "
                              f"{self.refine_iterations}, {self.refine_damping}")
@@ -228,24 +243,31 @@ def _solve_one(robot: Robot, world: Optional[World], goals, key, seed_q, retract
     fun1 = (lambda q: _ik_cost(q, robot, None, goals, retract, cfg)) if n_first else fun  # noqa: E731
     lbfgs = lambda f, s, n: lbfgs_minimize(f, s, config=dataclasses.replace(cfg.lbfgs, max_iterations=n),  # noqa: E731
                                            lower=robot.lower, upper=robot.upper).x
-    polish = jax.vmap(lambda q, gi: refine_pose(robot, q, goals[gi], cfg.refine_iterations,  # noqa: E731
-                                                cfg.refine_damping))
-    if cfg.particle is not None and cfg.particle.iterations > 0:
-        keys = jax.random.split(k_particle, cfg.num_seeds)
-        warm = jax.vmap(lambda s, k: particle_minimize(fun1, s, k, config=cfg.particle, lower=robot.lower,
-                                                       upper=robot.upper))(seeds, keys)
-        seeds = warm.x
-    if n_first:
-        first = jax.vmap(lambda s: lbfgs(fun1, s, n_first))(seeds)
-        seeds = jnp.where(jnp.isfinite(first), first, seeds)
-        if cfg.refine_iterations:  # towards each seed's nearest goal (refine_pose drops non-finite steps)
-            _, pe1, re1, _ = jax.vmap(lambda q: _goal_terms(robot, q, goals, cfg))(seeds)
-            seeds = polish(seeds, jnp.argmin(scaled_pose_error(pe1, re1, cfg), -1))
-    x = jax.vmap(lambda s: lbfgs(fun, s, cfg.lbfgs.max_iterations - n_first))(seeds)
+    lm = lambda q, gi, n, clamp: pose_lm(robot, q, goals[gi], n, cfg.refine_damping, clamp,  # noqa: E731
+                                         impl=cfg.lm_impl)
+    polish = lambda q, gi: lm(q, gi, cfg.refine_iterations, 0.2)  # noqa: E731
+    if cfg.lm_iterations:
+        # LM pose phase (IKConfig.lm_iterations); non-finite steps are dropped, so seeds stay finite
+        seeds = lm(seeds, jnp.arange(cfg.num_seeds) % goals.shape[0], cfg.lm_iterations, cfg.lm_step_clamp)
+        n_first = n_first if world is not None else cfg.lbfgs.max_iterations
+    else:
+        if cfg.particle is not None and cfg.particle.iterations > 0:
+            keys = jax.random.split(k_particle, cfg.num_seeds)
+            warm = jax.vmap(lambda s, k: particle_minimize(fun1, s, k, config=cfg.particle, lower=robot.lower,
+                                                           upper=robot.upper))(seeds, keys)
+            seeds = warm.x
+        if n_first:
+            first = jax.vmap(lambda s: lbfgs(fun1, s, n_first))(seeds)
+            seeds = jnp.where(jnp.isfinite(first), first, seeds)
+            if cfg.refine_iterations:  # towards each seed's nearest goal (LM drops non-finite steps)
+                _, pe1, re1, _ = jax.vmap(lambda q: _goal_terms(robot, q, goals, cfg))(seeds)
+                seeds = polish(seeds, jnp.argmin(scaled_pose_error(pe1, re1, cfg), -1))
+    n_rest = cfg.lbfgs.max_iterations - n_first
+    x = jax.vmap(lambda s: lbfgs(fun, s, n_rest))(seeds) if n_rest else seeds
     q_all = jnp.where(jnp.isfinite(x), x, seeds)
     evaluate = jax.vmap(lambda q: _evaluate(robot, world, q, goals, cfg))
     ok, pe, re, g, status = evaluate(q_all)
-    if cfg.refine_iterations:
+    if cfg.refine_iterations and n_rest:  # (an LM-only solve ends polished)
         # polish each seed towards the goal it is nearest; keep the polish unless it loses a
         # success (a step into collision) or, for a failed seed, raises the pose error
         q_ref = polish(q_all, g)
