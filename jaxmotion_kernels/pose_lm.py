@@ -22,9 +22,10 @@ solved by an unrolled Cholesky factorisation (the matrix is positive definite: f
 
 Derivatives (`custom_vjp`): implicit differentiation at the solution, not through the iterations.
 At a least-squares solution J^T r = 0; holding it as the goal (or a robot leaf) moves,
-dq* = -(J^T J + floor I)^-1 J^T dr, over the joints not at a limit (those stay). So the cotangent
-of q* becomes w = -J (J^T J + floor I)^-1 q_bar on the residual, pulled back to the goals and
-the robot's leaves by the residual's VJP (plain jnp). The seeds get a zero cotangent: a converged
+dq* = -J^+ dr over the joints not at a limit (those stay), J^+ the pseudo-inverse: for a redundant
+arm the least-norm response, which is what LM's steps from a converged solution take. So the
+cotangent of q* becomes w = -(J^+)^T q_bar on the residual, pulled back to the goals and the
+robot's leaves by the residual's VJP (plain jnp). The seeds get a zero cotangent: a converged
 solution does not move with its seed. Exact for converged, reachable goals (r = 0); a
 Gauss-Newton approximation elsewhere.
 """
@@ -268,7 +269,7 @@ def _residual(template: Robot, q, goals, leaves):
     return jnp.concatenate([t - gt, dR.reshape(dR.shape[:-2] + (9,))], -1).reshape(-1)
 
 
-def _make_fn(spec: _LMSpec, template: Robot, floor: float):
+def _make_fn(spec: _LMSpec, template: Robot):
     @jax.custom_vjp
     def fn(q2, goals, lo, hi, leaves):
         return _launch(spec, q2, _goal_frames(goals), lo, hi, leaves)
@@ -284,10 +285,11 @@ def _make_fn(spec: _LMSpec, template: Robot, floor: float):
         def one(q, g, qb, fr):
             r_of_q = lambda x: _residual(template, x, g, leaves)  # noqa: E731
             J = jax.jacfwd(r_of_q)(q) * fr  # (m, dof), limit joints' columns out
-            H = J.T @ J + floor * jnp.eye(q.shape[-1], dtype=q.dtype)
-            v = jnp.linalg.solve(H, qb * fr)
+            # w = -(J^+)^T q_bar through the SVD: J (J^T J + floor I)^-1 would scale the rounding
+            # error of J n (n: a redundant arm's self-motion, J n = 0) by 1 / floor
+            w = -(jnp.linalg.pinv(J).T @ (qb * fr))
             _, vjp = jax.vjp(lambda gg, lv: _residual(template, q, gg, lv), g, leaves)
-            return vjp(-(J @ v))
+            return vjp(w)
 
         g_bar, leaf_bar = jax.vmap(one, in_axes=(0, 0, 0, 0))(out, goals, q_bar, free)
         leaf_bar = jax.tree_util.tree_map(lambda x: x.sum(0), leaf_bar)
@@ -373,6 +375,6 @@ def pose_lm(robot: Robot, q, goals, iterations: int, damping: float = 1.0, step_
     interp = _config.resolve_interpret(interpret)
     spec = _spec(robot, iterations, damping, step_clamp, floor, interp, config or DEFAULT_LM_CONFIG)
     leaves = tuple(getattr(robot, name) for name in _LEAVES)
-    fn = _make_fn(spec, _fk._template(robot), float(floor))
+    fn = _make_fn(spec, _fk._template(robot))
     out = fn(q.reshape(B, robot.dof), goals.reshape(B, robot.n_tools, 7), robot.lower, robot.upper, leaves)
     return out.reshape(batch + (robot.dof,))
