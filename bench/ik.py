@@ -33,8 +33,9 @@ def main(argv=None):
     ap.add_argument("--mbm", type=int, default=0, metavar="K",
                     help="instead: collision-free IK on every K-th MotionBenchMaker goal, each in its own world")
     ap.add_argument("--repeat", type=int, default=5, help="--mbm: timed calls")
-    ap.add_argument("--lm", type=int, default=0, metavar="K",
-                    help="also IKConfig(lm_iterations=K) rows (the LM pose phase); with --mbm in place of the "
+    ap.add_argument("--lm", type=int, default=None, metavar="K",
+                    help="also rows with IKConfig(lm_iterations=K, lm_impl='auto') (K LM steps in the pose phase, "
+                         "the kernel on a GPU; 0: the particle + L-BFGS pose phase); with --mbm in place of the "
                          "pose_first_fraction=0 row")
     args = ap.parse_args(argv)
     robot = jm.load_robot("franka_panda")
@@ -57,10 +58,10 @@ def main(argv=None):
     elif not (args.quick or args.cpu):  # the Pallas collision kernels inside IK, same problems
         runs.append(("bookshelf_small, Pallas kernels", shelf, dataclasses.replace(cfg, collision_impl="kernel"),
                      [n for n in sizes if n == 1000]))
-    if args.lm:
+    if args.lm is not None:
         lm_cfg = dataclasses.replace(cfg, lm_iterations=args.lm, lm_impl="auto")  # the kernel on a GPU
-        runs += [(f"{w}, LM pose phase ({args.lm} steps)", wd, lm_cfg, sz) for w, wd, c, sz in runs
-                 if c.collision_impl == cfg.collision_impl]
+        what = f"LM pose phase ({args.lm} steps, lm_impl auto)" if args.lm else "particle + L-BFGS pose phase"
+        runs += [(f"{w}, {what}", wd, lm_cfg, sz) for w, wd, c, sz in runs if c.collision_impl == cfg.collision_impl]
     for world_name, world, cfg, run_sizes in runs:
         for n in run_sizes:
             m = n if world is None else 8 * n + 64
@@ -89,10 +90,12 @@ HEADER = ["world", "batch", "ms/batch", "solutions/s", "success %", "pos err med
 def _notes(cfg):
     from jaxmotion.robot.kinematics import fk_layout
 
-    return (f"FK layout: {fk_layout()}. IKConfig: {cfg.num_seeds} seeds, {cfg.lbfgs.max_iterations} L-BFGS iterations, particle warm start, "
-            f"{cfg.refine_iterations} Levenberg-Marquardt steps; 'LM pose phase' rows: IKConfig(lm_iterations=K), the "
-            "particle warm start and the pose L-BFGS replaced by K LM steps (jaxmotion_kernels.pose_lm; the kernel on a "
-            "GPU), with a world followed by the collision L-BFGS iterations; "
+    pose = (f"{cfg.lm_iterations} Levenberg-Marquardt steps from the seeds (lm_impl '{cfg.lm_impl}'; "
+            "no world: the whole solve)" if cfg.lm_iterations else "particle warm start and L-BFGS")
+    return (f"FK layout: {fk_layout()}. IKConfig: {cfg.num_seeds} seeds; pose phase: {pose}; with a world then "
+            f"{cfg.lbfgs.max_iterations - cfg.pose_first_iterations()} L-BFGS iterations on the full cost and "
+            f"{cfg.refine_iterations} LM polish steps; rows naming a pose phase: IKConfig(lm_iterations=K, lm_impl='auto') "
+            "(jaxmotion_kernels.pose_lm, the kernel on a GPU; K = 0: the particle + L-BFGS pose phase); "
             "bookshelf rows: collision-free IK in mbm_bookshelf_small_0 (world capacity = its obstacle counts; "
             "targets from collision-free random configurations), success includes collision-free; 'Pallas kernels': the same with IKConfig(collision_impl='kernel').\n"
             "References (published, RTX 4090, PyRoki's benchmark, not measured here): batch 1000 "
@@ -158,9 +161,11 @@ def _mbm(robot, args):
     rows = LiveRows(name, title, MBM_HEADER, notes)
     base = jm.IKConfig()
     variants = [(f"default (pose_first_fraction={base.pose_first_fraction}, lm_iterations={base.lm_iterations})", base)]
-    if args.lm:
-        variants.append((f"lm_iterations={args.lm} (LM pose phase, then {base.lbfgs.max_iterations - base.pose_first_iterations()} "
-                         "collision L-BFGS iterations)", dataclasses.replace(base, lm_iterations=args.lm, lm_impl="auto")))
+    if args.lm is not None:
+        variants.append((f"lm_iterations={args.lm}, lm_impl auto (" + (
+            "LM pose phase" if args.lm else "particle + L-BFGS pose phase") + f", then "
+            f"{base.lbfgs.max_iterations - base.pose_first_iterations()} collision L-BFGS iterations)",
+            dataclasses.replace(base, lm_iterations=args.lm, lm_impl="auto")))
     else:
         variants.append(("pose_first_fraction=0 (collision costs from the start)",
                          dataclasses.replace(base, pose_first_fraction=0.0, lm_iterations=0)))

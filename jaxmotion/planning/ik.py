@@ -88,8 +88,11 @@ class IKConfig:
     # at goal i % G of a goal set), in place of the particle warm start and (with a world) the
     # pose-first L-BFGS iterations and their polish; without a world it is the whole solve. It runs
     # in one kernel launch on a GPU (`jaxmotion_kernels.pose_lm`), where the L-BFGS iterations are
-    # dozens of small launches each. 0: the particle + L-BFGS pose phase
-    lm_iterations: int = 0
+    # dozens of small launches each. 0: the particle + L-BFGS pose phase. 60 by default: on the CPU,
+    # 1000 random Franka poses (no world) 100% solved, p98 position error 2.3e-4 mm, in 1/7 of the
+    # L-BFGS phase's time (100%, 1.5e-4 mm); 100 MotionBenchMaker goals with their worlds 100/100
+    # either way (bench/results/ik_mbm_cpu_lm.md)
+    lm_iterations: int = 60
     lm_step_clamp: float = 0.3  # rad (or m) per joint per LM step of the pose phase
     # the LM steps (pose phase and polish): "auto" (the kernel on a GPU), "kernel" or "reference".
     # "reference" by default until the kernel has been compiled and timed on a GPU (bench.ik --lm)
