@@ -165,7 +165,9 @@ def plan_config(name: str):
                 max_iterations=30, fixed_iterations=True, history=6, gradient_tol=1e-9, cost_delta_tol=0.0,
                 line_search_scales=(0.01, 0.1, 0.3, 0.6, 1.0), step_clamp=0.2)),
             max_attempts=2, num_goal_seeds=2, graph_seeds_after=-1)
-        return cfg, ("CPU-sized PlanConfig (tests/test_motion_gen.py's: 8 IK seeds x 60 L-BFGS iterations, "
+        return cfg, (f"CPU-sized PlanConfig (tests/test_motion_gen.py's: 8 IK seeds, {cfg.ik.lm_iterations} LM pose steps "
+                     f"(0: particle + L-BFGS) and {cfg.ik.lbfgs.max_iterations - cfg.ik.pose_first_iterations()} L-BFGS "
+                     "iterations with the world, "
                      "horizon 24, 30 trajopt iterations, world cost on the default 3 interpolated samples per segment, "
                      f"2 goal seeds, 2 attempts, no geometric-planner seeds; {cfg.trajopt.stages} trajopt dt stages at "
                      f"finetune_dt_scale {cfg.trajopt.finetune_dt_scale}, where the tests keep 2 at 1.0)")

@@ -47,6 +47,16 @@ def test_round_trip_success_and_precision(franka, round_trip):
     assert np.all(q >= np.asarray(franka.lower) - 1e-6) and np.all(q <= np.asarray(franka.upper) + 1e-6)
 
 
+def test_particle_lbfgs_pose_phase(franka, round_trip):
+    """IKConfig(lm_iterations=0): the particle warm start + L-BFGS pose phase (the default until the LM
+    phase) still solves the round trip's goals, to the polish's precision."""
+    goals, _ = round_trip
+    res = jm.solve_ik(franka, jnp.asarray(goals[:64]), config=jm.IKConfig(num_seeds=16, lm_iterations=0))
+    ok = np.asarray(res.success)
+    assert ok.mean() >= 0.97
+    assert np.median(np.asarray(res.position_error)[ok]) <= 1e-5
+
+
 def test_refine_pose_converges_against_fk(franka):
     """`refine_pose` (jit + vmap, 6 steps) from configurations 0.05 rad off ones whose FK is the goal: pose
     errors (measured by FK of the result) fall below 1e-6 m / 1e-5 rad, within the joint limits."""
