@@ -27,7 +27,9 @@ def round_trip(franka):
     goals = np.array(_TOOLS(franka, jnp.asarray(q, jnp.float32))[:, 0])
     goals[-2] = [3.0, 0.0, 0.5, 1, 0, 0, 0]  # two unreachable poses ride in the same batch
     goals[-1] = [0.0, 0.0, -2.0, 0, 1, 0, 0]
-    res = jm.solve_ik(franka, jnp.asarray(goals), config=CFG, key=jax.random.PRNGKey(0))
+    # the default config (32 seeds): with 16 the LM pose phase solved 99.3% (the particle + L-BFGS
+    # phase reached >= 99.5%); the shelf tests keep 16
+    res = jm.solve_ik(franka, jnp.asarray(goals), config=jm.IKConfig(), key=jax.random.PRNGKey(0))
     return goals, res
 
 

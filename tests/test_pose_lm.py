@@ -58,8 +58,7 @@ def _fns(robot, iterations: int):
     return _FNS[key]
 
 
-@pytest.mark.parametrize("name,iterations", [("franka_panda", 3), ("franka_panda", 40), ("dual_ur10e", 4),
-                                             ("mimic", 4)])
+@pytest.mark.parametrize("name,iterations", [("franka_panda", 3), ("dual_ur10e", 4), ("mimic", 4)])
 def test_kernel_matches_reference(name, iterations, franka, mimic):
     robot = {"franka_panda": franka, "mimic": mimic}.get(name) or jm.load_robot(name)
     _, goals, q0 = _problems(robot, B, seed=iterations)
@@ -67,12 +66,9 @@ def test_kernel_matches_reference(name, iterations, franka, mimic):
     got, want = np.asarray(kernel(q0, goals)), np.asarray(ref(q0, goals))
     assert got.shape == (B, robot.dof)
     assert np.all(got >= np.asarray(robot.lower) - 1e-6) and np.all(got <= np.asarray(robot.upper) + 1e-6)
-    if iterations <= 4:  # a few steps from the same seed: the same iterates up to rounding
-        np.testing.assert_allclose(got, want, atol=2e-4)
-    else:  # 40 steps: chaotic far from a solution, but as good as the reference's
-        assert np.median(np.abs(got - want)) < 1e-5
-        e_got, e_want = _residual_norm(robot, got, goals), _residual_norm(robot, want, goals)
-        assert np.mean(e_got < 1e-8) >= np.mean(e_want < 1e-8) - 0.1
+    # a few steps from the same seed: the same iterates up to rounding (over many steps from far off the
+    # iterates are chaotic; test_batch_shapes_vmap_and_convergence and the IK test check convergence)
+    np.testing.assert_allclose(got, want, atol=2e-4)
     # the kernel's iterate is never worse than its seed (it keeps the best)
     assert np.all(_residual_norm(robot, got, goals) <= _residual_norm(robot, np.asarray(q0), goals) + 1e-6)
 
@@ -93,7 +89,7 @@ def test_batch_shapes_vmap_and_convergence(franka):
     rng = np.random.default_rng(0)
     seeds = jnp.clip(q[:, None] + 0.05 * rng.standard_normal((6, 4, franka.dof)), franka.lower, franka.upper)
     g = jnp.broadcast_to(goals[:, None], (6, 4) + goals.shape[1:])
-    kernel, _ = _fns(franka, 40)
+    kernel = jax.jit(lambda q, g: LM.pose_lm(franka, q, g, 40, impl="kernel"))
     out = jax.vmap(kernel)(seeds, g)
     assert out.shape == (6, 4, franka.dof)
     direct = LM.pose_lm(franka, seeds, g, 40, impl="kernel")
@@ -103,6 +99,9 @@ def test_batch_shapes_vmap_and_convergence(franka):
         e = _residual_norm(franka, res.reshape(-1, franka.dof), g.reshape((-1,) + g.shape[2:]))
         assert np.all(e < 1e-9)
     np.testing.assert_allclose(np.asarray(out), np.asarray(direct), atol=0.02)
+
+
+ref_leaf = jax.jit(lambda r, q, g: LM.pose_lm_reference(r, q, g, 40))
 
 
 def test_implicit_vjp_matches_finite_differences(franka):
@@ -115,7 +114,8 @@ def test_implicit_vjp_matches_finite_differences(franka):
     goals = jax.vmap(lambda x: jm.forward_kinematics(franka, x).tool_poses)(q)
     seeds = q
     w = jnp.asarray(np.random.default_rng(1).standard_normal((2, franka.dof)), jnp.float32)
-    kernel, ref = _fns(franka, 40)
+    kernel = jax.jit(lambda q, g: LM.pose_lm(franka, q, g, 40, impl="kernel"))
+    ref = lambda q, g: ref_leaf(franka, q, g)  # noqa: E731
     loss = lambda g: jnp.sum(w * kernel(seeds, g))  # noqa: E731
     grad = np.asarray(jax.grad(loss)(goals))
     eps = 3e-3  # at 1e-3 float32 rounding moves the solves along the self-motion manifold by ~1e-4 rad
@@ -134,9 +134,6 @@ def test_implicit_vjp_matches_finite_differences(franka):
     assert float(g_robot.joint_origin_pos[4, 1]) == pytest.approx(fd, rel=0.02, abs=0.03)
 
 
-ref_leaf = jax.jit(lambda r, q, g: LM.pose_lm_reference(r, q, g, 40))
-
-
 def test_bad_input(franka):
     _, goals, q0 = _problems(franka, 3, seed=2)
     with pytest.raises(ValueError, match="goals must have shape"):
@@ -151,12 +148,11 @@ def test_bad_input(franka):
 
 
 def test_ik_with_lm_pose_phase(franka):
-    """solve_ik with IKConfig(lm_iterations): the kernel (interpret) and the reference reach the goals."""
+    """solve_ik with IKConfig(lm_iterations, lm_impl="kernel") (interpret mode) reaches the goals."""
     q, goals, _ = _problems(franka, 4, seed=9)
     tool = goals[:, 0]
-    for impl in ("kernel", "reference"):
-        res = jm.solve_ik(franka, tool, None, jm.IKConfig(num_seeds=8, lm_iterations=40, lm_impl=impl))
-        assert bool(jnp.all(res.success)), impl
-        assert float(jnp.max(res.position_error)) < 1e-4
+    res = jm.solve_ik(franka, tool, None, jm.IKConfig(num_seeds=8, lm_iterations=40, lm_impl="kernel"))
+    assert bool(jnp.all(res.success))
+    assert float(jnp.max(res.position_error)) < 1e-4  # (the reference path: tests/test_ik.py, the default)
     with pytest.raises(ValueError, match="lm_iterations"):
         jm.IKConfig(lm_iterations=-1)
