@@ -62,14 +62,14 @@ def main(argv=None):
         lm_cfg = dataclasses.replace(cfg, lm_iterations=args.lm, lm_impl="auto")  # the kernel on a GPU
         what = f"LM pose phase ({args.lm} steps, lm_impl auto)" if args.lm else "particle + L-BFGS pose phase"
         runs += [(f"{w}, {what}", wd, lm_cfg, sz) for w, wd, c, sz in runs if c.collision_impl == cfg.collision_impl]
-    for world_name, world, cfg, run_sizes in runs:
+    for world_name, world, run_cfg, run_sizes in runs:
         for n in run_sizes:
             m = n if world is None else 8 * n + 64
             q = jax.random.uniform(jax.random.PRNGKey(n), (m, 7), minval=robot.lower, maxval=robot.upper)
             if world is not None:  # collision-free targets only (most samples collide with the shelf)
                 q = q[~jax.jit(jm.in_collision)(robot, world, q)][:n]
             goals = tools(robot, q)
-            fn = lambda g: jm.solve_ik(robot, g, world, cfg)  # noqa: E731
+            fn = lambda g: jm.solve_ik(robot, g, world, run_cfg)  # noqa: E731
             t = time_fn(fn, goals, repeat=5)["median"]
             res = fn(goals)
             ok = np.asarray(res.success)
