@@ -156,3 +156,13 @@ def test_ik_with_lm_pose_phase(franka):
     assert float(jnp.max(res.position_error)) < 1e-4  # (the reference path: tests/test_ik.py, the default)
     with pytest.raises(ValueError, match="lm_iterations"):
         jm.IKConfig(lm_iterations=-1)
+
+
+def test_kernels_package_imports_first():
+    """`import jaxmotion_kernels` before jaxmotion (it imports jaxmotion, whose IK uses pose_lm)."""
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", "import jaxmotion_kernels as k; print(k.pose_lm.__name__)"],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and out.stdout.strip() == "pose_lm", out.stderr[-2000:]

@@ -31,7 +31,6 @@ from jaxmotion.planning.sampling import sample_configurations
 from jaxmotion.robot.kinematics import fk_layout, frames_and_spheres_xla, tool_frames_and_spheres
 from jaxmotion.robot.model import Robot
 from jaxmotion.world.world import World
-from jaxmotion_kernels.pose_lm import pose_lm
 
 
 @dataclasses.dataclass(frozen=True)
@@ -246,6 +245,8 @@ def _solve_one(robot: Robot, world: Optional[World], goals, key, seed_q, retract
     fun1 = (lambda q: _ik_cost(q, robot, None, goals, retract, cfg)) if n_first else fun  # noqa: E731
     lbfgs = lambda f, s, n: lbfgs_minimize(f, s, config=dataclasses.replace(cfg.lbfgs, max_iterations=n),  # noqa: E731
                                            lower=robot.lower, upper=robot.upper).x
+    from jaxmotion_kernels.pose_lm import pose_lm  # (jaxmotion_kernels imports jaxmotion)
+
     lm = lambda q, gi, n, clamp: pose_lm(robot, q, goals[gi], n, cfg.refine_damping, clamp,  # noqa: E731
                                          impl=cfg.lm_impl)
     polish = lambda q, gi: lm(q, gi, cfg.refine_iterations, 0.2)  # noqa: E731
