@@ -1,11 +1,13 @@
 """Inverse kinematics over many seeds, collision-free when a world is given.
 
-Per problem: N quasi-random seeds within the joint limits, a particle (MPPI-style) warm start, then
-batched L-BFGS on the log-cosh pose cost + joint-limit cost (+ retract regularisation, + self and
-world collision), then a few Levenberg-Marquardt steps per seed on the pose residual alone
-(`refine_pose`; kept only where they do not cost a success). With a world, the warm start and the
-first part of L-BFGS leave the collision costs out, and a polish follows them
-(`IKConfig.pose_first_fraction`): the seeds reach the goal pose first, then get pushed clear.
+Per problem: N quasi-random seeds within the joint limits and a pose phase: by default
+`IKConfig.lm_iterations` Levenberg-Marquardt steps per seed on the pose residual
+(`jaxmotion_kernels.pose_lm`, whose reference is `refine_pose`), else a particle (MPPI-style) warm
+start and batched L-BFGS on the log-cosh pose cost + joint-limit cost (+ retract regularisation)
+and an LM polish. Without a world that is the solve. With one, batched L-BFGS on the full cost
+(+ self and world collision) follows (`IKConfig.pose_first_fraction` of the L-BFGS budget went to
+the pose phase), then a few LM steps per seed (kept only where they do not cost a success): the
+seeds reach the goal pose first, then get pushed clear.
 The best seed is picked by the seed paper's rule, pose error then distance: among successful seeds
 the one closest to the retract (or current) configuration, those within `precise_position` /
 `precise_rotation` of the goal first; otherwise the smallest pose error.
@@ -87,10 +89,10 @@ class IKConfig:
     # at goal i % G of a goal set), in place of the particle warm start and (with a world) the
     # pose-first L-BFGS iterations and their polish; without a world it is the whole solve. It runs
     # in one kernel launch on a GPU (`jaxmotion_kernels.pose_lm`), where the L-BFGS iterations are
-    # dozens of small launches each. 0: the particle + L-BFGS pose phase. 60 by default: on the CPU,
-    # 1000 random Franka poses (no world) 100% solved, p98 position error 2.3e-4 mm, in 1/7 of the
-    # L-BFGS phase's time (100%, 1.5e-4 mm); 100 MotionBenchMaker goals with their worlds 100/100
-    # either way (bench/results/ik_mbm_cpu_lm.md)
+    # dozens of small launches each. 0: the particle + L-BFGS pose phase. 60 by default: on the CPU
+    # without a world batch 1 in 18.9 ms against 133.5 ms, batch 100 in 1.30 s against 6.19 s, 100%
+    # either way (bench/results/ik_cpu_lm.md); 100 MotionBenchMaker goals with their worlds 100/100
+    # either way (ik_mbm_cpu_lm.md). With 16 seeds it solved fewer of 1000 random poses (99.3%)
     lm_iterations: int = 60
     lm_step_clamp: float = 0.3  # rad (or m) per joint per LM step of the pose phase
     # the LM steps (pose phase and polish): "auto" (the kernel on a GPU), "kernel" or "reference".
