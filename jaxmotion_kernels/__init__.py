@@ -8,7 +8,7 @@ kernels are compiled with Pallas' Triton backend; elsewhere `"auto"` uses the re
 
 from jaxmotion_kernels.config import DEFAULT_CONFIG, KernelConfig, use_kernels
 from jaxmotion_kernels.kinematics import FKKernelConfig, frames_and_spheres, frames_and_spheres_reference
-from jaxmotion_kernels.pose_lm import PoseLMConfig, pose_lm, pose_lm_reference
+from jaxmotion_kernels.lm_ik import PoseLMConfig, pose_lm, pose_lm_reference
 from jaxmotion_kernels.self_collision import self_collision, self_collision_reference
 from jaxmotion_kernels.swept_collision import (swept_world_collision, swept_world_collision_reference,
                                                world_collision, world_collision_reference)

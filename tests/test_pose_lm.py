@@ -1,4 +1,4 @@
-"""The LM IK kernel (jaxmotion_kernels/pose_lm.py, Pallas interpret mode on the CPU) against its
+"""The LM IK kernel (jaxmotion_kernels/lm_ik.py, Pallas interpret mode on the CPU) against its
 reference `ik.refine_pose`: iterates on random seeds and goals (Franka, the dual UR10e's two tools, a
 chain with a prismatic and a mimic joint), the untweaked Triton code path, batch shapes under jit and
 vmap, the implicit-differentiation VJP against finite differences of converged solves, bad input,
@@ -16,7 +16,7 @@ from test_kinematics import MIMIC_URDF
 import jaxmotion as jm
 from jaxmotion.planning.ik import _pose_residual
 from jaxmotion_kernels import kinematics as FK
-from jaxmotion_kernels import pose_lm as LM
+from jaxmotion_kernels import lm_ik as LM
 
 B = 37  # two 32-seed programs, the second one masked
 

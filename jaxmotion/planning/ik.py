@@ -247,7 +247,7 @@ def _solve_one(robot: Robot, world: Optional[World], goals, key, seed_q, retract
     fun1 = (lambda q: _ik_cost(q, robot, None, goals, retract, cfg)) if n_first else fun  # noqa: E731
     lbfgs = lambda f, s, n: lbfgs_minimize(f, s, config=dataclasses.replace(cfg.lbfgs, max_iterations=n),  # noqa: E731
                                            lower=robot.lower, upper=robot.upper).x
-    from jaxmotion_kernels.pose_lm import pose_lm  # (jaxmotion_kernels imports jaxmotion)
+    from jaxmotion_kernels.lm_ik import pose_lm  # (jaxmotion_kernels imports jaxmotion)
 
     lm = lambda q, gi, n, clamp: pose_lm(robot, q, goals[gi], n, cfg.refine_damping, clamp,  # noqa: E731
                                          impl=cfg.lm_impl)
