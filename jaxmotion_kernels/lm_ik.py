@@ -258,15 +258,10 @@ _LEAVES = ("joint_origin_rot", "joint_origin_pos", "joint_axis", "joint_multipli
 
 def _residual(template: Robot, q, goals, leaves):
     """`ik._pose_residual` on the plain-jnp FK (forward-mode differentiable whatever the FK layout)."""
-    from jaxmotion.planning.ik import goal_frames
-    from jaxmotion.costs.pose import relative_rotation
+    from jaxmotion.planning.ik import _pose_residual
     from jaxmotion.robot import kinematics as kin
 
-    robot = template.replace(**dict(zip(_LEAVES, leaves)))
-    R, t, _ = kin.frames_and_spheres_xla(robot, q, robot.tool_links, False, kin.default_layout())
-    gR, gt = goal_frames(goals)
-    dR = relative_rotation(R, gR) - jnp.eye(3, dtype=q.dtype)
-    return jnp.concatenate([t - gt, dR.reshape(dR.shape[:-2] + (9,))], -1).reshape(-1)
+    return _pose_residual(template.replace(**dict(zip(_LEAVES, leaves))), q, goals, kin.default_layout())
 
 
 def _make_fn(spec: _LMSpec, template: Robot):

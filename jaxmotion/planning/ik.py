@@ -188,10 +188,11 @@ def _evaluate(robot: Robot, world: Optional[World], q, goals, cfg: IKConfig):
     return reached & in_limits & free, pe, re, g, status.astype(jnp.int32)
 
 
-def _pose_residual(robot: Robot, q, goals):
+def _pose_residual(robot: Robot, q, goals, layout: Optional[str] = None):
     """q (dof,), goals (n_tools, 7) -> (12 n_tools,): per tool the position error (m) and the entries
-    of goal_R^T R - I (whose squared norm, 4 (1 - cos angle), grows with the angle up to pi)."""
-    R, t, _ = frames_and_spheres_xla(robot, q, robot.tool_links, spheres=False)
+    of goal_R^T R - I (whose squared norm, 4 (1 - cos angle), grows with the angle up to pi).
+    `layout`: the FK layout (default `fk_layout()`)."""
+    R, t, _ = frames_and_spheres_xla(robot, q, robot.tool_links, spheres=False, layout=layout)
     gR, gt = goal_frames(goals)
     Rr = relative_rotation(R, gR)
     dR = (Rr - jnp.eye(3, dtype=Rr.dtype)).reshape(Rr.shape[:-2] + (9,))
