@@ -158,11 +158,16 @@ def main(argv=None):
         config = GraphPlannerConfig(resolution=RESOLUTION)
     lanes = (args.lanes or None) if not args.quick else None
 
-    # validity of start and goal under the model
+    # validity of start and goal under the model: collision-free and within the joint limits (4 of the
+    # 700 MotionBenchMaker goals lie up to 0.086 rad outside the URDF's; the planner reports INVALID_GOAL)
     endpoints = jax.jit(jax.vmap(lambda w, q: in_collision(robot, w, q)))(
         batch_world, jnp.stack([starts, goals], axis=1))
-    valid = ~np.asarray(endpoints).any(axis=1)
-    print(f"{n} problems, {valid.sum()} valid (start and goal collision-free)", flush=True)
+    q_ends = np.stack([np.asarray(starts), np.asarray(goals)], axis=1)
+    in_limits = np.all((q_ends >= np.asarray(robot.lower) - 1e-6) & (q_ends <= np.asarray(robot.upper) + 1e-6),
+                       axis=-1)
+    valid = ~np.asarray(endpoints).any(axis=1) & in_limits.all(axis=1)
+    print(f"{n} problems, {valid.sum()} valid (start and goal collision-free and within the joint limits)",
+          flush=True)
 
     # ---- single queries, after warm-up
     keys = jax.random.split(jax.random.PRNGKey(0), n)
