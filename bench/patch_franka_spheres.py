@@ -1,6 +1,7 @@
 """cuRobo's Franka spheres patched where they leave the collision meshes uncovered: how many are needed.
 
-    python bench/patch_franka_spheres.py   # writes bench/results/patch_franka_spheres.md
+    python bench/patch_franka_spheres.py           # writes bench/results/patch_franka_spheres.md
+    python bench/patch_franka_spheres.py --tight   # writes bench/results/patch_franka_spheres_tight.md
 
 cuRobo's 61 spheres (`franka_panda`) leave up to 65 mm of panda_link5's collision mesh (and 90 mm of
 link6's, 15 mm of the hand's) outside every sphere, so a plan free of collision for the spheres can
@@ -22,6 +23,14 @@ in collision under cuRobo's, the patched and the fitted set.
 Result (2026-12-18): every link needs every one of its fitted spheres (cuRobo's miss a part of each
 fitted sphere's share), so the patched set is cuRobo's plus all of the fitted set, with the fitted
 set's invalid starts / goals: no robot config is generated from it.
+
+`--tight` patches with spheres that reach at most a bulge b out of the mesh instead: candidate
+centres p inside the mesh (surface samples pushed inwards by a few depths, the vertices pushed along
+their normals, the filled voxels) get radius depth(p) + b, so any point of the sphere outside the
+mesh is within b of the surface (the segment from p to it crosses the surface at least depth(p) from
+p); a sample no candidate reaches gets a sphere of radius b centred on it. The same greedy cover picks
+them, per link and b. Reported: spheres added and the MotionBenchMaker starts / goals they put in
+collision.
 """
 
 from __future__ import annotations
@@ -72,6 +81,100 @@ def patch(points: np.ndarray, base: tuple, extra: tuple) -> list[int]:
     return sorted(chosen)
 
 
+TIGHT_DEPTHS = (0.005, 0.01, 0.015, 0.02, 0.03, 0.04, 0.06)  # m, besides b / 2 and 2 b
+TIGHT_MARGIN = 5e-4  # m added to every tight radius: what the samples may miss between them
+
+
+def tight_candidates(mesh, bulge_m: float, seed) -> tuple[np.ndarray, np.ndarray]:
+    """(centres (n, 3), radii (n,)) of spheres inside-centred in `mesh` that reach <= bulge_m out of it."""
+    import trimesh
+
+    from jaxmotion.geometry.sphere_fit import _sample_surface
+
+    p, n = _sample_surface(mesh, 1500, np.random.default_rng(seed))
+    v, vn = np.asarray(mesh.vertices), np.asarray(mesh.vertex_normals)
+    c = np.concatenate([p - d * n for d in (0.5 * bulge_m, *TIGHT_DEPTHS)]
+                       + [v - 0.5 * bulge_m * vn, v - 2.0 * bulge_m * vn,
+                          mesh.voxelized(mesh.extents.max() / 30).fill().points])
+    depth = trimesh.proximity.signed_distance(mesh, c)  # > 0 inside
+    keep = depth > 5e-4
+    return c[keep], depth[keep] + bulge_m
+
+
+def tight_patch(points: np.ndarray, base: tuple, mesh, bulge_m: float, seed) -> tuple[np.ndarray, np.ndarray]:
+    """Spheres reaching <= bulge_m (+ TIGHT_MARGIN) out of `mesh`, chosen greedily until every point
+    outside `base` is covered; the greedy works on subsets of <= 4000 of the points left."""
+    from scipy.spatial import cKDTree
+
+    pts = points[F.outside(points, *base) > 0.0]
+    c, r = tight_candidates(mesh, bulge_m, seed)
+    reach = np.full(len(pts), np.inf)  # by candidate chunks: F.outside would hold (65536, all candidates)
+    for s in range(0, len(r), 256):
+        reach = np.minimum(reach, F.outside(pts, c[s:s + 256], r[s:s + 256]))
+    lone = pts[reach > 0.0]  # reached by no candidate: a sphere of radius b on each
+    c, r = np.concatenate([c, lone]), np.concatenate([r, np.full(len(lone), bulge_m)])
+    chosen: list[int] = []
+    left = np.ones(len(pts), bool)
+    rng = np.random.default_rng(seed)
+    while left.any():
+        sub = np.flatnonzero(left)
+        sub = rng.choice(sub, min(4000, len(sub)), replace=False)
+        sets = [np.asarray(x, int) for x in cKDTree(pts[sub]).query_ball_point(c, r)]
+        alive = np.ones(len(sub), bool)
+        while alive.any():
+            k = int(np.argmax([alive[x].sum() for x in sets]))
+            chosen.append(k)
+            alive[sets[k]] = False
+        left = F.outside(pts, c[chosen], r[chosen]) > 0.0
+    return c[chosen], r[chosen] + TIGHT_MARGIN
+
+
+def tight_main(bulges_mm, link_sets) -> int:
+    """bench/results/patch_franka_spheres_tight.md: spheres added and MotionBenchMaker starts / goals in
+    collision for cuRobo's set patched with tight spheres of each bulge on each set of links
+    (link_sets: [(links, bulges in mm, or None for bulges_mm)])."""
+    import jaxmotion as jm
+
+    t0 = time.perf_counter()
+    links = list(F.SPHERES_PER_LINK)
+    meshes = F.link_meshes(links)
+    peer = F.peer_spheres(links)
+    ignore = yaml.safe_load(F.PEER_CONFIG.read_text())["self_collision_ignore"]
+    robots, rows = {"cuRobo (franka_panda)": jm.load_robot("franka_panda")}, []
+    for which, bulges in link_sets:
+        for b in bulges or bulges_mm:
+            spheres, added = dict(peer), {}
+            for link in which:
+                k = links.index(link)
+                pts = F.surface_samples(meshes[link], N_SAMPLES, [SEED, 11, k])
+                c, r = tight_patch(pts, peer[link], meshes[link], b * 1e-3, [SEED, 13, k])
+                spheres[link] = (np.concatenate([peer[link][0], c]), np.concatenate([peer[link][1], r]))
+                added[link] = len(r)
+                fresh = F.surface_samples(meshes[link], N_SAMPLES, [SEED, 12, k])
+                print(f"b {b} mm {link}: +{len(r)}, max outside {F.outside(fresh, *spheres[link]).max() * 1e3:.2f} mm, "
+                      f"bulge {F.bulge(meshes[link], c, r, 10000, [SEED, 5]) * 1e3:.2f} mm", flush=True)
+            text = config_text(spheres, added).replace("model: ../franka_panda/franka_panda.urdf", f"model: {F.URDF}")
+            robot = F.load_text(text)
+            bad_self = checked_overlaps({n: F.link_spheres(robot, q) for n, q in F.check_configs(robot).items()}, ignore)
+            name = f"b {b} mm on {', '.join(which)}"
+            robots[name] = robot
+            rows.append([name, sum(added.values()), robot.n_spheres, ", ".join(bad_self) or "none"])
+    _, mbm = F.mbm_collisions(robots)
+    rows = [[*row, mbm[row[0]]["start"], mbm[row[0]]["goal"], mbm[row[0]]["either"],
+             ", ".join(f"{k} {v}" for k, v in mbm[row[0]]["links"].items()) or "-"] for row in rows]
+    base = mbm["cuRobo (franka_panda)"]
+    notes = (f"cuRobo's spheres (robots/franka_panda/franka_panda.yml) plus, on the links named, spheres reaching at most "
+             f"b (+{TIGHT_MARGIN * 1e3:g} mm) out of the link's URDF collision mesh, chosen greedily until all of "
+             f"{N_SAMPLES} surface samples plus the vertices are inside (`--tight`, module docstring). MotionBenchMaker: "
+             "the 700 problems (cage Cube1 shrunk 4 cm), whose start and goal meshes are all free (fit_franka_spheres.md); "
+             f"cuRobo's set puts {base['either']} in collision. Self: checked pairs overlapping at retract / zero. "
+             f"Wall time {time.perf_counter() - t0:.0f} s (CPU).")
+    write_table("patch_franka_spheres_tight", "Franka Panda: cuRobo's spheres patched with tight spheres (bulge <= b)",
+                ["patch", "added", "spheres", "self overlaps", "MBM start", "MBM goal", "MBM either", "links in the world"],
+                rows, notes=notes)
+    return 0
+
+
 def config_text(spheres: dict, added: dict) -> str:
     """franka_panda.yml with its collision spheres replaced by the patched set (everything else kept)."""
     peer_text = F.PEER_CONFIG.read_text()
@@ -109,7 +212,16 @@ def config_text(spheres: dict, added: dict) -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--samples", type=int, default=N_SAMPLES)
+    ap.add_argument("--tight", action="store_true", help="patch with spheres of bounded bulge (module docstring)")
+    ap.add_argument("--bulge-mm", default="4,8,15", help="--tight: bulges b to try (mm)")
+    ap.add_argument("--links", default="panda_link5",
+                    help="--tight: ';'-separated sets of ','-separated links to patch, each optionally with its own "
+                         "bulges after '@' (panda_link5@4,8;panda_link6@15)")
     args = ap.parse_args(argv)
+    if args.tight:
+        sets = [(spec.split("@")[0].split(","), [float(b) for b in spec.split("@")[1].split(",")] if "@" in spec else None)
+                for spec in args.links.split(";")]
+        return tight_main([float(b) for b in args.bulge_mm.split(",")], sets)
     import jaxmotion as jm
 
     t0 = time.perf_counter()
