@@ -111,7 +111,7 @@ def tight_patch(points: np.ndarray, base: tuple, mesh, bulge_m: float, seed) -> 
     reach = np.full(len(pts), np.inf)  # by candidate chunks: F.outside would hold (65536, all candidates)
     for s in range(0, len(r), 256):
         reach = np.minimum(reach, F.outside(pts, c[s:s + 256], r[s:s + 256]))
-    lone = pts[reach > 0.0]  # reached by no candidate: a sphere of radius b on each
+    lone = pts[reach > -1e-12]  # reached by no candidate (or only just): a sphere of radius b on each
     c, r = np.concatenate([c, lone]), np.concatenate([r, np.full(len(lone), bulge_m)])
     chosen: list[int] = []
     left = np.ones(len(pts), bool)
@@ -122,14 +122,17 @@ def tight_patch(points: np.ndarray, base: tuple, mesh, bulge_m: float, seed) -> 
         sets = [np.asarray(x, int) for x in cKDTree(pts[sub]).query_ball_point(c, r)]
         alive = np.ones(len(sub), bool)
         while alive.any():
-            k = int(np.argmax([alive[x].sum() for x in sets]))
+            gain = [alive[x].sum() for x in sets]
+            k = int(np.argmax(gain))
+            if gain[k] == 0:  # float rounding between the two distance computations
+                raise RuntimeError(f"{int(alive.sum())} samples reached by no candidate sphere")
             chosen.append(k)
             alive[sets[k]] = False
-        left = F.outside(pts, c[chosen], r[chosen]) > 0.0
+        left = F.outside(pts, c[chosen], r[chosen]) > 1e-12
     return c[chosen], r[chosen] + TIGHT_MARGIN
 
 
-def tight_main(bulges_mm, link_sets) -> int:
+def tight_main(bulges_mm, link_sets, n_samples: int = N_SAMPLES) -> int:
     """bench/results/patch_franka_spheres_tight.md: spheres added and MotionBenchMaker starts / goals in
     collision for cuRobo's set patched with tight spheres of each bulge on each set of links
     (link_sets: [(links, bulges in mm, or None for bulges_mm)])."""
@@ -146,11 +149,11 @@ def tight_main(bulges_mm, link_sets) -> int:
             spheres, added = dict(peer), {}
             for link in which:
                 k = links.index(link)
-                pts = F.surface_samples(meshes[link], N_SAMPLES, [SEED, 11, k])
+                pts = F.surface_samples(meshes[link], n_samples, [SEED, 11, k])
                 c, r = tight_patch(pts, peer[link], meshes[link], b * 1e-3, [SEED, 13, k])
                 spheres[link] = (np.concatenate([peer[link][0], c]), np.concatenate([peer[link][1], r]))
                 added[link] = len(r)
-                fresh = F.surface_samples(meshes[link], N_SAMPLES, [SEED, 12, k])
+                fresh = F.surface_samples(meshes[link], n_samples, [SEED, 12, k])
                 print(f"b {b} mm {link}: +{len(r)}, max outside {F.outside(fresh, *spheres[link]).max() * 1e3:.2f} mm, "
                       f"bulge {F.bulge(meshes[link], c, r, 10000, [SEED, 5]) * 1e3:.2f} mm", flush=True)
             text = config_text(spheres, added).replace("model: ../franka_panda/franka_panda.urdf", f"model: {F.URDF}")
@@ -165,7 +168,7 @@ def tight_main(bulges_mm, link_sets) -> int:
     base = mbm["cuRobo (franka_panda)"]
     notes = (f"cuRobo's spheres (robots/franka_panda/franka_panda.yml) plus, on the links named, spheres reaching at most "
              f"b (+{TIGHT_MARGIN * 1e3:g} mm) out of the link's URDF collision mesh, chosen greedily until all of "
-             f"{N_SAMPLES} surface samples plus the vertices are inside (`--tight`, module docstring). MotionBenchMaker: "
+             f"{n_samples} surface samples plus the vertices are inside (`--tight`, module docstring). MotionBenchMaker: "
              "the 700 problems (cage Cube1 shrunk 4 cm), whose start and goal meshes are all free (fit_franka_spheres.md); "
              f"cuRobo's set puts {base['either']} in collision. Self: checked pairs overlapping at retract / zero. "
              f"Wall time {time.perf_counter() - t0:.0f} s (CPU).")
@@ -221,7 +224,7 @@ def main(argv=None) -> int:
     if args.tight:
         sets = [(spec.split("@")[0].split(","), [float(b) for b in spec.split("@")[1].split(",")] if "@" in spec else None)
                 for spec in args.links.split(";")]
-        return tight_main([float(b) for b in args.bulge_mm.split(",")], sets)
+        return tight_main([float(b) for b in args.bulge_mm.split(",")], sets, args.samples)
     import jaxmotion as jm
 
     t0 = time.perf_counter()
