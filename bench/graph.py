@@ -3,8 +3,8 @@
 Problems: bench/data/mbm/panda_mbm.json (7 scenes x 100, joint-space goals), Franka Panda with
 jaxmotion's 61-sphere model and self-collision pairs. The cage scene's grasped cube `Cube1` is
 shrunk by 4 cm per edge (the documented adjustment, as in the cuRobo paper; `--no-cage-fix` keeps
-it). A problem is *valid* when start and goal are collision-free under this model; success is
-counted over valid problems and over all.
+it). A problem is *valid* when start and goal are collision-free under this model and within the
+joint limits; success is counted over valid problems and over all.
 
 Rows, all measured in this run:
   - jaxmotion `plan_path`, one problem per call after warm-up: wall time per problem.
