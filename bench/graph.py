@@ -130,10 +130,10 @@ def main(argv=None):
     import jax.numpy as jnp
 
     from bench._common import block, time_fn, write_table
-    from jaxmotion.costs.collision import in_collision
     from jaxmotion.planning.graph import plan_path, plan_path_batch
     from jaxmotion import status as jm_status
     from jaxmotion.planning.graph_core import GraphPlannerConfig
+    from jaxmotion.planning.motion_gen import _config_status
     from jaxmotion.robot import load_robot
     from jaxmotion.world import World, stack_worlds
 
@@ -160,12 +160,10 @@ def main(argv=None):
 
     # validity of start and goal under the model: collision-free and within the joint limits (4 of the
     # 700 MotionBenchMaker goals lie up to 0.086 rad outside the URDF's; the planner reports INVALID_GOAL)
-    endpoints = jax.jit(jax.vmap(lambda w, q: in_collision(robot, w, q)))(
+    # (motion generation's start check, `_config_status`, at the planner's 1e-6 limit tolerance)
+    codes = jax.jit(jax.vmap(jax.vmap(lambda w, q: _config_status(robot, w, q, 1e-6), (None, 0))))(
         batch_world, jnp.stack([starts, goals], axis=1))
-    q_ends = np.stack([np.asarray(starts), np.asarray(goals)], axis=1)
-    in_limits = np.all((q_ends >= np.asarray(robot.lower) - 1e-6) & (q_ends <= np.asarray(robot.upper) + 1e-6),
-                       axis=-1)
-    valid = ~np.asarray(endpoints).any(axis=1) & in_limits.all(axis=1)
+    valid = (np.asarray(codes) == jm_status.SUCCESS).all(axis=1)
     print(f"{n} problems, {valid.sum()} valid (start and goal collision-free and within the joint limits)",
           flush=True)
 

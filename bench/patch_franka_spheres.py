@@ -142,7 +142,6 @@ def tight_main(bulges_mm, link_sets, n_samples: int = N_SAMPLES) -> int:
     links = list(F.SPHERES_PER_LINK)
     meshes = F.link_meshes(links)
     peer = F.peer_spheres(links)
-    ignore = yaml.safe_load(F.PEER_CONFIG.read_text())["self_collision_ignore"]
     robots, rows = {"cuRobo (franka_panda)": jm.load_robot("franka_panda")}, []
     for which, bulges in link_sets:
         for b in bulges or bulges_mm:
@@ -156,9 +155,7 @@ def tight_main(bulges_mm, link_sets, n_samples: int = N_SAMPLES) -> int:
                 fresh = F.surface_samples(meshes[link], n_samples, [SEED, 12, k])
                 print(f"b {b} mm {link}: +{len(r)}, max outside {F.outside(fresh, *spheres[link]).max() * 1e3:.2f} mm, "
                       f"bulge {F.bulge(meshes[link], c, r, 10000, [SEED, 5]) * 1e3:.2f} mm", flush=True)
-            text = config_text(spheres, added).replace("model: ../franka_panda/franka_panda.urdf", f"model: {F.URDF}")
-            robot = F.load_text(text)
-            bad_self = checked_overlaps({n: F.link_spheres(robot, q) for n, q in F.check_configs(robot).items()}, ignore)
+            robot, bad_self = patched_robot(spheres, added)
             name = f"b {b} mm on {', '.join(which)}"
             robots[name] = robot
             rows.append([name, sum(added.values()), robot.n_spheres, ", ".join(bad_self) or "none"])
@@ -212,6 +209,15 @@ def config_text(spheres: dict, added: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def patched_robot(spheres: dict, added: dict):
+    """(Robot of config_text(spheres, added), checked self-collision pairs overlapping at retract / zero
+    under cuRobo's ignore list)."""
+    robot = F.load_text(config_text(spheres, added).replace("model: ../franka_panda/franka_panda.urdf",
+                                                            f"model: {F.URDF}"))
+    ignore = yaml.safe_load(F.PEER_CONFIG.read_text())["self_collision_ignore"]
+    return robot, checked_overlaps({n: F.link_spheres(robot, q) for n, q in F.check_configs(robot).items()}, ignore)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--samples", type=int, default=N_SAMPLES)
@@ -244,12 +250,9 @@ def main(argv=None) -> int:
         b_new = F.bulge(meshes[link], c, r, 10000, [SEED, 5])
         rows.append([link, len(peer[link][1]), len(idx), before * 1e3, after * 1e3, b_peer * 1e3, b_new * 1e3])
         print(f"{link}: +{len(idx)} spheres, max outside {before * 1e3:.1f} -> {after * 1e3:.2f} mm", flush=True)
-    text = config_text(spheres, added)
-    robot = F.load_text(text.replace("model: ../franka_panda/franka_panda.urdf", f"model: {F.URDF}"))
+    robot, bad_self = patched_robot(spheres, added)
     peer_robot = jm.load_robot("franka_panda")
     fitted_robot = jm.load_robot("franka_panda_fitted")
-    ignore = yaml.safe_load(F.PEER_CONFIG.read_text())["self_collision_ignore"]
-    bad_self = checked_overlaps({name: F.link_spheres(robot, q) for name, q in F.check_configs(robot).items()}, ignore)
     rng = np.random.default_rng(SEED)
     configs = rng.uniform(np.asarray(robot.lower), np.asarray(robot.upper), (F.N_RANDOM_CONFIGS, robot.dof))
     configs = np.concatenate([np.asarray(robot.retract)[None], configs])
