@@ -15,6 +15,7 @@ TRAJOPT_FAIL = 9  # no feasible trajectory seed
 DYNAMICS_LIMITS = 10  # velocity / acceleration / jerk limits violated after retiming
 GRAPH_FAIL = 11  # geometric planner found no path
 NOT_RUN = 12  # stage skipped because an earlier stage failed
+MESH_COLLISION = 13  # free under the spheres, but the collision meshes touch the world (plan's mesh check)
 
 NAMES = {v: k for k, v in dict(globals()).items() if k.isupper() and isinstance(v, int)}
 

@@ -245,18 +245,9 @@ def _world_objects(world, extra_meshes=()) -> list[tuple[str, Any, np.ndarray, n
 # ---------------------------------------------------------------- the validator
 
 def _urdf_for(robot) -> Path:
-    import yaml
+    from jaxmotion.robot.config import robot_urdf
 
-    from jaxmotion.robot.config import ROBOTS_DIR
-
-    cfg_path = ROBOTS_DIR / robot.name / f"{robot.name}.yml"
-    if not cfg_path.is_file():
-        raise ValueError(f"no bundled robot config for {robot.name!r} ({cfg_path}); pass urdf=... to MeshValidator")
-    model = yaml.safe_load(cfg_path.read_text())["model"]
-    path = (cfg_path.parent / model).resolve()
-    if path.suffix != ".urdf":
-        raise ValueError(f"{robot.name!r} is not a URDF robot ({path.name}); pass urdf=...")
-    return path
+    return robot_urdf(robot)
 
 
 class MeshValidator:
@@ -269,54 +260,27 @@ class MeshValidator:
 
     def __init__(self, robot, urdf: str | Path | None = None):
         _need_fcl()
-        import trimesh
-        import yourdfpy
+        from jaxmotion.robot.meshes import collision_geometries
 
         self.robot = robot
-        path = Path(urdf) if urdf is not None else _urdf_for(robot)
-        u = yourdfpy.URDF.load(str(path), load_meshes=False, build_scene_graph=False,
-                               load_collision_meshes=False)
-        index = {n: i for i, n in enumerate(robot.link_names)}
-        self.parts = []  # (link index, 4x4 origin in the link frame, fcl geometry, name)
-        cache = {}
-        for name, link in u.link_map.items():
-            if name not in index:
-                continue
-            for c in link.collisions:
-                g = c.geometry
-                origin = np.eye(4) if c.origin is None else np.asarray(c.origin, np.float64)
-                if g.mesh is not None:
-                    fn = (path.parent / g.mesh.filename).resolve()
-                    scale = g.mesh.scale
-                    key = (str(fn), None if scale is None else tuple(np.ravel(scale)))
-                    if key not in cache:
-                        m = trimesh.load(str(fn), force="mesh")
-                        v = np.asarray(m.vertices, np.float64)
-                        if scale is not None:
-                            v = v * np.asarray(scale, np.float64)
-                        cache[key] = (_bvh(v, m.faces), v)
-                    geom, verts = cache[key]
-                elif g.box is not None:
-                    geom, verts = fcl.Box(*map(float, g.box.size)), None
-                elif g.cylinder is not None:
-                    geom, verts = fcl.Cylinder(float(g.cylinder.radius), float(g.cylinder.length)), None
-                elif g.sphere is not None:
-                    geom, verts = fcl.Sphere(float(g.sphere.radius)), None
-                else:  # pragma: no cover
-                    continue
-                if verts is not None:
-                    lo, hi = verts.min(0), verts.max(0)
-                    box = ((hi + lo) / 2, (hi - lo) / 2)
-                elif g.box is not None:
-                    box = (np.zeros(3), np.asarray(g.box.size, np.float64) / 2)
-                elif g.cylinder is not None:
-                    r = float(g.cylinder.radius)
-                    box = (np.zeros(3), np.array([r, r, float(g.cylinder.length) / 2]))
-                else:
-                    box = (np.zeros(3), np.full(3, float(g.sphere.radius)))
-                self.parts.append((index[name], origin, geom, name, box))
-        if not self.parts:
-            raise ValueError(f"{path}: no collision geometry for the robot's links")
+        self.parts = []  # (link index, 4x4 origin in the link frame, fcl geometry, name, local AABB)
+        bvhs = {}
+        for d in collision_geometries(robot, urdf):
+            if "mesh" in d:
+                v, f = d["mesh"]
+                if id(v) not in bvhs:  # one BVH per mesh file
+                    bvhs[id(v)] = _bvh(v, f)
+                geom = bvhs[id(v)]
+                lo, hi = v.min(0), v.max(0)
+                box = ((hi + lo) / 2, (hi - lo) / 2)
+            elif "box" in d:
+                geom, box = fcl.Box(*map(float, d["box"])), (np.zeros(3), d["box"] / 2)
+            elif "cylinder" in d:
+                r, ln = d["cylinder"]
+                geom, box = fcl.Cylinder(r, ln), (np.zeros(3), np.array([r, r, ln / 2]))
+            else:
+                geom, box = fcl.Sphere(d["sphere"]), (np.zeros(3), np.full(3, d["sphere"]))
+            self.parts.append((d["link"], d["origin"], geom, d["name"], box))
         self.objects = [fcl.CollisionObject(p[2], fcl.Transform()) for p in self.parts]
         self.part_link = np.array([p[0] for p in self.parts])
         self.part_origin = np.stack([p[1] for p in self.parts])

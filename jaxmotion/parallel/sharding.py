@@ -195,14 +195,15 @@ def _shard_map(f, mesh, in_specs, out_specs):
 
 
 @functools.lru_cache(maxsize=64)
-def _plan_shard_map(mesh: Mesh, cfg: PlanConfig, joint_goal: bool, batched_world: bool, has_world: bool):
+def _plan_shard_map(mesh: Mesh, cfg: PlanConfig, joint_goal: bool, batched_world: bool, has_world: bool,
+                    has_meshes: bool = False):
     b, w = P(BATCH_AXIS), (P(BATCH_AXIS) if batched_world else P())
 
-    def _plan_shard_map(robot, world, starts, gp, gq, keys):
+    def _plan_shard_map(robot, world, starts, gp, gq, keys, meshes):
         return _plan_batch_jit(robot, world if has_world else None, starts, gp, gq, keys, cfg, joint_goal,
-                               batched_world)
+                               batched_world, meshes=meshes if has_meshes else None)
 
-    return jax.jit(_shard_map(_plan_shard_map, mesh, (P(), w if has_world else P(), b, b, b, b), b))
+    return jax.jit(_shard_map(_plan_shard_map, mesh, (P(), w if has_world else P(), b, b, b, b, P()), b))
 
 
 @functools.lru_cache(maxsize=64)
@@ -228,11 +229,11 @@ def _check_partition(partition: str) -> None:
 def plan_batch_sharded(robot: Robot, world, start, goal, config: PlanConfig = PlanConfig(), key=None, *,
                        devices: Devices = None, mesh: Optional[Mesh] = None,
                        process_local: bool = False, return_padded: bool = False,
-                       partition: str = "spmd") -> MotionPlan:
+                       partition: str = "spmd", meshes=None) -> MotionPlan:
     """`plan_batch` with the batch split over several devices (and hosts); same arguments and results.
 
     Args:
-        robot, world, start, goal, config, key: as `plan_batch` (world: one shared World, a batched
+        robot, world, start, goal, config, key, meshes: as `plan_batch` (world: one shared World, a batched
             World with leading axis B, a list of Worlds of one capacity, or None).
         devices: None (every device), an int N (the first N local devices) or a list of devices.
         mesh: a `jax.sharding.Mesh` with an axis "batch" instead of `devices`.
@@ -253,17 +254,19 @@ def plan_batch_sharded(robot: Robot, world, start, goal, config: PlanConfig = Pl
     """
     _check_partition(partition)
     mesh = _resolve_mesh(devices, mesh)
-    start, gp, gq, joint_goal, world, batched_world, key = _batch_inputs(robot, world, start, goal, key)
+    start, gp, gq, joint_goal, world, batched_world, key = _batch_inputs(robot, world, start, goal, key, meshes)
     B = start.shape[0]
     lay = _Layout(mesh, B, process_local)
     keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(lay.offset + jnp.arange(B))
     starts, gp, gq, keys = lay.shard((start, gp, gq, keys))
     world = lay.shard(world) if batched_world else lay.replicate(world)
     if partition == "shard_map":
-        fn = _plan_shard_map(mesh, config, joint_goal, batched_world, world is not None)
-        res = fn(lay.replicate(robot), world if world is not None else jnp.zeros(()), starts, gp, gq, keys)
+        fn = _plan_shard_map(mesh, config, joint_goal, batched_world, world is not None, meshes is not None)
+        res = fn(lay.replicate(robot), world if world is not None else jnp.zeros(()), starts, gp, gq, keys,
+                 lay.replicate(meshes) if meshes is not None else jnp.zeros(()))
     else:
-        res = _plan_batch_jit(lay.replicate(robot), world, starts, gp, gq, keys, config, joint_goal, batched_world)
+        res = _plan_batch_jit(lay.replicate(robot), world, starts, gp, gq, keys, config, joint_goal, batched_world,
+                              meshes=None if meshes is None else lay.replicate(meshes))
     return lay.unpad(res, return_padded)
 
 

@@ -1,5 +1,6 @@
 """Motion generation: validate start -> collision-free IK -> seeds -> trajopt (+ dt re-opt) ->
-interpolate -> validate, with attempts on fresh seeds. The whole pipeline, attempts included, is one
+interpolate -> validate (spheres; and, given the robot's `CollisionMeshes`, the meshes on a 1 ms grid),
+with attempts on fresh seeds. The whole pipeline, attempts included, is one
 jittable function: `plan` works inside a user's `jax.jit` and under `jax.vmap`; `plan_batch` plans B
 problems (different starts, goals and worlds of one capacity) in one call.
 """
@@ -17,12 +18,14 @@ import numpy as np
 from jaxmotion import status as st
 from jaxmotion._pytree import pytree_dataclass
 from jaxmotion.costs.collision import self_collision_distance, sphere_world_distance
+from jaxmotion.costs.mesh_collision import DEFAULT_CHUNK, DEFAULT_MARGIN, trajectory_mesh_collision
 from jaxmotion.planning.graph import collision_free_fn, path_seeds
 from jaxmotion.planning.graph_core import GraphPlannerConfig, plan_path_core
 from jaxmotion.planning.ik import IKConfig, _solve_one
 from jaxmotion.planning.trajopt import (TrajOptConfig, TrajOptResult, check_horizon, finish_stages,
                                        linear_seed, optimize_trajectory, prepare_seeds, trajopt_stage, via_seed)
 from jaxmotion.robot.kinematics import forward_kinematics
+from jaxmotion.robot.meshes import CollisionMeshes
 from jaxmotion.robot.model import Robot
 from jaxmotion.world.world import World, stack_worlds
 
@@ -77,6 +80,13 @@ class PlanConfig:
     # table_under_pick on the CPU: 4 of 4 first-attempt TRAJOPT_FAILs feasible with its seed)
     graph_seeds_after: int = 1
     graph: GraphPlannerConfig = GraphPlannerConfig()
+    # the mesh check (when `plan` is given the robot's CollisionMeshes): the output trajectory
+    # re-interpolated every `mesh_fine_dt` s (the grid jaxmotion.validate checks), obstacles grown by
+    # `mesh_margin` m; a plan whose meshes touch the world fails the attempt (MESH_COLLISION) and the
+    # next attempt runs. `mesh_chunk`: narrow-phase pairs per step (memory vs loop trips)
+    mesh_fine_dt: float = 1e-3
+    mesh_margin: float = DEFAULT_MARGIN
+    mesh_chunk: int = DEFAULT_CHUNK
     # plan_batch of B >= retry_min_batch problems (outside jit): attempt 1 for all of them, then the
     # failed ones gathered into calls of ceil(B * retry_fraction) problems for the remaining attempts.
     # Under vmap a while loop runs every problem until the slowest is done, so a batch with a few hard
@@ -201,28 +211,44 @@ def _attempt_keys(key):
     return k_ik, k_traj, jax.random.fold_in(k_traj, 7)
 
 
-def _attempt(robot, world, start, goal_pose, goal_q, key, attempt, cfg: PlanConfig, joint_goal: bool):
-    """One attempt: IK (pose goals) -> seeds -> trajopt. Returns (TrajOptResult, ik_ok, aimed goal q,
-    seed source, graph found)."""
+def _mesh_check(robot, world, meshes: Optional[CollisionMeshes], res: TrajOptResult, cfg: PlanConfig):
+    """(result with success cleared where the meshes touch the world, mesh hit ()). Only a successful
+    result is checked (a failed one has no candidate pairs: the narrow phase does not run)."""
+    if meshes is None or world is None:
+        return res, jnp.zeros((), bool)
+    tc = cfg.trajopt
+    hit = trajectory_mesh_collision(meshes, robot, world, res.q, res.qd, res.qdd, tc.output_dt,
+                                    jnp.where(res.success, res.length, 0), cfg.mesh_fine_dt, cfg.mesh_margin,
+                                    cfg.mesh_chunk, active=res.success)
+    return res.replace(success=res.success & ~hit), hit
+
+
+def _attempt(robot, world, start, goal_pose, goal_q, key, attempt, cfg: PlanConfig, joint_goal: bool, meshes=None):
+    """One attempt: IK (pose goals) -> seeds -> trajopt -> mesh check. Returns (TrajOptResult, ik_ok,
+    aimed goal q, seed source, graph found, meshes hit)."""
     k_ik, k_traj, k_graph = _attempt_keys(key)
     targets, target_ok, ik_ok = _ik_targets(robot, world, start, goal_pose, goal_q, k_ik, cfg, joint_goal)
     seeds, graph_ok = _seeds(robot, world, start, targets, target_ok, attempt, k_graph, cfg)
     res = optimize_trajectory(robot, world, start, seeds, goal_pose, targets[0], k_traj, cfg.trajopt, joint_goal)
+    res, mesh_hit = _mesh_check(robot, world, meshes, res, cfg)
     source = jnp.asarray(_seed_layout(cfg), jnp.int32)[res.seed_index]
-    return res, ik_ok, targets[0], source, graph_ok
+    return res, ik_ok, targets[0], source, graph_ok, mesh_hit
 
 
 def _attempt_zeros(dof: int, cfg: PlanConfig, dtype):
     """Zeros shaped as `_attempt`'s output, the attempt loop's initial carry."""
     b = jnp.zeros((), bool)
-    return TrajOptResult.zeros(cfg.trajopt, dof, dtype), b, jnp.zeros((dof,), dtype), jnp.zeros((), jnp.int32), b
+    return TrajOptResult.zeros(cfg.trajopt, dof, dtype), b, jnp.zeros((dof,), dtype), jnp.zeros((), jnp.int32), b, b
 
 
-def _make_plan(res, n, ik_ok, aimed, source, graph_ok, start_code, start_c, goal_ok, cfg: PlanConfig) -> MotionPlan:
+def _make_plan(res, n, ik_ok, aimed, source, graph_ok, mesh_hit, start_code, start_c, goal_ok,
+               cfg: PlanConfig) -> MotionPlan:
     status = jnp.where(~goal_ok, st.INVALID_GOAL,
                        jnp.where(start_code != st.SUCCESS, start_code,
                                  jnp.where(res.success, st.SUCCESS,
-                                           jnp.where(~ik_ok, st.IK_FAIL, st.TRAJOPT_FAIL)))).astype(jnp.int32)
+                                           jnp.where(~ik_ok, st.IK_FAIL,
+                                                     jnp.where(mesh_hit, st.MESH_COLLISION,
+                                                               st.TRAJOPT_FAIL))))).astype(jnp.int32)
     success = res.success & (status == st.SUCCESS)
     q = jnp.where(n > 0, res.q, start_c)
     return MotionPlan(success=success, status=status, q=q, qd=res.qd, qdd=res.qdd, qddd=res.qddd,
@@ -234,14 +260,14 @@ def _make_plan(res, n, ik_ok, aimed, source, graph_ok, start_code, start_c, goal
 
 
 def _plan_one(robot: Robot, world: Optional[World], start, goal_pose, goal_q, key, cfg: PlanConfig,
-              joint_goal: bool, attempts=None) -> MotionPlan:
+              joint_goal: bool, attempts=None, meshes=None) -> MotionPlan:
     """Attempts `attempts = (first, last)` (traced int32; default all of them) until one succeeds;
     attempt i draws its keys from fold_in(key, i), so a retry from attempt i on (`plan_batch`'s
     compacted retries) continues the same sequence."""
     start_code, start_c, goal_ok, goal_pose, goal_q = _prepare(robot, world, start, goal_pose, goal_q, cfg,
                                                                joint_goal)
     attempt = lambda i: _attempt(robot, world, start_c, goal_pose, goal_q, jax.random.fold_in(key, i), i,  # noqa: E731
-                                 cfg, joint_goal)
+                                 cfg, joint_goal, meshes)
     init = _attempt_zeros(robot.dof, cfg, start_c.dtype)
     runnable = (start_code == st.SUCCESS) & goal_ok
     first, last = (0, cfg.max_attempts) if attempts is None else attempts
@@ -260,8 +286,8 @@ def _plan_one(robot: Robot, world: Optional[World], start, goal_pose, goal_q, ke
 
 
 def _plan_batch(robot, worlds, starts, goal_poses, goal_qs, keys, cfg: PlanConfig, joint_goal: bool,
-                batched_world: bool, attempts=None):
-    fn = lambda w, s, gp, gq, k: _plan_one(robot, w, s, gp, gq, k, cfg, joint_goal, attempts)  # noqa: E731
+                batched_world: bool, attempts=None, meshes=None):
+    fn = lambda w, s, gp, gq, k: _plan_one(robot, w, s, gp, gq, k, cfg, joint_goal, attempts, meshes)  # noqa: E731
     return jax.vmap(fn, in_axes=(0 if batched_world else None, 0, 0, 0, 0))(worlds, starts, goal_poses, goal_qs, keys)
 
 
@@ -297,7 +323,8 @@ def _split_goal(robot: Robot, goal, batch_ndim_hint=None):
     return g.reshape(B, G, nt, 7), jnp.broadcast_to(jnp.zeros(robot.dof, jnp.float32), (B, robot.dof)), False, batch
 
 
-def plan_batch(robot: Robot, world, start, goal, config: PlanConfig = PlanConfig(), key=None) -> MotionPlan:
+def plan_batch(robot: Robot, world, start, goal, config: PlanConfig = PlanConfig(), key=None,
+               meshes: Optional[CollisionMeshes] = None) -> MotionPlan:
     """Plan B problems in one call.
 
     Args:
@@ -308,23 +335,27 @@ def plan_batch(robot: Robot, world, start, goal, config: PlanConfig = PlanConfig
         goal: poses (B, 7) / (B, n_tools, 7), a `GoalSet` (B, G, ...), or a `JointGoal` (B, dof).
         config: PlanConfig (static).
         key: PRNG key; problem b uses fold_in(key, b).
+        meshes: the robot's `CollisionMeshes` (`load_collision_meshes(robot)`): each attempt's
+            trajectory is then also checked with the meshes against the world on a 1 ms grid
+            (`PlanConfig.mesh_fine_dt`), and one that touches it fails with MESH_COLLISION (the next
+            attempt runs). None: the sphere model only.
     Returns:
         MotionPlan with leading axis B.
     Outside jit, a batch of at least `config.retry_min_batch` problems runs its first attempt for all
     and its further attempts only for those that failed (`PlanConfig.retry_fraction`): the same plans
     as one vmapped loop, up to floating-point differences between programs of other batch sizes.
     """
-    start, gp, gq, joint_goal, world, batched_world, key = _batch_inputs(robot, world, start, goal, key)
+    start, gp, gq, joint_goal, world, batched_world, key = _batch_inputs(robot, world, start, goal, key, meshes)
     B = start.shape[0]
     keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(B))
     run = lambda w, s, p, q, k, a: _plan_batch_jit(robot, w, s, p, q, k, config, joint_goal, batched_world,  # noqa
-                                                   jnp.asarray(a, jnp.int32))
+                                                   jnp.asarray(a, jnp.int32), meshes)
     m = math.ceil(B * config.retry_fraction)
     if (config.max_attempts < 2 or config.retry_fraction <= 0 or B < max(config.retry_min_batch, 2) or m >= B
             or any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves((start, gp, gq, world, key)))):
         return run(world, start, gp, gq, keys, (0, config.max_attempts))
     res = run(world, start, gp, gq, keys, (0, 1))
-    retry = np.flatnonzero(np.isin(np.asarray(res.status), (st.IK_FAIL, st.TRAJOPT_FAIL)))
+    retry = np.flatnonzero(np.isin(np.asarray(res.status), (st.IK_FAIL, st.TRAJOPT_FAIL, st.MESH_COLLISION)))
     for c in range(0, len(retry), m):
         idx = retry[c:c + m]
         pad = np.concatenate([idx, np.full(m - len(idx), idx[-1])])  # one shape: one compile
@@ -335,9 +366,16 @@ def plan_batch(robot: Robot, world, start, goal, config: PlanConfig = PlanConfig
     return res
 
 
-def _batch_inputs(robot: Robot, world, start, goal, key):
+def _batch_inputs(robot: Robot, world, start, goal, key, meshes=None):
     """Checked `plan_batch` inputs (shared with `plan_batch_sharded`): start (B, dof), goal poses and
     joints, whether the goal is a JointGoal, the world (a list stacked), whether it is batched, key."""
+    if meshes is not None:
+        if not isinstance(meshes, CollisionMeshes):
+            raise TypeError(f"meshes must be CollisionMeshes (load_collision_meshes(robot)), got {type(meshes).__name__}")
+        links = [robot.link_names[i] if 0 <= i < robot.n_links else None for i in meshes.part_link.array.tolist()]
+        if links != list(meshes.part_names):
+            raise ValueError(f"meshes are for links {list(meshes.part_names)}, not {robot.name!r}'s: "
+                             "load them with load_collision_meshes(robot) for this robot")
     start = jnp.asarray(start, jnp.float32)
     robot.check_q(start)
     gp, gq, joint_goal, _ = _split_goal(robot, goal)
@@ -363,11 +401,12 @@ def _as_batch_of_one(goal):
 
 
 def plan(robot: Robot, world: Optional[World], start, goal, config: PlanConfig = PlanConfig(),
-         key=None) -> MotionPlan:
+         key=None, meshes: Optional[CollisionMeshes] = None) -> MotionPlan:
     """Plan one collision-free, minimum-jerk motion from `start` (dof,) to `goal`.
 
     `goal` is a pose (7,) / (n_tools, 7) [x, y, z, qw, qx, qy, qz] for the tool frame(s), a
     `GoalSet` (G, ...), or a `JointGoal` (dof,). Works inside `jax.jit` and under `jax.vmap`.
+    `meshes` (`load_collision_meshes(robot)`) adds the mesh check of `plan_batch`.
 
     >>> import jaxmotion as jm
     >>> robot = jm.load_robot("franka_panda")
@@ -378,7 +417,7 @@ def plan(robot: Robot, world: Optional[World], start, goal, config: PlanConfig =
     if start.shape != (robot.dof,):
         raise ValueError(f"start must have shape ({robot.dof},), got {start.shape}; use plan_batch for batches")
     goal = _as_batch_of_one(goal)
-    res = plan_batch(robot, world, start[None], goal, config, key)
+    res = plan_batch(robot, world, start[None], goal, config, key, meshes)
     return jax.tree_util.tree_map(lambda a: a[0], res)
 
 
@@ -395,6 +434,7 @@ _t_graph_ok = jax.jit(lambda robot, world, start, targets, target_ok, attempt, k
     robot, world, start, targets, target_ok, attempt, k_graph, cfg)[1], static_argnames=("cfg",))
 _t_stage = jax.jit(trajopt_stage, static_argnames=("cfg", "joint_goal"))
 _t_finish = jax.jit(finish_stages, static_argnames=("cfg", "joint_goal"))
+_t_mesh = jax.jit(_mesh_check, static_argnames=("cfg",))
 _t_make = jax.jit(_make_plan, static_argnames=("cfg",))
 _t_keys = jax.jit(lambda k, i: _attempt_keys(jax.random.fold_in(k, i)))
 
@@ -407,7 +447,7 @@ def _timed(fn, *args, **kwargs):
     return out, time.perf_counter() - t0
 
 
-def _plan_staged(robot, world, start, goal_pose, goal_q, key, cfg: PlanConfig, joint_goal: bool):
+def _plan_staged(robot, world, start, goal_pose, goal_q, key, cfg: PlanConfig, joint_goal: bool, meshes=None):
     import time
 
     t_all = time.perf_counter()
@@ -443,8 +483,12 @@ def _plan_staged(robot, world, start, goal_pose, goal_q, key, cfg: PlanConfig, j
             res, dt = _timed(_t_finish, robot, world, last, last_dt, prev, prev_dt, goal_pose, targets[0], cfg=tc,
                              joint_goal=joint_goal)
             add("finish", dt)
+            mesh_hit = jnp.zeros((), bool)
+            if meshes is not None and world is not None:
+                (res, mesh_hit), dt = _timed(_t_mesh, robot, world, meshes, res, cfg=cfg)
+                add("mesh_check", dt)
             source = jnp.asarray(_seed_layout(cfg), jnp.int32)[res.seed_index]
-            out, n = (res, ik_ok, targets[0], source, graph_ok), i + 1
+            out, n = (res, ik_ok, targets[0], source, graph_ok, mesh_hit), i + 1
             if bool(res.success):
                 break
     if out is None:
@@ -456,7 +500,7 @@ def _plan_staged(robot, world, start, goal_pose, goal_q, key, cfg: PlanConfig, j
 
 
 def plan_timed(robot: Robot, world: Optional[World], start, goal, config: PlanConfig = PlanConfig(), key=None,
-               warmup: bool = True):
+               warmup: bool = True, meshes: Optional[CollisionMeshes] = None):
     """Profile `plan`'s stages on the host: -> (MotionPlan, timings).
 
     Runs the pipeline of `plan` (start validation, IK, seeding, trajopt stage 1, retime + stage 2,
@@ -464,7 +508,7 @@ def plan_timed(robot: Robot, world: Optional[World], start, goal, config: PlanCo
     blocking after each, so it returns what `plan(robot, world, start, goal, config, key)` returns
     (up to floating-point differences between the programs) and wall times in seconds:
     {"start_validation", "ik", "seeding", "trajopt_stage1", "trajopt_stage2", "finish", "total"}
-    (summed over attempts) and "attempts". With `warmup` a first, untimed run compiles every stage
+    (and "mesh_check" with `meshes`; summed over attempts) and "attempts". With `warmup` a first, untimed run compiles every stage
     ("compile_and_first_run" holds its wall time), so the times are warm. Not jittable (host loop);
     for throughput use `plan` / `plan_batch`, which fuse everything into one program.
     """
@@ -480,9 +524,9 @@ def plan_timed(robot: Robot, world: Optional[World], start, goal, config: PlanCo
     first = None
     if warmup:
         t0 = time.perf_counter()
-        _plan_staged(robot, world, start, gp[0], gq[0], key, config, joint_goal)
+        _plan_staged(robot, world, start, gp[0], gq[0], key, config, joint_goal, meshes)
         first = time.perf_counter() - t0
-    result, times = _plan_staged(robot, world, start, gp[0], gq[0], key, config, joint_goal)
+    result, times = _plan_staged(robot, world, start, gp[0], gq[0], key, config, joint_goal, meshes)
     if first is not None:
         times["compile_and_first_run"] = first
     return result, times

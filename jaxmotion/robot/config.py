@@ -26,6 +26,19 @@ def available_robots() -> list[str]:
     return sorted(p.name for p in ROBOTS_DIR.iterdir() if p.is_dir() and (p / f"{p.name}.yml").is_file())
 
 
+def robot_urdf(robot: Robot) -> Path:
+    """The URDF of a bundled robot (`robots/<name>/<name>.yml`'s model). Raises ValueError when the
+    robot is not bundled or is an MJCF robot (callers that read collision geometry take `urdf=`)."""
+    cfg_path = ROBOTS_DIR / robot.name / f"{robot.name}.yml"
+    if not cfg_path.is_file():
+        raise ValueError(f"no bundled robot config for {robot.name!r} ({cfg_path}); pass urdf=...")
+    model = yaml.safe_load(cfg_path.read_text())["model"]
+    path = (cfg_path.parent / model).resolve()
+    if path.suffix != ".urdf":
+        raise ValueError(f"{robot.name!r} is not a URDF robot ({path.name}); pass urdf=...")
+    return path
+
+
 def load_robot(name_or_path: str | Path) -> Robot:
     """Load a robot by bundled name (a folder under robots/) or by the path of a robot config yml.
 

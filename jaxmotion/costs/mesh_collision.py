@@ -1,0 +1,191 @@
+"""Exact, jittable collision of a robot's collision MESHES with a World (no sphere model).
+
+The planner optimises against spheres, which never match the meshes exactly: a plan can be free under
+its spheres and still touch an obstacle with a mesh (a "false success" for a mesh validator). This
+module checks configurations, or a whole output trajectory at a fine time grid, with the meshes of
+`jaxmotion.robot.meshes.CollisionMeshes`, inside jit / vmap, so `plan` can reject and retry such plans.
+
+Obstacles: each is a box (+) disc (+) ball in its own frame: half extents h, a disc of radius r in the
+local xy plane and the margin m as a ball. A cuboid is exact (r = 0); a cylinder is the box (0, 0, H/2)
+(+) disc r, exact; a capsule is bounded by its enclosing cylinder (length L + 2r) and a sphere by the
+cylinder of radius r, height 2r (conservative: they may report a collision the exact shape has not).
+
+A part collides with an obstacle iff one of its triangles intersects the obstacle or the obstacle lies
+inside it. Triangles: the separating-axis test with the obstacle's exact support function
+(sum_i h_i |a_i| + r |a_xy| + m |a|) on candidate axes. For boxes the 13 axes (3 face normals, the
+triangle normal, 9 edge cross products) make the test exact; for the round shapes the axes also cover
+the 16 directions of a circumscribed 16-gon prism, and any axis that separates that prism separates the
+shape, so the test never misses a collision and reports at most what the prism touches (2% of r more).
+Containment (an obstacle inside a part's closed mesh, touching no triangle): the obstacle's centre
+inside the part's convex hull.
+
+Broad phase: a part's bounding ball against the obstacle's box grown by r; candidate pairs go to the
+narrow phase in chunks of `chunk` pairs (a while loop: every candidate is checked, no capacity can
+overflow; the trajectory check stops at its first hit). Self-collision of meshes is not checked here.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+
+from jaxmotion.geometry.rotation import quat_to_matrix
+from jaxmotion.robot.kinematics import link_frames
+from jaxmotion.robot.meshes import CollisionMeshes
+from jaxmotion.robot.model import Robot
+from jaxmotion.world.world import World
+
+DEFAULT_MARGIN = 1e-4  # m the obstacles are grown by: float32 round-off, well below any clearance we keep
+DEFAULT_CHUNK = 512  # candidate (configuration, part, obstacle) pairs per narrow-phase step
+
+# fixed axes in the obstacle frame: the box's face normals, then (round shapes) the 16-gon's other
+# radial directions (its face normals and cap-edge directions, k pi / 8)
+_BOX_DIRS = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+_ROUND_DIRS = _BOX_DIRS + tuple((math.cos(k * math.pi / 8), math.sin(k * math.pi / 8), 0.0) for k in (1, 2, 3, 5, 6, 7))
+
+
+def obstacle_groups(world: World):
+    """The world's obstacles as box (+) disc shapes, in two groups (boxes, round shapes).
+
+    Returns ((R (M, 3, 3), t (M, 3), half (M, 3), disc radius (M,), mask (M,)), round: bool) pairs."""
+    cub = (quat_to_matrix(world.cuboid_pose[:, 3:]), world.cuboid_pose[:, :3], 0.5 * world.cuboid_dims,
+           jnp.zeros_like(world.cuboid_dims[:, 0]), world.cuboid_mask)
+    zero = lambda x: jnp.zeros_like(x)  # noqa: E731
+    cyl_half = jnp.stack([zero(world.cylinder_radius), zero(world.cylinder_radius), 0.5 * world.cylinder_height], -1)
+    cap_half = jnp.stack([zero(world.capsule_radius), zero(world.capsule_radius),
+                          0.5 * world.capsule_length + world.capsule_radius], -1)
+    sph_half = jnp.stack([zero(world.sphere_radius), zero(world.sphere_radius), world.sphere_radius], -1)
+    eye = jnp.broadcast_to(jnp.eye(3, dtype=world.sphere_center.dtype), world.sphere_center.shape[:-1] + (3, 3))
+    rnd = (jnp.concatenate([quat_to_matrix(world.cylinder_pose[:, 3:]), quat_to_matrix(world.capsule_pose[:, 3:]), eye]),
+           jnp.concatenate([world.cylinder_pose[:, :3], world.capsule_pose[:, :3], world.sphere_center]),
+           jnp.concatenate([cyl_half, cap_half, sph_half]),
+           jnp.concatenate([world.cylinder_radius, world.capsule_radius, world.sphere_radius]),
+           jnp.concatenate([world.cylinder_mask, world.capsule_mask, world.sphere_mask]))
+    return ((cub, False), (rnd, True))
+
+
+def _support(a, half, r, margin):
+    """Half-width of box(half) (+) disc(r in xy) (+) ball(margin) projected on axes a (..., 3)."""
+    return (jnp.sum(jnp.abs(a) * half, -1) + r * jnp.sqrt(a[..., 0] ** 2 + a[..., 1] ** 2 + 1e-30)
+            + margin * jnp.sqrt(jnp.sum(a * a, -1) + 1e-30))
+
+
+def triangles_overlap(tris, half, r, margin, round_shape: bool):
+    """Separating-axis test of triangles (..., 3, 3) (obstacle-frame vertices) against obstacles (half
+    (..., 3), disc radius r (...), broadcast against the triangles' batch): (...,) bool, True where a
+    triangle touches the shape grown by `margin`."""
+    dirs = jnp.asarray(_ROUND_DIRS if round_shape else _BOX_DIRS, tris.dtype)  # (D, 3)
+    v0, v1, v2 = tris[..., 0, :], tris[..., 1, :], tris[..., 2, :]
+    edges = jnp.stack([v1 - v0, v2 - v1, v0 - v2], -2)  # (..., 3, 3)
+    normal = jnp.cross(edges[..., 0, :], edges[..., 1, :])[..., None, :]
+    cross = jnp.cross(edges[..., :, None, :], dirs).reshape(tris.shape[:-2] + (3 * dirs.shape[0], 3))
+    axes = jnp.concatenate([jnp.broadcast_to(dirs, tris.shape[:-2] + dirs.shape), normal, cross], -2)  # (..., A, 3)
+    proj = jnp.einsum("...ai,...vi->...av", axes, tris)  # (..., A, 3)
+    s = _support(axes, half[..., None, :], jnp.asarray(r)[..., None], margin)
+    separated = (jnp.min(proj, -1) > s) | (jnp.max(proj, -1) < -s)
+    return ~jnp.any(separated, -1)
+
+
+def _part_poses(robot: Robot, meshes: CollisionMeshes, q):
+    R, t = link_frames(robot, q)
+    idx = jnp.asarray(meshes.part_link.array)
+    return R[..., idx, :, :], t[..., idx, :]  # (N, P, 3, 3), (N, P, 3)
+
+
+def _candidates(meshes, Rp, tp, group, margin):
+    """(N, P, M) pairs whose part ball reaches the obstacle's box grown by its disc radius."""
+    Ro, to, half, r, mask = group
+    cw = jnp.einsum("npij,pj->npi", Rp, meshes.center) + tp  # ball centres (N, P, 3)
+    cl = jnp.einsum("mji,npmj->npmi", Ro, cw[:, :, None, :] - to)  # in each obstacle's frame
+    gap = jnp.linalg.norm(jnp.maximum(jnp.abs(cl) - half, 0.0), axis=-1) - r
+    return mask & (gap <= meshes.radius[:, None] + margin)
+
+
+def _pair_hits(meshes, Rp, tp, group, round_shape, margin, n, p, m):
+    """Narrow phase of pairs (configuration n, part p, obstacle m), each (K,) int: (K,) bool."""
+    Ro, to, half, r, _ = group
+    Rpk, tpk, Rok, tok = Rp[n, p], tp[n, p], Ro[m], to[m]  # (K, 3, 3), (K, 3) ...
+    A = jnp.einsum("kji,kjl->kil", Rok, Rpk)  # part -> obstacle rotation
+    b = jnp.einsum("kji,kj->ki", Rok, tpk - tok)
+    tris = jnp.einsum("kil,kfvl->kfvi", A, meshes.triangles[p]) + b[:, None, None, :]  # (K, F, 3, 3)
+    hit = triangles_overlap(tris, half[m][:, None], r[m][:, None], margin, round_shape)
+    hit = jnp.any(hit & meshes.triangle_mask[p], -1)
+    c = jnp.einsum("kji,kj->ki", Rpk, tok - tpk)  # obstacle centre in the part's frame
+    inside = jnp.all(jnp.einsum("khi,ki->kh", meshes.hull_normals[p], c) <= meshes.hull_offsets[p], -1)
+    return hit | inside
+
+
+def _narrow(meshes, Rp, tp, group, round_shape, cand, margin, chunk, stop_at_first):
+    """Every candidate pair of `cand` (N, P, M) through the narrow phase: (N,) bool hits."""
+    N, P, M = cand.shape
+    flat = cand.reshape(-1)
+    rank = jnp.cumsum(flat) - 1
+    total = rank[-1] + 1 if flat.shape[0] else jnp.zeros((), rank.dtype)
+    K = min(chunk, max(flat.shape[0], 1))
+
+    def body(c):
+        i, hits = c
+        sel = flat & (rank >= i * K) & (rank < (i + 1) * K)
+        (idx,) = jnp.nonzero(sel, size=K, fill_value=0)
+        valid = jnp.arange(K) < jnp.minimum(total - i * K, K)
+        n, rest = jnp.divmod(idx, P * M)
+        p, m = jnp.divmod(rest, M)
+        h = _pair_hits(meshes, Rp, tp, group, round_shape, margin, n, p, m) & valid
+        return i + 1, hits.at[n].max(h)
+
+    def cond(c):
+        i, hits = c
+        go = i * K < total
+        return go & ~jnp.any(hits) if stop_at_first else go
+
+    return jax.lax.while_loop(cond, body, (jnp.zeros((), rank.dtype), jnp.zeros((N,), bool)))[1]
+
+
+def mesh_world_collision(meshes: CollisionMeshes, robot: Robot, world: World, q, margin: float = DEFAULT_MARGIN,
+                         chunk: int = DEFAULT_CHUNK, stop_at_first: bool = False, valid=None):
+    """Whether the robot's collision meshes touch the world at configurations q (N, dof): (N,) bool.
+
+    `valid` (N,) bool: configurations to check (others report False). With `stop_at_first` the narrow
+    phase may stop once some configuration hits (the others then may report False): for `any`."""
+    q = jnp.asarray(q)
+    Rp, tp = _part_poses(robot, meshes, q)
+    hits = jnp.zeros(q.shape[:1], bool)
+    for group, round_shape in obstacle_groups(world):
+        if group[4].shape[0] == 0:
+            continue
+        cand = _candidates(meshes, Rp, tp, group, margin)
+        if valid is not None:
+            cand = cand & valid[:, None, None]
+        hits = hits | _narrow(meshes, Rp, tp, group, round_shape, cand, margin, chunk, stop_at_first)
+    return hits
+
+
+def fine_samples(q, qd, qdd, dt: float, length, fine_dt: float = 1e-3):
+    """The quintic Hermite through samples (q, qd, qdd) (n, dof) at `dt` (static), at `fine_dt` steps:
+    ((n - 1) S + 1, dof) positions and a (.,) mask of those within the first `length` samples, where
+    S = ceil(dt / fine_dt) (the grid `jaxmotion.validate` re-interpolates on)."""
+    n, dof = q.shape
+    S = max(int(math.ceil(dt / fine_dt - 1e-9)), 1)
+    s = (jnp.arange(S, dtype=q.dtype) / S)[:, None, None]
+    p0, v0, a0 = q[:-1], qd[:-1] * dt, qdd[:-1] * dt * dt
+    p1, v1, a1 = q[1:], qd[1:] * dt, qdd[1:] * dt * dt
+    s2, s3 = s * s, s * s * s
+    s4, s5 = s3 * s, s3 * s2
+    x = ((1 - 10 * s3 + 15 * s4 - 6 * s5) * p0 + (s - 6 * s3 + 8 * s4 - 3 * s5) * v0
+         + 0.5 * (s2 - 3 * s3 + 3 * s4 - s5) * a0 + 0.5 * (s3 - 2 * s4 + s5) * a1
+         + (-4 * s3 + 7 * s4 - 3 * s5) * v1 + (10 * s3 - 15 * s4 + 6 * s5) * p1)  # (S, n - 1, dof)
+    x = jnp.concatenate([jnp.swapaxes(x, 0, 1).reshape(-1, dof), q[-1:]], 0)
+    return x, jnp.arange(x.shape[0]) <= (jnp.clip(length, 1, n) - 1) * S
+
+
+def trajectory_mesh_collision(meshes: CollisionMeshes, robot: Robot, world: World, q, qd, qdd, dt: float, length,
+                              fine_dt: float = 1e-3, margin: float = DEFAULT_MARGIN, chunk: int = DEFAULT_CHUNK,
+                              active=True):
+    """Whether an output trajectory (q, qd, qdd (n, dof) at `dt`, first `length` samples) touches the
+    world with its meshes, at every output sample and on the `fine_dt` re-interpolation: () bool.
+    `active` () bool: False skips the narrow phase and reports False (a traced switch, for vmap)."""
+    x, valid = fine_samples(q, qd, qdd, dt, length, fine_dt)
+    valid = valid & active
+    return jnp.any(mesh_world_collision(meshes, robot, world, x, margin, chunk, True, valid))
