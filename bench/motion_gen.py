@@ -494,6 +494,8 @@ def build_parser():
                          "(jaxmotion.plan_batch_sharded; 1: plain plan_batch)")
     ap.add_argument("--config", default=None, choices=["default", "nograph", "graph0", "cpu", "wide"],
                     help="PlanConfig: default (GPU), the small CPU one (default with --quick) or wide (more seeds)")
+    ap.add_argument("--no-mesh-check", action="store_true",
+                    help="plan without the planner's mesh check (plan(..., meshes=)): spheres only")
     ap.add_argument("--no-ompl", action="store_true")
     ap.add_argument("--ompl-workers", type=int, default=None, help="default: cores - 2")
     ap.add_argument("--ompl-time-limit", type=float, default=5.0, help="s per problem")
@@ -555,6 +557,15 @@ def main(argv=None) -> int:
     goal_modes = ["pose", "joint"] if args.goal == "both" else [args.goal]
     timing_modes = ["batched", "latency"] if args.mode == "both" else [args.mode]
     robot = jm.load_robot(args.robot)
+    meshes = None
+    if not args.no_mesh_check:
+        from jaxmotion.robot.meshes import load_collision_meshes
+
+        meshes = load_collision_meshes(robot)
+        cfg_label += (f"; mesh check on (collision meshes vs the world every {cfg.mesh_fine_dt * 1e3:g} ms, "
+                      f"margin {cfg.mesh_margin * 1e3:g} mm; a hit retries)")
+    else:
+        cfg_label += "; mesh check off (spheres only)"
     cap = capacity_for(allp)
     cpu_count = os.cpu_count() or 2
 
@@ -621,8 +632,8 @@ def main(argv=None) -> int:
 
     def batch_call(w, s, g, key):
         if args.devices > 1:  # the batch axis split over a 1-D device mesh, same program and keys
-            return jm.plan_batch_sharded(robot, w, s, g, cfg, key, devices=args.devices)
-        return jm.plan_batch(robot, w, s, g, cfg, key)
+            return jm.plan_batch_sharded(robot, w, s, g, cfg, key, devices=args.devices, meshes=meshes)
+        return jm.plan_batch(robot, w, s, g, cfg, key, meshes=meshes)
 
     if "batched" in timing_modes:
         chunk = n if args.chunk <= 0 else min(args.chunk, n)
@@ -682,10 +693,10 @@ def main(argv=None) -> int:
             goals = [jm.JointGoal(jnp.asarray(g)) for g in goal_q] if goal_mode == "joint" else \
                 [jnp.asarray(g) for g in goal_pose]
             t0 = time.perf_counter()
-            block(jm.plan(robot, worlds[0], dev_starts[0], goals[0], cfg, keys[0]))
+            block(jm.plan(robot, worlds[0], dev_starts[0], goals[0], cfg, keys[0], meshes))
             compile_s = time.perf_counter() - t0
             for i in range(1, min(3, n)):  # warm-up on other data
-                block(jm.plan(robot, worlds[i], dev_starts[i], goals[i], cfg, keys[i]))
+                block(jm.plan(robot, worlds[i], dev_starts[i], goals[i], cfg, keys[i], meshes))
             print(f"{label}: warm-up (compile) {compile_s:.1f} s", flush=True)
             c0 = compile_count()
             bar = Progress(label, n)
@@ -696,7 +707,7 @@ def main(argv=None) -> int:
                     bar.close()
                     break
                 t1 = time.perf_counter()
-                res = block(jm.plan(robot, worlds[i], dev_starts[i], goals[i], cfg, keys[i]))
+                res = block(jm.plan(robot, worlds[i], dev_starts[i], goals[i], cfg, keys[i], meshes))
                 dt = time.perf_counter() - t1
                 one = jax.tree_util.tree_map(lambda a: np.asarray(a)[None], res)
                 recs += plan_records(one, [i], problems, goal_mode, "latency", [dt], valid, codes)

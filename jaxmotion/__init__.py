@@ -22,13 +22,16 @@ from jaxmotion.planning.motion_gen import GoalSet, JointGoal, MotionPlan, PlanCo
 from jaxmotion.planning.trajopt import TrajOptConfig, TrajOptResult, optimize_trajectory
 from jaxmotion.robot import (Kinematics, Robot, RobotLoadError, available_robots, forward_kinematics,
                              load_robot, sphere_positions, tool_poses)
+from jaxmotion.robot.meshes import CollisionMeshes, load_collision_meshes
+from jaxmotion.costs.mesh_collision import mesh_world_collision, trajectory_mesh_collision
 from jaxmotion.world import World, WorldCapacity, load_scene, stack_worlds
 
 __version__ = "0.1.0"
 
 __all__ = [
     "Robot", "Kinematics", "RobotLoadError", "load_robot", "available_robots", "forward_kinematics",
-    "sphere_positions", "tool_poses",
+    "sphere_positions", "tool_poses", "CollisionMeshes", "load_collision_meshes",
+    "mesh_world_collision", "trajectory_mesh_collision",
     "World", "WorldCapacity", "load_scene", "stack_worlds",
     "world_collision_cost", "swept_world_collision_cost", "self_collision_cost", "sphere_world_distance",
     "in_collision", "pose_cost", "pose_errors",

@@ -63,8 +63,14 @@ def cmd_plan(args) -> int:
     import jaxmotion as jm
 
     robot, world, start, goal = _load_problem(args)
+    meshes = None
+    if world is not None and not getattr(args, "no_mesh_check", False):
+        try:  # the URDF's collision meshes: a plan whose meshes touch the world is retried, never returned
+            meshes = jm.load_collision_meshes(robot)
+        except ValueError as e:  # an MJCF robot: spheres only
+            print(f"mesh check    off ({e})")
     t0 = time.perf_counter()
-    res = jm.plan(robot, world, start, goal, key=jax.random.PRNGKey(args.seed))
+    res = jm.plan(robot, world, start, goal, key=jax.random.PRNGKey(args.seed), meshes=meshes)
     jax.block_until_ready(res)
     elapsed = time.perf_counter() - t0
     _print_plan(res, robot, elapsed)
@@ -118,6 +124,8 @@ def main(argv=None) -> int:
     g.add_argument("--goal", type=float, nargs=7, default=None, metavar=("X", "Y", "Z", "QW", "QX", "QY", "QZ"))
     g.add_argument("--goal-joints", type=float, nargs="+", default=None)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-mesh-check", action="store_true",
+                   help="skip the check of the robot's collision meshes against the scene (spheres only)")
     p.add_argument("--output", default=None, help="trajectory file (.npz or .csv)")
     p.add_argument("--plot", default=None, help="PNG of q / qd / qdd / qddd profiles")
     p.set_defaults(fn=cmd_plan)

@@ -71,7 +71,7 @@ def test_trajectory_metrics():
     assert m["max_acc"] == 3.0 and m["max_jerk"] == 7.0 and m["mean_vel"] == 1.0
 
 
-def _straight_line_plans(robot, world, start, goal, config, key):
+def _straight_line_plans(robot, world, start, goal, config, key, meshes=None):
     """Test double for jm.plan_batch: rest-to-rest minimum-jerk straight lines to the joint goals, all
     reported as successes, timed to the robot's limits, at the output dt (MotionPlan layout). Some of these
     lines cut through obstacles, so the validator has false successes to find."""
