@@ -39,6 +39,7 @@ from jaxmotion.world.world import World
 
 DEFAULT_MARGIN = 1e-4  # m the obstacles are grown by: float32 round-off, well below any clearance we keep
 DEFAULT_CHUNK = 512  # candidate (configuration, part, obstacle) pairs per narrow-phase step
+DEFAULT_BLOCK = 1024  # trajectory samples per FK + broad-phase step
 
 # fixed axes in the obstacle frame: the box's face normals, then (round shapes) the 16-gon's other
 # radial directions (its face normals and cap-edge directions, k pi / 8)
@@ -98,9 +99,14 @@ def _candidates(meshes, Rp, tp, group, margin):
     """(N, P, M) pairs whose part ball reaches the obstacle's box grown by its disc radius."""
     Ro, to, half, r, mask = group
     cw = jnp.einsum("npij,pj->npi", Rp, meshes.center) + tp  # ball centres (N, P, 3)
-    cl = jnp.einsum("mji,npmj->npmi", Ro, cw[:, :, None, :] - to)  # in each obstacle's frame
-    gap = jnp.linalg.norm(jnp.maximum(jnp.abs(cl) - half, 0.0), axis=-1) - r
-    return mask & (gap <= meshes.radius[:, None] + margin)
+    d = cw[:, :, None, :] - to  # (N, P, M, 3)
+    # each coordinate in the obstacle's frame as a sum of broadcast products (one fused loop to the
+    # (N, P, M) bools, no (N, P, M, 3) intermediate in memory)
+    out = 0.0
+    for i in range(3):
+        ci = d[..., 0] * Ro[:, 0, i] + d[..., 1] * Ro[:, 1, i] + d[..., 2] * Ro[:, 2, i]
+        out = out + jnp.maximum(jnp.abs(ci) - half[:, i], 0.0) ** 2
+    return mask & (jnp.sqrt(out) - r <= meshes.radius[:, None] + margin)
 
 
 def _pair_hits(meshes, Rp, tp, group, round_shape, margin, n, p, m):
@@ -182,10 +188,30 @@ def fine_samples(q, qd, qdd, dt: float, length, fine_dt: float = 1e-3):
 
 def trajectory_mesh_collision(meshes: CollisionMeshes, robot: Robot, world: World, q, qd, qdd, dt: float, length,
                               fine_dt: float = 1e-3, margin: float = DEFAULT_MARGIN, chunk: int = DEFAULT_CHUNK,
-                              active=True):
+                              active=True, block: int = DEFAULT_BLOCK):
     """Whether an output trajectory (q, qd, qdd (n, dof) at `dt`, first `length` samples) touches the
     world with its meshes, at every output sample and on the `fine_dt` re-interpolation: () bool.
-    `active` () bool: False skips the narrow phase and reports False (a traced switch, for vmap)."""
+    `active` () bool: False checks nothing and reports False (a traced switch, for vmap). The grid is
+    checked `block` samples at a time (bounded memory: FK and broad phase of one block), stopping at
+    the first hit or past the last valid sample."""
     x, valid = fine_samples(q, qd, qdd, dt, length, fine_dt)
     valid = valid & active
-    return jnp.any(mesh_world_collision(meshes, robot, world, x, margin, chunk, True, valid))
+    M = x.shape[0]
+    block = max(1, min(block, M))
+    nb = -(-M // block)
+    pad = nb * block - M
+    x = jnp.concatenate([x, jnp.broadcast_to(x[-1:], (pad, x.shape[1]))], 0)
+    valid = jnp.concatenate([valid, jnp.zeros((pad,), bool)])
+    n_valid = jnp.sum(valid)  # valid samples are a prefix
+
+    def body(c):
+        b, _ = c
+        xb = jax.lax.dynamic_slice_in_dim(x, b * block, block)
+        vb = jax.lax.dynamic_slice_in_dim(valid, b * block, block)
+        return b + 1, jnp.any(mesh_world_collision(meshes, robot, world, xb, margin, chunk, True, vb))
+
+    def cond(c):
+        b, hit = c
+        return ~hit & (b * block < n_valid)
+
+    return jax.lax.while_loop(cond, body, (jnp.zeros((), jnp.int32), jnp.zeros((), bool)))[1]
