@@ -67,26 +67,50 @@ def obstacle_groups(world: World):
     return ((cub, False), (rnd, True))
 
 
-def _support(a, half, r, margin):
-    """Half-width of box(half) (+) disc(r in xy) (+) ball(margin) projected on axes a (..., 3)."""
-    return (jnp.sum(jnp.abs(a) * half, -1) + r * jnp.sqrt(a[..., 0] ** 2 + a[..., 1] ** 2 + 1e-30)
-            + margin * jnp.sqrt(jnp.sum(a * a, -1) + 1e-30))
+def _dot(a, x):
+    """a . x for a 3-vector of python floats or arrays and x a list of 3 arrays (python zeros skipped)."""
+    terms = [ai * xi for ai, xi in zip(a, x) if not (isinstance(ai, float) and ai == 0.0)]
+    out = terms[0]
+    for t in terms[1:]:
+        out = out + t
+    return out
+
+
+def _cross(u, w):
+    return [u[1] * w[2] - u[2] * w[1], u[2] * w[0] - u[0] * w[2], u[0] * w[1] - u[1] * w[0]]
+
+
+def _separated(a, v, half, r, margin):
+    """Axis a separates the triangle v (3 vertices x 3 coordinate arrays) from box(half) (+) disc(r in
+    the xy plane) (+) ball(margin): the support of the shape is sum_i h_i |a_i| + r |a_xy| + m |a|."""
+    p = [_dot(a, vj) for vj in v]
+    sq = lambda x: x * x  # noqa: E731
+    a_xy = sq(a[0]) + sq(a[1])
+    s = _dot([jnp.abs(jnp.asarray(ai)) if not isinstance(ai, float) else abs(ai) for ai in a], half)
+    s = s + r * jnp.sqrt(a_xy + 1e-30) + margin * jnp.sqrt(a_xy + sq(a[2]) + 1e-30)
+    return (jnp.minimum(jnp.minimum(p[0], p[1]), p[2]) > s) | (jnp.maximum(jnp.maximum(p[0], p[1]), p[2]) < -s)
 
 
 def triangles_overlap(tris, half, r, margin, round_shape: bool):
     """Separating-axis test of triangles (..., 3, 3) (obstacle-frame vertices) against obstacles (half
     (..., 3), disc radius r (...), broadcast against the triangles' batch): (...,) bool, True where a
-    triangle touches the shape grown by `margin`."""
-    dirs = jnp.asarray(_ROUND_DIRS if round_shape else _BOX_DIRS, tris.dtype)  # (D, 3)
-    v0, v1, v2 = tris[..., 0, :], tris[..., 1, :], tris[..., 2, :]
-    edges = jnp.stack([v1 - v0, v2 - v1, v0 - v2], -2)  # (..., 3, 3)
-    normal = jnp.cross(edges[..., 0, :], edges[..., 1, :])[..., None, :]
-    cross = jnp.cross(edges[..., :, None, :], dirs).reshape(tris.shape[:-2] + (3 * dirs.shape[0], 3))
-    axes = jnp.concatenate([jnp.broadcast_to(dirs, tris.shape[:-2] + dirs.shape), normal, cross], -2)  # (..., A, 3)
-    proj = jnp.einsum("...ai,...vi->...av", axes, tris)  # (..., A, 3)
-    s = _support(axes, half[..., None, :], jnp.asarray(r)[..., None], margin)
-    separated = (jnp.min(proj, -1) > s) | (jnp.max(proj, -1) < -s)
-    return ~jnp.any(separated, -1)
+    triangle touches the shape grown by `margin`. Written as elementwise arithmetic on coordinate
+    arrays (no dots), so that XLA fuses the whole test, and the gathers and transforms feeding it,
+    into one loop: no (..., axes, 3) intermediate in memory."""
+    v = [[tris[..., j, i] for i in range(3)] for j in range(3)]
+    return triangle_vertices_overlap(v, [half[..., i] for i in range(3)], r, margin, round_shape)
+
+
+def triangle_vertices_overlap(v, half, r, margin, round_shape: bool):
+    """`triangles_overlap` on vertex coordinates v[j][i] (vertex j, coordinate i) and half[i]."""
+    dirs = _ROUND_DIRS if round_shape else _BOX_DIRS
+    e = [[v[(j + 1) % 3][i] - v[j][i] for i in range(3)] for j in range(3)]
+    sep = _separated(_cross(e[0], e[1]), v, half, r, margin)
+    for d in dirs:
+        sep = sep | _separated(list(d), v, half, r, margin)
+        for ej in e:
+            sep = sep | _separated(_cross(ej, list(d)), v, half, r, margin)
+    return ~sep
 
 
 def _part_poses(robot: Robot, meshes: CollisionMeshes, q):
@@ -115,8 +139,11 @@ def _pair_hits(meshes, Rp, tp, group, round_shape, margin, n, p, m):
     Rpk, tpk, Rok, tok = Rp[n, p], tp[n, p], Ro[m], to[m]  # (K, 3, 3), (K, 3) ...
     A = jnp.einsum("kji,kjl->kil", Rok, Rpk)  # part -> obstacle rotation
     b = jnp.einsum("kji,kj->ki", Rok, tpk - tok)
-    tris = jnp.einsum("kil,kfvl->kfvi", A, meshes.triangles[p]) + b[:, None, None, :]  # (K, F, 3, 3)
-    hit = triangles_overlap(tris, half[m][:, None], r[m][:, None], margin, round_shape)
+    tri = meshes.triangles[p]  # (K, F, 3, 3), consumed elementwise (fused, never stored)
+    v = [[sum(A[:, None, i, l] * tri[:, :, j, l] for l in range(3)) + b[:, None, i] for i in range(3)]
+         for j in range(3)]
+    hm, rm = half[m], r[m]
+    hit = triangle_vertices_overlap(v, [hm[:, None, i] for i in range(3)], rm[:, None], margin, round_shape)
     hit = jnp.any(hit & meshes.triangle_mask[p], -1)
     c = jnp.einsum("kji,kj->ki", Rpk, tok - tpk)  # obstacle centre in the part's frame
     inside = jnp.all(jnp.einsum("khi,ki->kh", meshes.hull_normals[p], c) <= meshes.hull_offsets[p], -1)
