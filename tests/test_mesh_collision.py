@@ -181,25 +181,35 @@ def mesh_plans(franka, meshes):
     p = table.problems[0]
     starts = jnp.asarray([p["start"]] * 2, jnp.float32)
     goals = jnp.asarray([_pose(p)] * 2, jnp.float32)
-    # the same meshes 4x larger about each link's origin (same shapes: the same compiled program)
-    fat = meshes.replace(triangles=meshes.triangles * 4, center=meshes.center * 4, radius=meshes.radius * 4,
-                         hull_offsets=meshes.hull_offsets * 4)
     from jaxmotion.planning.motion_gen import compile_count
 
     c0 = compile_count()
     ok = jm.plan_batch(franka, table.world, starts, goals, CFG, meshes=meshes)
-    bad = jm.plan_batch(franka, table.world, starts, goals, CFG, meshes=fat)
-    return table, p, ok, bad, compile_count() - c0
+    # the hand and fingers k times larger about their link origins (same shapes: the same program):
+    # x3 is clear of the table at the start but not at the goal, x6 touches it at the start already
+    bad, bad_start = (jm.plan_batch(franka, table.world, starts, goals, CFG, meshes=_grown(meshes, k)) for k in (3, 6))
+    return table, p, ok, bad, bad_start, compile_count() - c0
+
+
+def _grown(meshes, k):
+    f = np.ones(meshes.n_parts, np.float32)
+    f[[meshes.part_names.index(n) for n in ("panda_hand", "panda_leftfinger", "panda_rightfinger")]] = k
+    f = jnp.asarray(f)
+    return meshes.replace(triangles=meshes.triangles * f[:, None, None, None], center=meshes.center * f[:, None],
+                          radius=meshes.radius * f, hull_offsets=meshes.hull_offsets * f[:, None])
 
 
 def test_plan_with_meshes(franka, meshes, mesh_plans):
-    table, p, ok, bad, compiles = mesh_plans
+    table, p, ok, bad, bad_start, compiles = mesh_plans
     assert compiles == 1
     assert np.all(np.asarray(ok.success)), [st.name(s) for s in ok.status]
-    # every attempt's trajectory touches the table with the fat meshes: a status, never a success
+    # every attempt's trajectory ends in the table with the grown hand: a status, never a success
     assert not np.any(np.asarray(bad.success))
     assert np.all(np.asarray(bad.status) == st.MESH_COLLISION), [st.name(s) for s in bad.status]
     assert np.all(np.asarray(bad.attempts) == CFG.max_attempts)
+    # a start whose meshes touch the world is an invalid start, found before any attempt
+    assert np.all(np.asarray(bad_start.status) == st.INVALID_START_COLLISION), [st.name(s) for s in bad_start.status]
+    assert np.all(np.asarray(bad_start.attempts) == 0)
     if FCL_AVAILABLE:
         v = jm.validate_plan(jax.tree_util.tree_map(lambda a: a[0], ok), franka, table.world, goal=jnp.asarray(_pose(p)))
         assert v.valid, v.reasons

@@ -18,7 +18,8 @@ import numpy as np
 from jaxmotion import status as st
 from jaxmotion._pytree import pytree_dataclass
 from jaxmotion.costs.collision import self_collision_distance, sphere_world_distance
-from jaxmotion.costs.mesh_collision import DEFAULT_CHUNK, DEFAULT_MARGIN, trajectory_mesh_collision
+from jaxmotion.costs.mesh_collision import (DEFAULT_CHUNK, DEFAULT_MARGIN, mesh_world_collision,
+                                            trajectory_mesh_collision)
 from jaxmotion.planning.graph import collision_free_fn, path_seeds
 from jaxmotion.planning.graph_core import GraphPlannerConfig, plan_path_core
 from jaxmotion.planning.ik import IKConfig, _solve_one
@@ -149,10 +150,15 @@ def _config_status(robot: Robot, world: Optional[World], q, limit_tolerance: flo
     return code.astype(jnp.int32)
 
 
-def _prepare(robot: Robot, world, start, goal_pose, goal_q, cfg: PlanConfig, joint_goal: bool):
-    """Start validation and input sanitising: (start code, clipped start, goal ok, goal pose, goal q)."""
+def _prepare(robot: Robot, world, start, goal_pose, goal_q, cfg: PlanConfig, joint_goal: bool, meshes=None):
+    """Start validation and input sanitising: (start code, clipped start, goal ok, goal pose, goal q).
+    With `meshes`, a start whose meshes touch the world is INVALID_START_COLLISION too (every
+    trajectory from it would fail the mesh check)."""
     start_code = _config_status(robot, world, start, cfg.start_limit_tolerance)
     start_c = jnp.clip(jnp.where(jnp.isfinite(start), start, robot.retract), robot.lower, robot.upper)
+    if meshes is not None and world is not None:
+        hit = mesh_world_collision(meshes, robot, world, start_c[None], cfg.mesh_margin, cfg.mesh_chunk)[0]
+        start_code = jnp.where((start_code == st.SUCCESS) & hit, st.INVALID_START_COLLISION, start_code)
     goal_ok = jnp.all(jnp.isfinite(goal_q)) if joint_goal else jnp.all(jnp.isfinite(goal_pose))
     goal_pose = jnp.where(jnp.isfinite(goal_pose), goal_pose, 0.0).at[..., 3].add(
         jnp.where(goal_ok, 0.0, 1.0))
@@ -265,7 +271,7 @@ def _plan_one(robot: Robot, world: Optional[World], start, goal_pose, goal_q, ke
     attempt i draws its keys from fold_in(key, i), so a retry from attempt i on (`plan_batch`'s
     compacted retries) continues the same sequence."""
     start_code, start_c, goal_ok, goal_pose, goal_q = _prepare(robot, world, start, goal_pose, goal_q, cfg,
-                                                               joint_goal)
+                                                               joint_goal, meshes)
     attempt = lambda i: _attempt(robot, world, start_c, goal_pose, goal_q, jax.random.fold_in(key, i), i,  # noqa: E731
                                  cfg, joint_goal, meshes)
     init = _attempt_zeros(robot.dof, cfg, start_c.dtype)
@@ -457,7 +463,7 @@ def _plan_staged(robot, world, start, goal_pose, goal_q, key, cfg: PlanConfig, j
         times[name] = times.get(name, 0.0) + dt
 
     (start_code, start_c, goal_ok, goal_pose, goal_q), dt = _timed(
-        _t_prepare, robot, world, start, goal_pose, goal_q, cfg=cfg, joint_goal=joint_goal)
+        _t_prepare, robot, world, start, goal_pose, goal_q, cfg=cfg, joint_goal=joint_goal, meshes=meshes)
     add("start_validation", dt)
     tc = cfg.trajopt
     check_horizon(tc)
