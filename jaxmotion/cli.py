@@ -64,7 +64,7 @@ def cmd_plan(args) -> int:
 
     robot, world, start, goal = _load_problem(args)
     meshes = None
-    if world is not None and not getattr(args, "no_mesh_check", False):
+    if world is not None and not args.no_mesh_check:
         try:  # the URDF's collision meshes: a plan whose meshes touch the world is retried, never returned
             meshes = jm.load_collision_meshes(robot)
         except ValueError as e:  # an MJCF robot: spheres only
@@ -132,7 +132,7 @@ def main(argv=None) -> int:
     d = sub.add_parser("demo", help="the README's main job: plan for the bundled Franka in the bundled scene")
     d.set_defaults(fn=lambda a: cmd_plan(argparse.Namespace(
         robot="franka_panda", scene="franka_table", problem=0, start=None, goal=None, goal_joints=None, seed=0,
-        output="out/demo_trajectory.npz", plot="out/demo_trajectory.png")))
+        no_mesh_check=False, output="out/demo_trajectory.npz", plot="out/demo_trajectory.png")))
     b = sub.add_parser("bench", help="run a benchmark from bench/ (source checkout only)")
     b.add_argument("bench", choices=["mbm"], help="mbm: motion generation on MotionBenchMaker (bench/motion_gen.py)")
     b.add_argument("bench_args", nargs=argparse.REMAINDER,

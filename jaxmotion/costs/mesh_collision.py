@@ -32,6 +32,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxmotion.geometry.rotation import quat_to_matrix
+from jaxmotion.planning.trajectory import _quintic_coeffs, _quintic_eval
 from jaxmotion.robot.kinematics import link_frames
 from jaxmotion.robot.meshes import CollisionMeshes
 from jaxmotion.robot.model import Robot
@@ -91,18 +92,12 @@ def _separated(a, v, half, r, margin):
     return (jnp.minimum(jnp.minimum(p[0], p[1]), p[2]) > s) | (jnp.maximum(jnp.maximum(p[0], p[1]), p[2]) < -s)
 
 
-def triangles_overlap(tris, half, r, margin, round_shape: bool):
-    """Separating-axis test of triangles (..., 3, 3) (obstacle-frame vertices) against obstacles (half
-    (..., 3), disc radius r (...), broadcast against the triangles' batch): (...,) bool, True where a
-    triangle touches the shape grown by `margin`. Written as elementwise arithmetic on coordinate
-    arrays (no dots), so that XLA fuses the whole test, and the gathers and transforms feeding it,
-    into one loop: no (..., axes, 3) intermediate in memory."""
-    v = [[tris[..., j, i] for i in range(3)] for j in range(3)]
-    return triangle_vertices_overlap(v, [half[..., i] for i in range(3)], r, margin, round_shape)
-
-
 def triangle_vertices_overlap(v, half, r, margin, round_shape: bool):
-    """`triangles_overlap` on vertex coordinates v[j][i] (vertex j, coordinate i) and half[i]."""
+    """Separating-axis test of triangles against obstacles: (...,) bool, True where a triangle touches
+    the shape grown by `margin`. v[j][i]: coordinate i of vertex j in the obstacle's frame, half[i] and
+    r (disc radius), all arrays broadcast against the triangles' batch. Written as elementwise
+    arithmetic on coordinate arrays (no dots), so that XLA fuses the whole test, and the gathers and
+    transforms feeding it, into one loop: no (..., axes, 3) intermediate in memory."""
     dirs = _ROUND_DIRS if round_shape else _BOX_DIRS
     e = [[v[(j + 1) % 3][i] - v[j][i] for i in range(3)] for j in range(3)]
     sep = _separated(_cross(e[0], e[1]), v, half, r, margin)
@@ -201,14 +196,9 @@ def fine_samples(q, qd, qdd, dt: float, length, fine_dt: float = 1e-3):
     S = ceil(dt / fine_dt) (the grid `jaxmotion.validate` re-interpolates on)."""
     n, dof = q.shape
     S = max(int(math.ceil(dt / fine_dt - 1e-9)), 1)
-    s = (jnp.arange(S, dtype=q.dtype) / S)[:, None, None]
-    p0, v0, a0 = q[:-1], qd[:-1] * dt, qdd[:-1] * dt * dt
-    p1, v1, a1 = q[1:], qd[1:] * dt, qdd[1:] * dt * dt
-    s2, s3 = s * s, s * s * s
-    s4, s5 = s3 * s, s3 * s2
-    x = ((1 - 10 * s3 + 15 * s4 - 6 * s5) * p0 + (s - 6 * s3 + 8 * s4 - 3 * s5) * v0
-         + 0.5 * (s2 - 3 * s3 + 3 * s4 - s5) * a0 + 0.5 * (s3 - 2 * s4 + s5) * a1
-         + (-4 * s3 + 7 * s4 - 3 * s5) * v1 + (10 * s3 - 15 * s4 + 6 * s5) * p1)  # (S, n - 1, dof)
+    tau = (jnp.arange(S, dtype=q.dtype) * (dt / S))[:, None, None]
+    c = _quintic_coeffs(q[:-1], qd[:-1], qdd[:-1], q[1:], qd[1:], qdd[1:], dt)
+    x = _quintic_eval(c, tau)[0]  # (S, n - 1, dof)
     x = jnp.concatenate([jnp.swapaxes(x, 0, 1).reshape(-1, dof), q[-1:]], 0)
     return x, jnp.arange(x.shape[0]) <= (jnp.clip(length, 1, n) - 1) * S
 

@@ -219,13 +219,12 @@ def _attempt_keys(key):
 
 def _mesh_check(robot, world, meshes: Optional[CollisionMeshes], res: TrajOptResult, cfg: PlanConfig):
     """(result with success cleared where the meshes touch the world, mesh hit ()). Only a successful
-    result is checked (a failed one has no candidate pairs: the narrow phase does not run)."""
+    result is checked (for a failed one, `active=False`, the check's loop does not run)."""
     if meshes is None or world is None:
         return res, jnp.zeros((), bool)
     tc = cfg.trajopt
-    hit = trajectory_mesh_collision(meshes, robot, world, res.q, res.qd, res.qdd, tc.output_dt,
-                                    jnp.where(res.success, res.length, 0), cfg.mesh_fine_dt, cfg.mesh_margin,
-                                    cfg.mesh_chunk, active=res.success)
+    hit = trajectory_mesh_collision(meshes, robot, world, res.q, res.qd, res.qdd, tc.output_dt, res.length,
+                                    cfg.mesh_fine_dt, cfg.mesh_margin, cfg.mesh_chunk, active=res.success)
     return res.replace(success=res.success & ~hit), hit
 
 
