@@ -24,15 +24,17 @@ import numpy as np
 
 
 def straight_lines(robot, starts, goals, dt: float = 0.025, cap: int = 400):
-    """Minimum-jerk straight joint lines (B, cap, dof) q, qd, qdd at `dt` and their lengths (B,)."""
+    """Rest-to-rest minimum-jerk straight joint lines, timed to the robot's velocity / acceleration /
+    jerk limits (5% spare, at least 2 steps) and sampled at `dt`, holding the goal after the motion:
+    float32 q, qd, qdd, qddd (B, cap, dof), lengths (B,) and durations (B,) s."""
     q0, q1 = np.asarray(starts, np.float64), np.asarray(goals, np.float64)
     B, dof = q0.shape
     d = np.abs(q1 - q0)
     v, a, j = (np.asarray(x, np.float64) for x in (robot.velocity_limit, robot.acceleration_limit, robot.jerk_limit))
     T = 1.05 * np.max(np.stack([1.875 * d / v, np.sqrt(5.78 * d / a), np.cbrt(60 * d / j)]), axis=(0, 2))
-    n = np.minimum(np.ceil(T / dt).astype(int) + 1, cap)
+    n = np.minimum(np.maximum(np.ceil(T / dt).astype(int), 2) + 1, cap)
     T = (n - 1) * dt
-    q, qd, qdd = (np.zeros((B, cap, dof)) for _ in range(3))
+    q, qd, qdd, qddd = (np.zeros((B, cap, dof)) for _ in range(4))
     for b in range(B):
         s = np.linspace(0.0, 1.0, n[b])[:, None]
         dq = (q1[b] - q0[b])[None]
@@ -40,7 +42,8 @@ def straight_lines(robot, starts, goals, dt: float = 0.025, cap: int = 400):
         q[b, n[b]:] = q1[b]
         qd[b, :n[b]] = (30 * s**2 - 60 * s**3 + 30 * s**4) / T[b] * dq
         qdd[b, :n[b]] = (60 * s - 180 * s**2 + 120 * s**3) / T[b] ** 2 * dq
-    return q.astype(np.float32), qd.astype(np.float32), qdd.astype(np.float32), n
+        qddd[b, :n[b]] = (60 - 360 * s + 360 * s**2) / T[b] ** 3 * dq
+    return (*(x.astype(np.float32) for x in (q, qd, qdd, qddd)), n, T)
 
 
 def main(argv=None) -> int:
@@ -72,7 +75,7 @@ def main(argv=None) -> int:
     s0 = np.asarray([p["start"] for p in problems for _ in fracs], np.float64)
     g0 = np.asarray([p["goal"] for p in problems for _ in fracs], np.float64)
     f = np.tile(fracs, len(problems))[:, None]
-    q, qd, qdd, length = straight_lines(robot, s0, s0 + f * (g0 - s0))
+    q, qd, qdd, _, length, _ = straight_lines(robot, s0, s0 + f * (g0 - s0))
     worlds = [w for w in worlds for _ in fracs]
     n = len(worlds)
     dt = 0.025

@@ -80,25 +80,13 @@ def _straight_line_plans(robot, world, start, goal, config, key, meshes=None):
     import jax.numpy as jnp
 
     import jaxmotion as jm
+    from bench.mesh_check import straight_lines
 
-    q0 = np.asarray(start, np.float64)
     q1 = np.asarray(goal.q, np.float64)
-    B, dof = q0.shape
-    dt, cap = config.trajopt.output_dt, config.trajopt.max_output_steps
-    d = np.abs(q1 - q0)
-    v, a, j = (np.asarray(x, np.float64) for x in (robot.velocity_limit, robot.acceleration_limit, robot.jerk_limit))
-    T = 1.05 * np.max(np.stack([1.875 * d / v, np.sqrt(5.78 * d / a), np.cbrt(60 * d / j)]), axis=(0, 2))
-    T = np.maximum(np.ceil(T / dt) * dt, 2 * dt)
-    n = (np.round(T / dt) + 1).astype(int)
-    out = {k: np.zeros((B, cap, dof)) for k in ("q", "qd", "qdd", "qddd")}
-    for b in range(B):
-        s = np.linspace(0.0, 1.0, n[b])[:, None]
-        dq = (q1[b] - q0[b])[None]
-        out["q"][b, :n[b]] = q0[b] + (10 * s**3 - 15 * s**4 + 6 * s**5) * dq
-        out["q"][b, n[b]:] = q1[b]
-        out["qd"][b, :n[b]] = (30 * s**2 - 60 * s**3 + 30 * s**4) / T[b] * dq
-        out["qdd"][b, :n[b]] = (60 * s - 180 * s**2 + 120 * s**3) / T[b] ** 2 * dq
-        out["qddd"][b, :n[b]] = (60 - 360 * s + 360 * s**2) / T[b] ** 3 * dq
+    B = q1.shape[0]
+    dt = config.trajopt.output_dt
+    *arrays, n, T = straight_lines(robot, start, q1, dt, config.trajopt.max_output_steps)
+    out = dict(zip(("q", "qd", "qdd", "qddd"), arrays))
     given = dict(success=jnp.ones(B, bool), status=jnp.zeros(B, jnp.int32), dt=jnp.full(B, dt, jnp.float32),
                  length=jnp.asarray(n, jnp.int32), motion_time=jnp.asarray(T, jnp.float32),
                  attempts=jnp.ones(B, jnp.int32), goal_q=jnp.asarray(q1, jnp.float32),
