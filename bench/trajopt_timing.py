@@ -25,15 +25,27 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
+def _typed(old, v: str, spec: str):
+    if isinstance(old, bool):  # bool("False") is True
+        if v not in ("True", "False"):
+            raise SystemExit(f"expected True or False, got {v!r} in --variant {spec!r}")
+        return v == "True"
+    return type(old)(v)
+
+
 def parse_variant(spec: str, base_trajopt):
-    """'name=field=value,field=value' -> (name, overrides dict typed as the TrajOptConfig's fields)."""
+    """'name=field=value,field=value' -> (name, overrides dict typed as the TrajOptConfig's fields);
+    'lbfgs.field=value' overrides a field of its LBFGSConfig."""
     name, _, rest = spec.partition("=")
-    kw = {}
+    kw, lbfgs_kw = {}, {}
     for item in filter(None, rest.split(",")):
         k, _, v = item.partition("=")
-        if not hasattr(base_trajopt, k):
+        target, field, out = (base_trajopt.lbfgs, k[6:], lbfgs_kw) if k.startswith("lbfgs.") else (base_trajopt, k, kw)
+        if not hasattr(target, field) or field == "lbfgs":
             raise SystemExit(f"unknown TrajOptConfig field {k!r} in --variant {spec!r}")
-        kw[k] = type(getattr(base_trajopt, k))(v)
+        out[field] = _typed(getattr(target, field), v, spec)
+    if lbfgs_kw:
+        kw["lbfgs"] = dataclasses.replace(base_trajopt.lbfgs, **lbfgs_kw)
     return name, kw
 
 
@@ -59,6 +71,7 @@ def main(argv=None) -> int:
 
     base, label = plan_config(args.config)
     variants = [parse_variant(v, base.trajopt) for v in args.variant]
+    spec_text = {v.partition("=")[0]: v.partition("=")[2] for v in args.variant}
     robot = jm.load_robot("franka_panda")
     problems, allp = load_dataset("mbm", args.per_scene, cage_fix=True)
     cap = capacity_for(allp)
@@ -92,7 +105,7 @@ def main(argv=None) -> int:
             valid, _ = run_validation(jobs, workers, {}, math.inf)
         mt = np.asarray(res.motion_time)[ok]
         mean = lambda x: f"{np.mean(x):.3g}" if len(x) else "-"  # noqa: E731
-        rows.append([name, ", ".join(f"{k}={v}" for k, v in kw.items()) or "(config as is)",
+        rows.append([name, spec_text.get(name) or "(config as is)",
                      f"{ok.sum()}/{n}", f"{sum(r['valid'] for r in valid.values())}/{n}" if FCL_AVAILABLE else "not run",
                      mean(mt), f"{np.median(mt):.3g}" if len(mt) else "-", mean([m["max_acc"] for m in metrics]),
                      mean([m["max_jerk"] for m in metrics]), f"{wall:.0f}"])

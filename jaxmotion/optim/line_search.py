@@ -12,6 +12,11 @@ With the projected steps `s_i = x_i - x`, value `f_i` and gradient `g_i` at the 
     weak Wolfe:   Armijo  and  g_i . s_i >= c2 * g_0 . s_i
     strong Wolfe: Armijo  and  |g_i . s_i| <= c2 * |g_0 . s_i|
 
+With `trial_gradients=False` (Armijo only) the trials' values are evaluated without gradients (the
+backward pass is the larger part of a trajectory cost) and value and gradient are then evaluated at
+the chosen trial alone: K forward passes plus one forward-backward instead of K forward-backward,
+for the same chosen step whenever every trial's gradient is finite.
+
 The largest magnitude meeting the selected condition is taken; for the Wolfe modes the largest
 Armijo step is the fallback; when nothing passes, the smallest finite step is taken anyway (the
 "noisy" step of the seed: it keeps the optimizer moving on noisy / non-smooth costs, and the
@@ -187,11 +192,16 @@ class Trials:
     grad: jax.Array
 
 
+def trial_points(x: jax.Array, direction: jax.Array, scales, lower=None, upper=None) -> jax.Array:
+    """(K, *x.shape): `clip(x + a_k d)` for the K static magnitudes."""
+    scales = jnp.asarray(scales, x.dtype).reshape((-1,) + (1,) * x.ndim)
+    return project(x[None] + scales * direction[None], lower, upper)
+
+
 def evaluate_trials(vg: Callable, x: jax.Array, direction: jax.Array, args: tuple, scales,
                     lower=None, upper=None) -> Trials:
     """`clip(x + a_k d)` for the K static magnitudes, evaluated in one vmapped call."""
-    scales = jnp.asarray(scales, x.dtype).reshape((-1,) + (1,) * x.ndim)
-    points = project(x[None] + scales * direction[None], lower, upper)
+    points = trial_points(x, direction, scales, lower, upper)
     values, grads = jax.vmap(lambda t: evaluate(vg, t, args))(points)
     return Trials(x=points, value=values, grad=grads)
 
@@ -228,14 +238,15 @@ def choose(trials: Trials, products: jax.Array, value0: jax.Array, *, mode: str,
     return index, accepted, any_finite, finite
 
 
-def lowest_finite(trials: Trials, finite: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """(point, value) of the trial with the lowest finite cost (value inf if none)."""
-    values = jnp.where(finite, trials.value, jnp.inf)
+def lowest_finite(points: jax.Array, values: jax.Array, finite: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(point, value) of the trial (points (K, ...), values (K,)) with the lowest finite cost (value
+    inf if none)."""
+    values = jnp.where(finite, values, jnp.inf)
     best, best_value = jnp.int32(0), values[0]
     for k in range(1, values.shape[0]):
         better = values[k] < best_value
         best, best_value = jnp.where(better, jnp.int32(k), best), jnp.where(better, values[k], best_value)
-    return pick(best, trials.x), best_value
+    return pick(best, points), best_value
 
 
 @pytree_dataclass
@@ -264,7 +275,7 @@ class LineSearchResult:
 
 def line_search(vg: Callable, x: jax.Array, value: jax.Array, grad: jax.Array, direction: jax.Array,
                 args: tuple, *, scales, mode: str, c1, c2, lower=None, upper=None,
-                history: Optional[jax.Array] = None) -> LineSearchResult:
+                history: Optional[jax.Array] = None, trial_gradients: bool = True) -> LineSearchResult:
     """One parallel line search from `x` along `direction` (all arrays the shape of x).
 
     Args:
@@ -277,12 +288,42 @@ def line_search(vg: Callable, x: jax.Array, value: jax.Array, grad: jax.Array, d
         lower, upper: optional box; trials are clipped into it (projected search).
         history: optional (h, n) rows whose products with the chosen step / gradient change /
             projected gradient are wanted too (see `trial_products`).
+        trial_gradients: (static) evaluate every trial's gradient (needed by the Wolfe modes); with
+            False (mode "armijo" only) the trials get values only and the chosen one its gradient
+            (a chosen trial whose gradient is not finite counts as no finite trial).
     """
+    if not trial_gradients:
+        return _line_search_values_first(vg, x, value, grad, direction, args, scales, mode, c1, c2, lower, upper,
+                                         history)
     trials = evaluate_trials(vg, x, direction, args, scales, lower, upper)
     products = trial_products(trials, x, grad, lower, upper, history)
     index, accepted, any_finite, finite = choose(trials, products, value, mode=mode, c1=c1, c2=c2)
     chosen = pick(index, (trials.x, trials.value, trials.grad, products))
-    min_x, min_value = lowest_finite(trials, finite)
+    min_x, min_value = lowest_finite(trials.x, trials.value, finite)
     return LineSearchResult(x=jnp.where(any_finite, chosen[0], x), value=jnp.where(any_finite, chosen[1], value),
                             grad=jnp.where(any_finite, chosen[2], grad), index=index, accepted=accepted,
                             any_finite=any_finite, min_x=min_x, min_value=min_value, products=chosen[3])
+
+
+def _line_search_values_first(vg, x, value, grad, direction, args, scales, mode, c1, c2, lower, upper, history):
+    """`line_search` with values at the K trials and value + gradient at the chosen one only."""
+    if mode != "armijo":
+        raise ValueError(f"trial_gradients=False needs line_search='armijo' (the {mode} test uses every "
+                         "trial's gradient)")
+    k = len(scales)
+    points = trial_points(x, direction, scales, lower, upper)
+    # the gradient output is unused, so XLA drops the backward pass of a value-and-grad function
+    values = jax.vmap(lambda t: jnp.asarray(vg(t, *args)[0], x.dtype))(points)
+    slopes0 = jnp.sum((points - x[None]).reshape(k, -1) * grad.reshape(1, -1), axis=-1)
+    finite = jnp.isfinite(values)
+    index, accepted, any_finite = select_step(values, slopes0, value, slopes0, finite, mode="armijo", c1=c1, c2=c2)
+    chosen_x = pick(index, points)
+    chosen_value, chosen_grad = evaluate(vg, chosen_x, args)
+    one = Trials(x=chosen_x[None], value=chosen_value[None], grad=chosen_grad[None])
+    products = trial_products(one, x, grad, lower, upper, history)[0]
+    moved = (any_finite & jnp.isfinite(chosen_value) & jnp.isfinite(products[ROW_S, COL_G])
+             & jnp.isfinite(products[ROW_PG, COL_PG]))
+    min_x, min_value = lowest_finite(points, values, finite)
+    return LineSearchResult(x=jnp.where(moved, chosen_x, x), value=jnp.where(moved, chosen_value, value),
+                            grad=jnp.where(moved, chosen_grad, grad), index=index, accepted=accepted & moved,
+                            any_finite=moved, min_x=min_x, min_value=min_value, products=products)

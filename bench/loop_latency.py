@@ -1,0 +1,153 @@
+"""Benchmark: the per-iteration cost of jitted loops on the device, and single-query IK / plan latency,
+under several XLA flag sets (e.g. CUDA-graph command buffers for while loops).
+
+One-problem latency (issue 5's single IK query, issue 8's single plan) is a chain of solver
+iterations, each a `lax.while_loop` / `scan` trip of a few small kernels: the GPU is mostly idle and
+the wall time is launches and, for a while loop, the predicate's copy to the host on every trip.
+Command buffers (`--xla_gpu_enable_command_buffer=...,WHILE,CONDITIONAL`) can keep the loop on the
+device. Each flag set runs in its own process (XLA reads XLA_FLAGS once), the first one being the
+baseline with the flags the process was started with, all in the same run.
+
+    python -m bench.loop_latency --variant "default=" \
+        --variant "command buffers=--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUSTOM_CALL,WHILE,CONDITIONAL"
+
+Writes bench/results/loop_latency.md (or --name).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+TRIPS = 200
+
+
+def _child(args) -> int:
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from bench._common import device_name, time_fn
+
+    out = {"device": device_name()}
+
+    def body(x):  # a few dependent small kernels, like a solver step
+        for _ in range(4):
+            x = jnp.tanh(x @ x.T * 0.01 + 0.1)
+        return x
+
+    x0 = jnp.ones((64, 64), jnp.float32)
+    wl = jax.jit(lambda x, n: jax.lax.while_loop(lambda c: c[0] < n, lambda c: (c[0] + 1, body(c[1])),
+                                                 (jnp.int32(0), x))[1])
+    sc = jax.jit(lambda x: jax.lax.scan(lambda c, _: (body(c), None), x, None, length=TRIPS)[0])
+    one = jax.jit(body)
+    for name, fn, a in (("while_loop (dynamic trips)", wl, (x0, jnp.int32(TRIPS))), ("scan", sc, (x0,)),
+                        ("body alone", one, (x0,))):
+        try:
+            t = time_fn(fn, *a, repeat=20)["median"]
+            out[name] = t * 1e6 / (1 if name == "body alone" else TRIPS)
+        except Exception as e:  # a flag set that breaks a loop is a result, not a crash of the run
+            out[name] = f"failed: {type(e).__name__}: {str(e)[:120]}"
+    if args.ik:
+        import jaxmotion as jm
+        robot = jm.load_robot("franka_panda")
+        q = jax.random.uniform(jax.random.PRNGKey(1), (1, 7), minval=robot.lower, maxval=robot.upper)
+        goal = jm.forward_kinematics(robot, q).tool_poses[:, 0]
+        fn = jax.jit(lambda g: jm.solve_ik(robot, g, None, jm.IKConfig()))
+        try:
+            t0 = time.perf_counter()
+            t = time_fn(fn, goal, repeat=10)["median"]
+            out["IK, 1 query (ms)"] = t * 1e3
+            out["IK success"] = bool(np.asarray(fn(goal).success)[0])
+            out["IK wall incl. compile (s)"] = time.perf_counter() - t0
+        except Exception as e:
+            out["IK, 1 query (ms)"] = f"failed: {type(e).__name__}: {str(e)[:120]}"
+    if args.plan:
+        import jaxmotion as jm
+        from bench.motion_gen import capacity_for, load_dataset
+        robot = jm.load_robot("franka_panda")
+        problems, allp = load_dataset("mbm", 1, cage_fix=True)
+        cap = capacity_for(allp)
+        meshes = jm.load_collision_meshes(robot)
+        fk_hand = jax.jit(lambda q: jm.forward_kinematics(robot, q).tool_poses[..., 0, :])
+        cfg = jm.PlanConfig()
+        times, ok = [], 0
+        t0 = time.perf_counter()
+        try:
+            for i, pr in enumerate(problems):
+                w = jm.World.from_obstacles(pr["obstacles"], cap)
+                s = jnp.asarray(pr["start"], jnp.float32)
+                g = fk_hand(jnp.asarray(pr["goal"], jnp.float32))  # panda_hand pose (7,)
+                if i == 0:
+                    jax.block_until_ready(jm.plan(robot, w, s, g, cfg, None, meshes))
+                t1 = time.perf_counter()
+                r = jax.block_until_ready(jm.plan(robot, w, s, g, cfg, None, meshes))
+                times.append(time.perf_counter() - t1)
+                ok += bool(r.success)
+            out["plan, 1 problem, median (ms)"] = float(np.median(times)) * 1e3
+            out["plan success"] = f"{ok}/{len(times)}"
+            out["plan wall incl. compile (s)"] = time.perf_counter() - t0
+        except Exception as e:
+            out["plan, 1 problem, median (ms)"] = f"failed: {type(e).__name__}: {str(e)[:120]}"
+    print("RESULT " + json.dumps(out), flush=True)
+    return 0
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--variant", action="append", default=[],
+                   help='"label=flags" (flags appended to XLA_FLAGS; "default=" for the baseline)')
+    p.add_argument("--ik", action="store_true", help="also single-query IK (default IKConfig, no world)")
+    p.add_argument("--plan", action="store_true",
+                   help="also single-problem plan latency (default PlanConfig, mesh check on) on the first "
+                        "MotionBenchMaker problem of each scene")
+    p.add_argument("--timeout", type=float, default=240.0, help="s per variant")
+    p.add_argument("--name", default="loop_latency")
+    p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    if args.child:
+        return _child(args)
+
+    from bench._common import LiveRows, write_table
+
+    variants = [v.split("=", 1) for v in (args.variant or ["default="])]
+    keys = ["while_loop (dynamic trips)", "scan", "body alone"] + (["IK, 1 query (ms)", "IK success"] if args.ik else []) \
+        + (["plan, 1 problem, median (ms)", "plan success"] if args.plan else [])
+    header = ["variant", "extra XLA flags", "device"] + [k + (" (us per trip)" if k in keys[:2] else
+                                                              " (us)" if k == "body alone" else "") for k in keys]
+    notes = (f"Each variant runs in its own process with its flags appended to the XLA_FLAGS the run started "
+             f"with (the device column shows the --xla_gpu flags in effect). Loop rows: a body of 4 dependent "
+             f"(64x64) matmul + tanh steps, {TRIPS} trips, median wall time per trip; 'body alone' is one jitted "
+             f"body call (launch + sync included). IK: jm.solve_ik, default IKConfig, one random reachable pose, no "
+             f"world, median of 10 warm calls. Plan: jm.plan, default PlanConfig with the mesh check, the first "
+             f"MotionBenchMaker problem of each scene (pose goals), one warm call each, median.")
+    title = "Loop overhead and one-query latency under XLA flag sets"
+    rows = LiveRows(args.name, title, header, notes)
+    base = os.environ.get("XLA_FLAGS", "")
+    for label, flags in variants:
+        env = dict(os.environ, XLA_FLAGS=(base + " " + flags).strip())
+        cmd = [sys.executable, "-m", "bench.loop_latency", "--child"] + (["--ik"] if args.ik else []) \
+            + (["--plan"] if args.plan else [])
+        try:
+            r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=args.timeout,
+                               cwd=Path(__file__).resolve().parents[1])
+            line = [ln for ln in r.stdout.splitlines() if ln.startswith("RESULT ")]
+            res = json.loads(line[-1][7:]) if line else {"device": f"failed (rc {r.returncode}): "
+                                                                  f"{(r.stderr.strip().splitlines() or [''])[-1][:160]}"}
+        except subprocess.TimeoutExpired:
+            res = {"device": f"timed out after {args.timeout:.0f} s"}
+        print(label, res, flush=True)
+        rows.append([label, flags or "(none)", res.get("device", "-")] + [res.get(k, "-") for k in keys])
+    write_table(args.name, title, header, list(rows), notes)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
