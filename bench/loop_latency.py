@@ -10,6 +10,7 @@ baseline with the flags the process was started with, all in the same run.
 
     python -m bench.loop_latency --variant "default=" \
         --variant "command buffers=--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUSTOM_CALL,WHILE,CONDITIONAL"
+    python -m bench.loop_latency --preset command-buffers --ik    # the GPU run's variants
 
 Writes bench/results/loop_latency.md (or --name).
 """
@@ -27,6 +28,9 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 TRIPS = 200
+CMDBUF = "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
+PRESETS = {"command-buffers": ["default=", f"command buffers with while/conditional={CMDBUF}",
+                               f"same, graphs of any size={CMDBUF} --xla_gpu_graph_min_graph_size=1"]}
 
 
 def _child(args) -> int:
@@ -104,6 +108,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--variant", action="append", default=[],
                    help='"label=flags" (flags appended to XLA_FLAGS; "default=" for the baseline)')
+    p.add_argument("--preset", choices=sorted(PRESETS), help="a named list of variants (added to --variant)")
     p.add_argument("--ik", action="store_true", help="also single-query IK (default IKConfig, no world)")
     p.add_argument("--plan", action="store_true",
                    help="also single-problem plan latency (default PlanConfig, mesh check on) on the first "
@@ -117,7 +122,8 @@ def main(argv=None) -> int:
 
     from bench._common import LiveRows, write_table
 
-    variants = [v.split("=", 1) for v in (args.variant or ["default="])]
+    specs = args.variant + (PRESETS[args.preset] if args.preset else [])
+    variants = [v.split("=", 1) for v in (specs or ["default="])]
     keys = ["while_loop (dynamic trips)", "scan", "body alone"] + (["IK, 1 query (ms)", "IK success"] if args.ik else []) \
         + (["plan, 1 problem, median (ms)", "plan success"] if args.plan else [])
     header = ["variant", "extra XLA flags", "device"] + [k + (" (us per trip)" if k in keys[:2] else
