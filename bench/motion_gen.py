@@ -156,6 +156,13 @@ def plan_config(name: str):
         return jm.PlanConfig(graph_seeds_after=-1), "PlanConfig(graph_seeds_after=-1): no geometric-planner seeds"
     if name == "graph0":
         return jm.PlanConfig(graph_seeds_after=0), "PlanConfig(graph_seeds_after=0): geometric-planner seeds in every attempt"
+    if name == "trialgrad":  # the line searches before values-first (every trial's gradient)
+        import dataclasses
+        d = jm.PlanConfig()
+        tg = lambda c: dataclasses.replace(c, lbfgs=dataclasses.replace(c.lbfgs, trial_gradients=True))  # noqa: E731
+        return (dataclasses.replace(d, ik=tg(d.ik), trajopt=tg(d.trajopt)),
+                "default PlanConfig with LBFGSConfig(trial_gradients=True) in IK and trajopt (gradients at every "
+                "line-search trial, the default before values-first)")
     if name == "cpu":  # tests/test_motion_gen.py's small configuration, but the default trajopt stages
         lb = jm.LBFGSConfig
         cfg = jm.PlanConfig(
@@ -175,7 +182,7 @@ def plan_config(name: str):
         cfg = jm.PlanConfig(num_goal_seeds=8, num_via_seeds=2, graph_seeds_after=1)
         return cfg, ("wide PlanConfig(num_goal_seeds=8, num_via_seeds=2, graph_seeds_after=1): 10 trajopt seeds, "
                      "plus a geometric-planner seed from attempt 2 on")
-    raise SystemExit(f"unknown --config {name!r} (default, nograph, graph0, cpu, wide)")
+    raise SystemExit(f"unknown --config {name!r} (default, trialgrad, nograph, graph0, cpu, wide)")
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -492,8 +499,9 @@ def build_parser():
     ap.add_argument("--devices", type=int, default=1,
                     help="batched: split each plan_batch call over this many local devices "
                          "(jaxmotion.plan_batch_sharded; 1: plain plan_batch)")
-    ap.add_argument("--config", default=None, choices=["default", "nograph", "graph0", "cpu", "wide"],
-                    help="PlanConfig: default (GPU), the small CPU one (default with --quick) or wide (more seeds)")
+    ap.add_argument("--config", default=None, choices=["default", "trialgrad", "nograph", "graph0", "cpu", "wide"],
+                    help="PlanConfig: default (GPU), trialgrad (default with every line-search trial's gradient), "
+                         "the small CPU one (default with --quick) or wide (more seeds)")
     ap.add_argument("--no-mesh-check", action="store_true",
                     help="plan without the planner's mesh check (plan(..., meshes=)): spheres only")
     ap.add_argument("--no-ompl", action="store_true")

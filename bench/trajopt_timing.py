@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def _typed(old, v: str, spec: str):
-    if isinstance(old, bool):  # bool("False") is True
+    if isinstance(old, bool) or (old is None and v in ("True", "False")):  # bool("False") is True
         if v not in ("True", "False"):
             raise SystemExit(f"expected True or False, got {v!r} in --variant {spec!r}")
         return v == "True"

@@ -211,6 +211,27 @@ def test_wolfe_modes_match_scipy(batch, reference, mode):
     assert_matches_reference(r, reference, batch, vtol=1e-9, xtol=1e-4, gtol=1e-5)
 
 
+def test_values_first_line_search_takes_the_same_steps(batch, reference, armijo_batch):
+    """The Armijo default evaluates values at the trials and the gradient at the chosen one only
+    (trial_gradients=None -> False); with every trial's gradient (True) the solver takes the same
+    steps: the same statuses, points and (up to rounding) iteration counts on the mixed batch."""
+    assert LBFGSConfig().line_search == "armijo" and LBFGSConfig().trial_gradients is None
+    full, full_state = batch_solver_with_state(LBFGSConfig(trial_gradients=True, **TIGHT))(*batch)
+    first = armijo_batch[0]
+    np.testing.assert_array_equal(np.asarray(full.status), np.asarray(first.status))
+    assert_matches_reference(full, reference, batch, vtol=1e-9, xtol=1e-4, gtol=1e-5)
+    same_min = np.abs(np.asarray(full.value) - np.asarray(first.value)) <= 1e-9 * (1 + np.abs(np.asarray(full.value)))
+    assert same_min.sum() >= N_BATCH - 3
+    np.testing.assert_allclose(np.asarray(full.x)[same_min], np.asarray(first.x)[same_min], atol=1e-6)
+    iters_full, iters_first = np.asarray(full.iterations), np.asarray(first.iterations)
+    assert np.mean(iters_full == iters_first) > 0.5 and np.median(np.abs(iters_full - iters_first)) <= 1
+    # the Wolfe tests need every trial's gradient
+    with pytest.raises(ValueError, match="trial_gradients=False needs line_search='armijo'"):
+        LBFGSConfig(line_search="wolfe", trial_gradients=False)
+    with pytest.raises(ValueError, match="trial_gradients must be None or a bool"):
+        GradientDescentConfig(trial_gradients="yes")
+
+
 def test_float32_batch(batch, reference):
     x0, a, c, rr, lo, hi = (np.asarray(v, np.float32) for v in batch)
     cfg = LBFGSConfig(max_iterations=500, gradient_tol=1e-4, cost_delta_tol=1e-7)

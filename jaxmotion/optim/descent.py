@@ -33,14 +33,20 @@ def validate_descent_config(config) -> None:
         raise ValueError(f"line_search_scales must be strictly increasing, got {scales}")
     if not isinstance(config.max_iterations, int) or config.max_iterations < 0:
         raise ValueError(f"max_iterations must be a non-negative int, got {config.max_iterations!r}")
-    if not isinstance(config.trial_gradients, bool):
-        raise ValueError(f"trial_gradients must be a bool, got {config.trial_gradients!r}")
-    if not config.trial_gradients and config.line_search != "armijo":
+    if config.trial_gradients is not None and not isinstance(config.trial_gradients, bool):
+        raise ValueError(f"trial_gradients must be None or a bool, got {config.trial_gradients!r}")
+    if config.trial_gradients is False and config.line_search != "armijo":
         raise ValueError(f"trial_gradients=False needs line_search='armijo' (the {config.line_search} test uses "
                          "every trial's gradient)")
     c1, c2 = config.c1, config.c2
     if isinstance(c1, (int, float)) and isinstance(c2, (int, float)) and not 0 < c1 < c2 < 1:
         raise ValueError(f"need 0 < c1 < c2 < 1, got c1={c1}, c2={c2}")
+
+
+def trial_gradients(config) -> bool:
+    """Whether the line search evaluates every trial's gradient: `config.trial_gradients`, or with
+    None only where the test needs them (the Wolfe modes)."""
+    return config.line_search != "armijo" if config.trial_gradients is None else config.trial_gradients
 
 
 def as_scale_tuple(scales) -> tuple:

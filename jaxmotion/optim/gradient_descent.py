@@ -30,7 +30,7 @@ class GradientDescentConfig:
     line_search_scales: tuple = static_field(default=(0.01, 0.3, 0.7, 1.0))
     line_search: str = static_field(default="armijo")
     fixed_iterations: bool = static_field(default=False)
-    trial_gradients: bool = static_field(default=True)
+    trial_gradients: Optional[bool] = static_field(default=None)
     c1: float = 1e-4
     c2: float = 0.9
     gradient_tol: float = 1e-5
@@ -86,7 +86,7 @@ def gradient_descent_step(state: GradientDescentState, fun: Optional[Callable] =
     ls = line_search(vg, x, state.value, state.grad, direction, args,
                      scales=config.line_search_scales, mode=config.line_search,
                      c1=jnp.asarray(config.c1, x.dtype), c2=jnp.asarray(config.c2, x.dtype),
-                     lower=lower, upper=upper, trial_gradients=config.trial_gradients)
+                     lower=lower, upper=upper, trial_gradients=descent.trial_gradients(config))
     # the same point and gradient would give the same trials again: no finite trial ends the run
     fields = descent.step_fields(state, ls, config, give_up=jnp.bool_(True))
     return descent.freeze_finished(state, state.replace(**fields))
