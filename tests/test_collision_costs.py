@@ -190,6 +190,45 @@ def test_world_cost_gradients_match_finite_differences(x64):
             assert float(getattr(g_world, field)[idx]) == pytest.approx(float(fd), abs=1e-5), field
 
 
+def test_world_cost_closed_form_gradient_is_autodiffs(x64):
+    """world_collision_cost's sphere derivative is written in closed form (a custom JVP: -sum_o
+    slope_o n_o for the centre, sum_o slope_o for the radius); it must equal autodiff of the same
+    function (`_world_cost_autodiff`) for every primitive of the default scene, disabled spheres
+    included, in reverse and forward mode, under vmap over worlds, and with the world / eta
+    derivatives (which take the autodiff path)."""
+    from jaxmotion.world import stack_worlds
+
+    w = load_scene("franka_table", dtype=jnp.float64)
+    assert all(int(w.mask(k).sum()) > 0 for k in ("cuboid", "cylinder", "capsule", "sphere")), w.counts()
+    rng = np.random.default_rng(5)
+    poses = np.concatenate([np.asarray(getattr(w, f"{k}_pose"))[np.asarray(w.mask(k))][:, :3]
+                            for k in ("cuboid", "cylinder", "capsule")] + [np.asarray(w.sphere_center)[np.asarray(w.sphere_mask)]])
+    centres = poses[rng.integers(0, len(poses), 300)] + rng.normal(0, 0.12, (300, 3))
+    spheres = jnp.asarray(np.concatenate([centres, rng.uniform(-0.02, 0.12, (300, 1))], -1)).reshape(3, 100, 4)
+    worlds = stack_worlds([w, w.replace(cuboid_pose=w.cuboid_pose.at[:, :3].add(0.03)),
+                           w.replace(sphere_radius=w.sphere_radius * 1.5)])
+
+    def total(f):
+        return lambda wd, sp, eta: jnp.sum(f(wd, sp, eta) ** 1.5)  # nonlinear in the per-sphere costs
+    closed = total(lambda wd, sp, eta: C.world_collision_cost(wd, sp, eta))
+    auto = total(C._world_cost_autodiff)
+    grads = lambda f: jax.jit(jax.vmap(jax.grad(f, argnums=(0, 1, 2), allow_int=True),  # noqa: E731
+                                       in_axes=(0, 0, None)))(worlds, spheres, ETA)
+    (gw_c, gs_c, ge_c), (gw_a, gs_a, ge_a) = grads(closed), grads(auto)
+    assert np.mean(np.abs(np.asarray(gs_a)) > 0) > 0.2, "the test must touch obstacles"
+    np.testing.assert_allclose(np.asarray(gs_c), np.asarray(gs_a), rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(ge_c), np.asarray(ge_a), rtol=1e-10)
+    for field in ("cuboid_pose", "cuboid_dims", "cylinder_radius", "capsule_length", "sphere_radius"):
+        np.testing.assert_allclose(np.asarray(getattr(gw_c, field)), np.asarray(getattr(gw_a, field)),
+                                   rtol=1e-10, atol=1e-12, err_msg=field)
+    assert np.all(np.asarray(gs_c)[np.asarray(spheres[..., 3]) <= 0] == 0)  # disabled spheres
+    # forward mode along a random sphere direction
+    t = jnp.asarray(rng.normal(size=spheres.shape))
+    jvp = lambda f: jax.jit(jax.vmap(lambda wd, sp, tt: jax.jvp(  # noqa: E731
+        lambda x: f(wd, x, ETA), (sp,), (tt,))[1]))(worlds, spheres, t)
+    np.testing.assert_allclose(np.asarray(jvp(closed)), np.asarray(jvp(auto)), rtol=1e-10)
+
+
 def test_costs_take_any_batch_shape():
     w = load_scene("franka_table")
     rng = np.random.default_rng(4)

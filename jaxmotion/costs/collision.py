@@ -15,6 +15,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.custom_derivatives import SymbolicZero
 
 from jaxmotion.geometry import sdf as _sdf
 from jaxmotion.world.world import FAR_DISTANCE, PRIMITIVE_TYPES, World
@@ -218,11 +219,65 @@ def world_collision_cost(world: World, spheres, activation_distance=DEFAULT_ACTI
         (..., S) cost, zero for disabled spheres.
     """
     spheres = _check_spheres(spheres)
+    return _world_cost(world, spheres, jnp.asarray(activation_distance, spheres.dtype))
+
+
+def _world_cost_autodiff(world: World, spheres, eta):
     r = spheres[..., 3]
-    eta = jnp.asarray(activation_distance, spheres.dtype)
     p = (r + eta)[..., None] - obstacle_sdf(world, spheres[..., :3])
     cost = jnp.sum(smooth_penetration(p, eta), axis=-1)
     return jnp.where(r > 0, cost, 0.0)
+
+
+def _smooth_penetration_slope(p, eta):
+    """d smooth_penetration / dp: 0 for p <= 0, p / eta up to eta, then 1."""
+    return jnp.where(p <= 0, 0.0, jnp.where(p <= eta, p / jnp.where(eta > 0, eta, 1.0), 1.0))
+
+
+# The sphere gradient in closed form: d cost / d centre = -sum_o slope_o n_o (n_o the outward
+# direction of obstacle o), d cost / d r = sum_o slope_o. Autodiff of the same function goes through
+# the per-pair local transforms and costs ~8x the forward on the CPU; this costs one extra pass.
+# World and eta tangents (rare) take the autodiff path. Values are the same function either way.
+@jax.custom_jvp
+def _world_cost(world: World, spheres, eta):
+    return _world_cost_autodiff(world, spheres, eta)
+
+
+def _is_zero(t) -> bool:
+    return all(isinstance(leaf, SymbolicZero) for leaf in jax.tree_util.tree_leaves(
+        t, is_leaf=lambda x: isinstance(x, SymbolicZero)))
+
+
+def _instantiate(t, primal):
+    def one(leaf, x):
+        if not isinstance(leaf, SymbolicZero):
+            return leaf
+        x = jnp.asarray(x)
+        return jnp.zeros_like(x) if jnp.issubdtype(x.dtype, jnp.inexact) else np.zeros(x.shape, jax.dtypes.float0)
+    return jax.tree_util.tree_map(one, t, primal, is_leaf=lambda x: isinstance(x, SymbolicZero))
+
+
+def _world_cost_jvp(primals, tangents):
+    world, spheres, eta = primals
+    t_world, t_spheres, t_eta = tangents
+    r = spheres[..., 3]
+    d, n = obstacle_sdf_and_grad(world, spheres[..., :3])
+    p = (r + eta)[..., None] - d
+    on = r > 0
+    cost = jnp.where(on, jnp.sum(smooth_penetration(p, eta), axis=-1), 0.0)
+    tangent = jnp.zeros_like(cost)
+    if not _is_zero(t_spheres):
+        slope = jnp.where(on[..., None], _smooth_penetration_slope(p, eta), 0.0)
+        ts = _instantiate(t_spheres, spheres)
+        along = ts[..., None, 0] * n[..., 0] + ts[..., None, 1] * n[..., 1] + ts[..., None, 2] * n[..., 2]
+        tangent = tangent + jnp.sum(slope * (ts[..., None, 3] - along), axis=-1)
+    if not (_is_zero(t_world) and _is_zero(t_eta)):
+        tangent = tangent + jax.jvp(lambda w, e: _world_cost_autodiff(w, spheres, e), (world, eta),
+                                    (_instantiate(t_world, world), _instantiate(t_eta, eta)))[1]
+    return cost, tangent
+
+
+_world_cost.defjvp(_world_cost_jvp, symbolic_zeros=True)
 
 
 def swept_world_collision_cost(world: World, spheres_traj, dt, activation_distance=DEFAULT_ACTIVATION_DISTANCE,
