@@ -225,6 +225,16 @@ def test_values_first_line_search_takes_the_same_steps(batch, reference, armijo_
     np.testing.assert_allclose(np.asarray(full.x)[same_min], np.asarray(first.x)[same_min], atol=1e-6)
     iters_full, iters_first = np.asarray(full.iterations), np.asarray(first.iterations)
     assert np.mean(iters_full == iters_first) > 0.5 and np.median(np.abs(iters_full - iters_first)) <= 1
+    # the trials' values come from the objective itself, not from the value-and-grad function (a
+    # custom_vjp's forward rule, e.g. a kernel that also writes gradients): counted at trace time
+    traced = []
+
+    def vg(x):
+        traced.append(1)
+        return jax.value_and_grad(rosen)(x)
+    jax.make_jaxpr(lambda x0: lbfgs_minimize(rosen, x0, config=LBFGSConfig(max_iterations=3),
+                                             value_and_grad_fn=vg))(jnp.zeros(4))
+    assert len(traced) == 2  # the start and the chosen trial; the K trials called `rosen`
     # the Wolfe tests need every trial's gradient
     with pytest.raises(ValueError, match="trial_gradients=False needs line_search='armijo'"):
         LBFGSConfig(line_search="wolfe", trial_gradients=False)

@@ -86,7 +86,8 @@ def gradient_descent_step(state: GradientDescentState, fun: Optional[Callable] =
     ls = line_search(vg, x, state.value, state.grad, direction, args,
                      scales=config.line_search_scales, mode=config.line_search,
                      c1=jnp.asarray(config.c1, x.dtype), c2=jnp.asarray(config.c2, x.dtype),
-                     lower=lower, upper=upper, trial_gradients=descent.trial_gradients(config))
+                     lower=lower, upper=upper, trial_gradients=descent.trial_gradients(config),
+                     value_fn=fun)
     # the same point and gradient would give the same trials again: no finite trial ends the run
     fields = descent.step_fields(state, ls, config, give_up=jnp.bool_(True))
     return descent.freeze_finished(state, state.replace(**fields))

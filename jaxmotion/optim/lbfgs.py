@@ -272,7 +272,8 @@ def lbfgs_step(state: LBFGSState, fun: Optional[Callable] = None, *args, config:
                      scales=config.line_search_scales, mode=config.line_search,
                      c1=jnp.asarray(config.c1, x.dtype), c2=jnp.asarray(config.c2, x.dtype),
                      lower=lower, upper=upper, history=jnp.concatenate([state.s, state.y]),
-                     trial_gradients=descent.trial_gradients(config))
+                     trial_gradients=descent.trial_gradients(config),
+                     value_fn=fun)
     # no finite trial: clear the history (retry along steepest descent); give up if that was it
     fields = descent.step_fields(state, ls, config, give_up=steepest)
     fields.update(_update_history(state, ls, ls.any_finite))

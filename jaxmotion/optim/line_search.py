@@ -275,7 +275,8 @@ class LineSearchResult:
 
 def line_search(vg: Callable, x: jax.Array, value: jax.Array, grad: jax.Array, direction: jax.Array,
                 args: tuple, *, scales, mode: str, c1, c2, lower=None, upper=None,
-                history: Optional[jax.Array] = None, trial_gradients: bool = True) -> LineSearchResult:
+                history: Optional[jax.Array] = None, trial_gradients: bool = True,
+                value_fn: Optional[Callable] = None) -> LineSearchResult:
     """One parallel line search from `x` along `direction` (all arrays the shape of x).
 
     Args:
@@ -291,10 +292,13 @@ def line_search(vg: Callable, x: jax.Array, value: jax.Array, grad: jax.Array, d
         trial_gradients: (static) evaluate every trial's gradient (needed by the Wolfe modes); with
             False (mode "armijo" only) the trials get values only and the chosen one its gradient
             (a chosen trial whose gradient is not finite counts as no finite trial).
+        value_fn: optional `(x, *args) -> value` for the trials' values when `trial_gradients` is
+            False (the objective itself: differentiating it would run a custom_vjp's forward rule,
+            e.g. a kernel that also writes gradients); default: `vg`'s value.
     """
     if not trial_gradients:
-        return _line_search_values_first(vg, x, value, grad, direction, args, scales, mode, c1, c2, lower, upper,
-                                         history)
+        return _line_search_values_first(vg, value_fn, x, value, grad, direction, args, scales, mode, c1, c2,
+                                         lower, upper, history)
     trials = evaluate_trials(vg, x, direction, args, scales, lower, upper)
     products = trial_products(trials, x, grad, lower, upper, history)
     index, accepted, any_finite, finite = choose(trials, products, value, mode=mode, c1=c1, c2=c2)
@@ -305,15 +309,17 @@ def line_search(vg: Callable, x: jax.Array, value: jax.Array, grad: jax.Array, d
                             any_finite=any_finite, min_x=min_x, min_value=min_value, products=chosen[3])
 
 
-def _line_search_values_first(vg, x, value, grad, direction, args, scales, mode, c1, c2, lower, upper, history):
+def _line_search_values_first(vg, value_fn, x, value, grad, direction, args, scales, mode, c1, c2, lower, upper,
+                              history):
     """`line_search` with values at the K trials and value + gradient at the chosen one only."""
     if mode != "armijo":
         raise ValueError(f"trial_gradients=False needs line_search='armijo' (the {mode} test uses every "
                          "trial's gradient)")
     k = len(scales)
     points = trial_points(x, direction, scales, lower, upper)
-    # the gradient output is unused, so XLA drops the backward pass of a value-and-grad function
-    values = jax.vmap(lambda t: jnp.asarray(vg(t, *args)[0], x.dtype))(points)
+    # without value_fn: the gradient output is unused, so XLA drops the backward pass of vg
+    values = jax.vmap(lambda t: jnp.asarray(value_fn(t, *args) if value_fn is not None else vg(t, *args)[0],
+                                            x.dtype))(points)
     slopes0 = jnp.sum((points - x[None]).reshape(k, -1) * grad.reshape(1, -1), axis=-1)
     finite = jnp.isfinite(values)
     index, accepted, any_finite = select_step(values, slopes0, value, slopes0, finite, mode="armijo", c1=c1, c2=c2)
