@@ -36,7 +36,11 @@ def main(argv=None) -> int:
 
     from bench._common import LiveRows, device_name, time_fn, write_table
     from bench.motion_gen import capacity_for, load_dataset, plan_config
+    import dataclasses
+
     from jaxmotion.costs.backend import self_cost, world_cost
+    from jaxmotion.costs.collision import _world_cost_autodiff
+    from jaxmotion_kernels.config import resolve_impl
     from jaxmotion.planning import motion_gen as mg
     from jaxmotion.planning import trajopt as to
     from jaxmotion.robot.kinematics import tool_frames_and_spheres
@@ -60,7 +64,10 @@ def main(argv=None) -> int:
              "scenes interleaved; one attempt (attempt 0). Times: median wall time of the jitted, vmapped stage "
              "(ms per call and per problem). The cost rows are one evaluation for all B x N seeds; the last column "
              "says how many such evaluations one attempt makes. The term rows take the gradient of the term alone "
-             "(spheres held fixed for the collision terms, so FK is not in them).")
+             "(spheres held fixed for the collision terms, so FK is not in them). Peers in the same run: stage 1 "
+             "with LBFGSConfig(trial_gradients=True) (gradients at every line-search trial, the default before "
+             "the values-first search) and, where the reference collision cost runs, its derivative by autodiff "
+             "(before the closed-form JVP).")
     title = "Plan stages and cost terms by batch size"
     header = ["batch", "stage / term", "ms per call", "ms per problem", "evaluations"]
     rows = LiveRows(args.name or "plan_profile", title, header, notes)
@@ -94,6 +101,13 @@ def main(argv=None) -> int:
                                        repeat=5, min_time=0.0))
         row("trajopt stage 2", time_fn(stage, worlds, starts, tr1, dt1, gp, targets[:, 0], keys, jnp.int32(1),
                                        repeat=5, min_time=0.0))
+        # the peer in the same run: the line search with every trial's gradient (the earlier default)
+        tc_all = dataclasses.replace(tc, lbfgs=dataclasses.replace(tc.lbfgs, trial_gradients=True))
+        stage_all = jax.jit(jax.vmap(
+            lambda w, s, x, d, g, q, k, i: to.trajopt_stage(robot, w, s, x, d, g, q, k, i, tc_all, False),
+            in_axes=(0, 0, 0, 0, 0, 0, 0, None)))
+        row("  trajopt stage 1, gradients at every line-search trial", time_fn(
+            stage_all, worlds, starts, seeds, dt0, gp, targets[:, 0], keys, jnp.int32(0), repeat=5, min_time=0.0))
         row("finish (retime, check, interpolate)", time_fn(finish, worlds, opt1, dt0, seeds, dt0, gp, targets[:, 0],
                                                             repeat=5, min_time=0.0))
 
@@ -129,8 +143,15 @@ def main(argv=None) -> int:
             sp = jax.lax.stop_gradient(tool_frames_and_spheres(robot, x)[2]) + 0.0 * x[0, 0]
             return jnp.sum(self_cost(sp, robot.self_collision_pairs, robot.self_collision_buffer, tc.collision_impl))
 
-        for name, f in (("kinematics of the samples", fk_term), ("world collision of the samples", world_term),
-                        ("self collision of the waypoints", self_term)):
+        def world_term_autodiff(x, d, w, s, g, q):  # the reference's autodiff derivative (before its closed form)
+            qs = to.sample_segments(x, d, m) if tc.interp_steps > 0 else x
+            sp = jax.lax.stop_gradient(tool_frames_and_spheres(robot, qs)[2]) + 0.0 * x[0, 0]
+            return jnp.sum(_world_cost_autodiff(w, sp, jnp.asarray(tc.activation_distance, sp.dtype)))
+
+        terms = [("kinematics of the samples", fk_term), ("world collision of the samples", world_term)]
+        if resolve_impl(tc.collision_impl) == "reference":
+            terms.append(("world collision of the samples, autodiff of the reference", world_term_autodiff))
+        for name, f in terms + [("self collision of the waypoints", self_term)]:
             row(f"  {name} (+ gradient)", time_fn(per_seed(jax.value_and_grad(f)), *args_, repeat=10, min_time=0.0))
         jax.clear_caches()
 
