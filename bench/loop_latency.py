@@ -42,6 +42,9 @@ def _child(args) -> int:
 
     out = {"device": device_name()}
 
+    def failed(e):  # a flag set that breaks a program is a result, not a crash of the run
+        return f"failed: {type(e).__name__}: {str(e)[:120]}"
+
     def body(x):  # a few dependent small kernels, like a solver step
         for _ in range(4):
             x = jnp.tanh(x @ x.T * 0.01 + 0.1)
@@ -57,11 +60,12 @@ def _child(args) -> int:
         try:
             t = time_fn(fn, *a, repeat=20)["median"]
             out[name] = t * 1e6 / (1 if name == "body alone" else TRIPS)
-        except Exception as e:  # a flag set that breaks a loop is a result, not a crash of the run
-            out[name] = f"failed: {type(e).__name__}: {str(e)[:120]}"
-    if args.ik:
+        except Exception as e:
+            out[name] = failed(e)
+    if args.ik or args.plan:
         import jaxmotion as jm
         robot = jm.load_robot("franka_panda")
+    if args.ik:
         q = jax.random.uniform(jax.random.PRNGKey(1), (1, 7), minval=robot.lower, maxval=robot.upper)
         goal = jm.forward_kinematics(robot, q).tool_poses[:, 0]
         fn = jax.jit(lambda g: jm.solve_ik(robot, g, None, jm.IKConfig()))
@@ -72,11 +76,9 @@ def _child(args) -> int:
             out["IK success"] = bool(np.asarray(fn(goal).success)[0])
             out["IK wall incl. compile (s)"] = time.perf_counter() - t0
         except Exception as e:
-            out["IK, 1 query (ms)"] = f"failed: {type(e).__name__}: {str(e)[:120]}"
+            out["IK, 1 query (ms)"] = failed(e)
     if args.plan:
-        import jaxmotion as jm
         from bench.motion_gen import capacity_for, load_dataset
-        robot = jm.load_robot("franka_panda")
         problems, allp = load_dataset("mbm", 1, cage_fix=True)
         cap = capacity_for(allp)
         meshes = jm.load_collision_meshes(robot)
@@ -99,7 +101,7 @@ def _child(args) -> int:
             out["plan success"] = f"{ok}/{len(times)}"
             out["plan wall incl. compile (s)"] = time.perf_counter() - t0
         except Exception as e:
-            out["plan, 1 problem, median (ms)"] = f"failed: {type(e).__name__}: {str(e)[:120]}"
+            out["plan, 1 problem, median (ms)"] = failed(e)
     print("RESULT " + json.dumps(out), flush=True)
     return 0
 

@@ -85,9 +85,11 @@ def main(argv=None) -> int:
             mg._seeds(robot, w, s, t, ok, jnp.int32(0), k, cfg)[0], tc.seed_timing)))
         seeds = seeds_fn(worlds, starts, targets, target_ok, keys)
         dt0 = jnp.full(seeds.shape[:2], tc.initial_dt, seeds.dtype)
-        stage = jax.jit(jax.vmap(
-            lambda w, s, x, d, g, q, k, i: to.trajopt_stage(robot, w, s, x, d, g, q, k, i, tc, False),
-            in_axes=(0, 0, 0, 0, 0, 0, 0, None)))
+        def stage_fn(c):
+            return jax.jit(jax.vmap(
+                lambda w, s, x, d, g, q, k, i: to.trajopt_stage(robot, w, s, x, d, g, q, k, i, c, False),
+                in_axes=(0, 0, 0, 0, 0, 0, 0, None)))
+        stage = stage_fn(tc)
         tr1, dt1, opt1 = stage(worlds, starts, seeds, dt0, gp, targets[:, 0], keys, jnp.int32(0))
         finish = jax.jit(jax.vmap(lambda w, x, d, x0, d0, g, q: to.finish_stages(robot, w, x, d, x0, d0, g, q, tc,
                                                                                  False)))
@@ -102,10 +104,7 @@ def main(argv=None) -> int:
         row("trajopt stage 2", time_fn(stage, worlds, starts, tr1, dt1, gp, targets[:, 0], keys, jnp.int32(1),
                                        repeat=5, min_time=0.0))
         # the peer in the same run: the line search with every trial's gradient (the earlier default)
-        tc_all = dataclasses.replace(tc, lbfgs=dataclasses.replace(tc.lbfgs, trial_gradients=True))
-        stage_all = jax.jit(jax.vmap(
-            lambda w, s, x, d, g, q, k, i: to.trajopt_stage(robot, w, s, x, d, g, q, k, i, tc_all, False),
-            in_axes=(0, 0, 0, 0, 0, 0, 0, None)))
+        stage_all = stage_fn(dataclasses.replace(tc, lbfgs=dataclasses.replace(tc.lbfgs, trial_gradients=True)))
         row("  trajopt stage 1, gradients at every line-search trial", time_fn(
             stage_all, worlds, starts, seeds, dt0, gp, targets[:, 0], keys, jnp.int32(0), repeat=5, min_time=0.0))
         row("finish (retime, check, interpolate)", time_fn(finish, worlds, opt1, dt0, seeds, dt0, gp, targets[:, 0],
@@ -134,19 +133,20 @@ def main(argv=None) -> int:
             R, t, sp = tool_frames_and_spheres(robot, qs)
             return jnp.sum(sp) + jnp.sum(R) + jnp.sum(t)
 
-        def world_term(x, d, w, s, g, q):
-            qs = to.sample_segments(x, d, m) if tc.interp_steps > 0 else x
-            sp = jax.lax.stop_gradient(tool_frames_and_spheres(robot, qs)[2]) + 0.0 * x[0, 0]
-            return jnp.sum(world_cost(w, sp, tc.activation_distance, tc.collision_impl))
+        def world_term_of(cost):
+            def term(x, d, w, s, g, q):
+                qs = to.sample_segments(x, d, m) if tc.interp_steps > 0 else x
+                sp = jax.lax.stop_gradient(tool_frames_and_spheres(robot, qs)[2]) + 0.0 * x[0, 0]
+                return jnp.sum(cost(w, sp))
+            return term
+        world_term = world_term_of(lambda w, sp: world_cost(w, sp, tc.activation_distance, tc.collision_impl))
+        # the reference's derivative by autodiff (before its closed form)
+        world_term_autodiff = world_term_of(
+            lambda w, sp: _world_cost_autodiff(w, sp, jnp.asarray(tc.activation_distance, sp.dtype)))
 
         def self_term(x, d, w, s, g, q):
             sp = jax.lax.stop_gradient(tool_frames_and_spheres(robot, x)[2]) + 0.0 * x[0, 0]
             return jnp.sum(self_cost(sp, robot.self_collision_pairs, robot.self_collision_buffer, tc.collision_impl))
-
-        def world_term_autodiff(x, d, w, s, g, q):  # the reference's autodiff derivative (before its closed form)
-            qs = to.sample_segments(x, d, m) if tc.interp_steps > 0 else x
-            sp = jax.lax.stop_gradient(tool_frames_and_spheres(robot, qs)[2]) + 0.0 * x[0, 0]
-            return jnp.sum(_world_cost_autodiff(w, sp, jnp.asarray(tc.activation_distance, sp.dtype)))
 
         terms = [("kinematics of the samples", fk_term), ("world collision of the samples", world_term)]
         if resolve_impl(tc.collision_impl) == "reference":

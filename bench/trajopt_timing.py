@@ -71,7 +71,6 @@ def main(argv=None) -> int:
 
     base, label = plan_config(args.config)
     variants = [parse_variant(v, base.trajopt) for v in args.variant]
-    spec_text = {v.partition("=")[0]: v.partition("=")[2] for v in args.variant}
     robot = jm.load_robot("franka_panda")
     problems, allp = load_dataset("mbm", args.per_scene, cage_fix=True)
     cap = capacity_for(allp)
@@ -87,7 +86,7 @@ def main(argv=None) -> int:
     workers = 1 if on_cpu else max(1, (os.cpu_count() or 2) - 2)  # bench.motion_gen's validation workers
     n = len(problems)
     rows = []
-    for name, kw in variants:
+    for spec, (name, kw) in zip(args.variant, variants):
         cfg = dataclasses.replace(base, trajopt=dataclasses.replace(base.trajopt, **kw))
         t0 = time.perf_counter()
         res = jax.block_until_ready(jm.plan_batch(robot, W, starts, goals, cfg, jax.random.PRNGKey(args.seed)))
@@ -105,7 +104,7 @@ def main(argv=None) -> int:
             valid, _ = run_validation(jobs, workers, {}, math.inf)
         mt = np.asarray(res.motion_time)[ok]
         mean = lambda x: f"{np.mean(x):.3g}" if len(x) else "-"  # noqa: E731
-        rows.append([name, spec_text.get(name) or "(config as is)",
+        rows.append([name, spec.partition("=")[2] or "(config as is)",
                      f"{ok.sum()}/{n}", f"{sum(r['valid'] for r in valid.values())}/{n}" if FCL_AVAILABLE else "not run",
                      mean(mt), f"{np.median(mt):.3g}" if len(mt) else "-", mean([m["max_acc"] for m in metrics]),
                      mean([m["max_jerk"] for m in metrics]), f"{wall:.0f}"])

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from jaxmotion.optim.line_search import (COL_PG, LINE_SEARCH_MODES, ROW_PG, LineSearchResult,
-                                         projected_gradient)
+                                         check_trial_gradients, projected_gradient)
 from jaxmotion.optim.result import CONVERGED, NONFINITE, RUNNING, make_result
 
 
@@ -35,9 +35,7 @@ def validate_descent_config(config) -> None:
         raise ValueError(f"max_iterations must be a non-negative int, got {config.max_iterations!r}")
     if config.trial_gradients is not None and not isinstance(config.trial_gradients, bool):
         raise ValueError(f"trial_gradients must be None or a bool, got {config.trial_gradients!r}")
-    if config.trial_gradients is False and config.line_search != "armijo":
-        raise ValueError(f"trial_gradients=False needs line_search='armijo' (the {config.line_search} test uses "
-                         "every trial's gradient)")
+    check_trial_gradients(config.line_search, config.trial_gradients)
     c1, c2 = config.c1, config.c2
     if isinstance(c1, (int, float)) and isinstance(c2, (int, float)) and not 0 < c1 < c2 < 1:
         raise ValueError(f"need 0 < c1 < c2 < 1, got c1={c1}, c2={c2}")

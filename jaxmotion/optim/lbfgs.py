@@ -66,8 +66,9 @@ class LBFGSConfig:
             are frozen) instead of a while_loop that stops once every problem has finished.
         trial_gradients: (static) True: the line search evaluates the gradient at every trial (the
             Wolfe modes need them); False (armijo only): values at the trials, value and gradient at
-            the chosen one (K forward passes + 1 backward instead of K backward, the same steps:
-            3x faster trajopt and IK on a CPU); None (default): False for armijo, True otherwise.
+            the chosen one (K forward passes + 1 backward instead of K backward, the same steps; a
+            2.8x faster trajopt stage on a CPU, bench/results/plan_profile_cpu.md); None (default):
+            False for armijo, True otherwise.
         c1, c2: Armijo and curvature constants, 0 < c1 < c2 < 1.
         gradient_tol: converged when ||projected gradient||_2 <= this.
         cost_delta_tol: converged when an Armijo-accepted step changes the cost by at most this,

@@ -309,12 +309,17 @@ def line_search(vg: Callable, x: jax.Array, value: jax.Array, grad: jax.Array, d
                             any_finite=any_finite, min_x=min_x, min_value=min_value, products=chosen[3])
 
 
+def check_trial_gradients(mode: str, trial_gradients) -> None:
+    """Values-first searches (`trial_gradients` False) exist for the Armijo test only."""
+    if trial_gradients is False and mode != "armijo":
+        raise ValueError(f"trial_gradients=False needs line_search='armijo' (the {mode} test uses every "
+                         "trial's gradient)")
+
+
 def _line_search_values_first(vg, value_fn, x, value, grad, direction, args, scales, mode, c1, c2, lower, upper,
                               history):
     """`line_search` with values at the K trials and value + gradient at the chosen one only."""
-    if mode != "armijo":
-        raise ValueError(f"trial_gradients=False needs line_search='armijo' (the {mode} test uses every "
-                         "trial's gradient)")
+    check_trial_gradients(mode, False)
     k = len(scales)
     points = trial_points(x, direction, scales, lower, upper)
     # without value_fn: the gradient output is unused, so XLA drops the backward pass of vg
