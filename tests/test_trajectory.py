@@ -233,6 +233,49 @@ def post_problem(tmp_path_factory):
     return robot, world, run
 
 
+def test_interpolant_check_is_sound_and_finer_than_the_output_grid():
+    """`interpolated_feasible` checks the interpolant at `check_steps` samples per segment: a fast
+    swing (the hand at ~2.8 m/s, 7 cm per 25 ms output step) past a ball it clears by ~1.5 cm is
+    rejected by the between-sample test on the output grid but accepted here; wherever it accepts,
+    the interpolant sampled every 0.2 ms keeps clear of the ball (no false free), and a ball the
+    swing touches is rejected."""
+    import jaxmotion as jm
+    from jaxmotion.costs.collision import sphere_world_distance
+    from jaxmotion.planning.trajectory import sample_segments
+    from jaxmotion.planning.trajopt import interpolated_feasible, samples_feasible
+    from jaxmotion.world import World, WorldCapacity
+
+    robot = jm.load_robot("franka_panda")
+    cfg = jm.TrajOptConfig(horizon=12)
+    a = np.array([-1.2, 0.3, 0.0, -1.2, 0.0, 1.6, 0.8])
+    b = a.copy()
+    b[0] += 2.4
+    traj = hold_ends(jnp.asarray(np.linspace(a, b, cfg.horizon), jnp.float32))
+    dt = 0.08
+    dense = sample_segments(traj, dt, 400)  # every 0.2 ms
+    S = np.asarray(jm.forward_kinematics(robot, dense).spheres)
+    cap = WorldCapacity(cuboids=1, cylinders=0, capsules=0, spheres=1)
+    grid = jax.jit(lambda w: samples_feasible(interpolate(traj, dt, cfg.output_dt, cfg.max_output_steps, True)[0],
+                                              robot, w)[0])
+    fine = jax.jit(lambda w: interpolated_feasible(traj, dt, robot, w, cfg)[0])
+    clearance = jax.jit(lambda w: jnp.min(sphere_world_distance(w, jm.forward_kinematics(robot, dense).spheres)))
+    seen = set()
+    for k in (len(S) // 3, len(S) // 2):
+        s = int(np.argmax(np.linalg.norm(S[k + 1, :, :3] - S[k - 1, :, :3], axis=-1)))  # the fastest sphere
+        out = np.array([S[k, s, 0], S[k, s, 1], 0.0])
+        out /= np.linalg.norm(out)  # away from the base, across the swing
+        for gap in (-0.004, 0.002, 0.02, 0.04):
+            ball = S[k, s, :3] + out * (S[k, s, 3] + 0.01 + gap)
+            world = World.from_obstacles({"sphere": [{"name": "ball", "radius": 0.01,
+                                                      "position": [float(v) for v in ball]}]}, cap)
+            d, g, f = float(clearance(world)), bool(grid(world)), bool(fine(world))
+            assert not f or d >= 0.0, (k, gap, d)  # sound
+            assert not g or f, (k, gap)  # at least as permissive as the output grid
+            seen.add((d > 0.01, g, f))
+    assert (True, False, True) in seen  # clear by > 1 cm: only the output grid rejects it
+    assert any(d is False and not f for d, _, f in seen)  # touched: rejected
+
+
 def test_trajopt_cost_sees_the_interpolated_trajectory(post_problem):
     """The waypoint (swept) cost misses a thin post between two waypoints: that trajopt keeps the
     straight swing, whose interpolated motion hits the post, so it fails on the returned trajectory.

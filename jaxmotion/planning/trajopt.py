@@ -68,6 +68,14 @@ class TrajOptConfig:
     # is optimised; False: free, pulled by the terminal pose cost
     hold_pose_goal_end: bool = True
     interp_margin: float = 0.6  # clearance kept, per unit of a sphere's travel in one output step
+    # samples per waypoint segment of the final sphere-model check of the interpolant
+    # (`interpolated_feasible`): its between-sample test (clearances at two consecutive samples adding
+    # up to the distance travelled) is sound at any spacing but rejects fast motion past obstacles
+    # when the samples are far apart. The output grid (output_dt, 400 samples for 10 s) spends most
+    # of its samples on the standstill after a 2-4 s motion; 12 per segment (373 for the default
+    # horizon) spaces them dt / 12 ~ 8 ms apart. On the 3 MotionBenchMaker problems the CPU still
+    # failed in 3 attempts, the output-grid test alone rejected an otherwise feasible seed in 2
+    check_steps: int = 12
     position_tolerance: float = 0.005
     rotation_tolerance: float = 0.05
     joint_tolerance: float = 1e-3
@@ -109,6 +117,8 @@ class TrajOptConfig:
             raise ValueError(f"seed_timing must be one of {SEED_TIMINGS}, got {self.seed_timing!r}")
         if self.respace_timing not in SEED_TIMINGS + ("none",):
             raise ValueError(f"respace_timing must be 'none' or one of {SEED_TIMINGS}, got {self.respace_timing!r}")
+        if self.check_steps < 1:
+            raise ValueError(f"check_steps must be >= 1, got {self.check_steps}")
 
 
 @pytree_dataclass
@@ -118,8 +128,8 @@ class TrajOptResult:
     success: () bool; q/qd/qdd/qddd: (max_output_steps, dof) interpolated at output_dt, holding the
     final state after `length` samples; length: () valid samples; dt: () coarse dt after retiming;
     coarse: (T, dof) optimised waypoints; motion_time: () s; position_error / rotation_error: ();
-    collision_free, within_limits: () bool, at the coarse waypoints and along the interpolated
-    trajectory as returned (`interpolated_feasible`); seed_index: ().
+    collision_free, within_limits: () bool, at the coarse waypoints and along the interpolant
+    (`interpolated_feasible`); seed_index: ().
     """
 
     success: jax.Array
@@ -220,9 +230,10 @@ def interpolated_world_cost(samples, dt, world: World, cfg: TrajOptConfig):
     The discrete cost (activation distance `activation_distance`) of each sample's spheres, each
     inflated by `interp_margin` times the distance it travels in one output step (`output_dt`)
     there (estimated from its larger neighbouring sample step; not differentiated): that is the
-    clearance `interpolated_feasible` demands between output samples (clearances at both ends
-    adding up to 1.05 x the travel), with some to spare for the final retime. Summed and divided by
-    m, so the term weighs like one discrete cost per waypoint."""
+    clearance a between-sample test on the output grid demands (clearances at both ends adding up
+    to 1.05 x the travel), with some to spare for the final retime; `interpolated_feasible` samples
+    finer (`check_steps`) and needs less. Summed and divided by m, so the term weighs like one
+    discrete cost per waypoint."""
     m = cfg.interp_steps
     c, r = samples[..., :3], samples[..., 3]
     step = jnp.sqrt(jnp.sum((c[1:] - c[:-1]) ** 2, axis=-1) + 1e-12)  # (n-1, S), per dt / m
@@ -269,10 +280,11 @@ def samples_feasible(q, robot: Robot, world: Optional[World]):
 
 
 def interpolated_feasible(traj, dt, robot: Robot, world: Optional[World], cfg: TrajOptConfig):
-    """`samples_feasible` of the trajectory that `interpolate` returns for the waypoints traj (T, dof)
-    at dt, not only of its waypoints: between them the quintic can cut through an obstacle the
-    waypoints clear."""
-    return samples_feasible(interpolate(traj, dt, cfg.output_dt, cfg.max_output_steps, True)[0], robot, world)
+    """`samples_feasible` of the interpolant that `interpolate` samples for the waypoints traj (T, dof)
+    at dt, not only of its waypoints (between them the quintic can cut through an obstacle the
+    waypoints clear): at `cfg.check_steps` samples per segment (`sample_segments`), the between-sample
+    test covering the rest, so the whole continuous trajectory is checked, output samples included."""
+    return samples_feasible(sample_segments(traj, dt, cfg.check_steps), robot, world)
 
 
 def _optimize_seeds(seeds, dts, robot, world, start, goal_pose, goal_q, cfg, joint_goal, lbfgs_cfg, key,
@@ -348,10 +360,8 @@ def finish_trajectories(robot: Robot, world: Optional[World], traj2, dt1, goal_p
     dt2 = jnp.maximum(dt1 * ratio2 * cfg.retime_margin, cfg.min_dt)
     reached, free, within, pe, re, je = jax.vmap(
         lambda x, dt: evaluate_trajectory(x, dt, robot, world, goal_pose, goal_q, cfg, joint_goal))(traj2, dt2)
-    # every seed's interpolated positions (N, n_out, dof) are checked; only the chosen seed's
-    # derivatives are needed (interpolated again below, so XLA drops them for the others)
-    q = jax.vmap(lambda x, dt: interpolate(x, dt, cfg.output_dt, n_out, True)[0])(traj2, dt2)
-    path_free, path_within = jax.vmap(lambda x: samples_feasible(x, robot, world))(q)
+    # every seed's interpolant is checked; only the chosen seed is interpolated to the output dt
+    path_free, path_within = jax.vmap(lambda x, dt: interpolated_feasible(x, dt, robot, world, cfg))(traj2, dt2)
     free, within = free & path_free, within & path_within
     motion_time = jax.vmap(moving_duration)(traj2, dt2)  # the held ends' standstill trimmed
     fits = motion_time <= (n_out - 1) * cfg.output_dt
