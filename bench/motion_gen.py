@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import json
 import math
 import os
@@ -502,6 +503,7 @@ def build_parser():
     ap.add_argument("--config", default=None, choices=["default", "trialgrad", "nograph", "graph0", "cpu", "wide"],
                     help="PlanConfig: default (GPU), trialgrad (default with every line-search trial's gradient), "
                          "the small CPU one (default with --quick) or wide (more seeds)")
+    ap.add_argument("--max-attempts", type=int, default=None, help="override the config's PlanConfig.max_attempts")
     ap.add_argument("--no-mesh-check", action="store_true",
                     help="plan without the planner's mesh check (plan(..., meshes=)): spheres only")
     ap.add_argument("--no-ompl", action="store_true")
@@ -553,6 +555,11 @@ def main(argv=None) -> int:
     if os.environ.get("OUT"):  # write_table copies the table there too
         Path(os.environ["OUT"]).mkdir(parents=True, exist_ok=True)
     cfg, cfg_label = plan_config(args.config or ("cpu" if args.quick else "default"))
+    if args.max_attempts is not None:
+        if args.max_attempts < 1:
+            raise SystemExit(f"--max-attempts must be >= 1, got {args.max_attempts}")
+        cfg = dataclasses.replace(cfg, max_attempts=args.max_attempts)
+        cfg_label += f"; max_attempts={args.max_attempts}"
     limit = 1 if args.quick and args.limit is None else args.limit
     if args.problems is not None:
         limit = None
