@@ -316,6 +316,34 @@ def point_results(point_planner):
     return q, args, res
 
 
+def test_rounds_past_the_growth_keep_shapes_and_solved_queries(point_results):
+    """`growth_rounds`: later rounds reuse the last grown round's (n, k), so the loop body's shapes
+    stay; only the node / edge capacity grows. A query solved before the extra rounds returns the
+    same path; extra rounds only run for queries still unsolved."""
+    import dataclasses
+
+    full = GraphPlannerConfig(rounds=10, growth_rounds=None)
+    longer = GraphPlannerConfig(rounds=16, growth_rounds=10)
+    assert longer.round_schedule()[:10] == full.round_schedule()
+    assert set(longer.round_schedule()[10:]) == {full.round_schedule()[-1]}
+    assert longer.max_round() == full.max_round() and longer.edges_per_sample() == full.edges_per_sample()
+    assert longer.node_capacity(3) > full.node_capacity(3) and longer.edge_capacity(3) > full.edge_capacity(3)
+    assert GraphPlannerConfig(rounds=6).round_schedule() == dataclasses.replace(
+        GraphPlannerConfig(rounds=6), growth_rounds=None).round_schedule()  # growth_rounds >= rounds: all grow
+
+    q, args, res = point_results  # POINT_CFG: 6 rounds, all growing
+    more = dataclasses.replace(POINT_CFG, rounds=9, growth_rounds=6)
+    out = jax.tree_util.tree_map(np.asarray, jax.jit(lambda gaps, s, g, m, k: plan_batch_core(
+        wall_valid, gaps, True, LO, HI, s, g, RETRACT, more, k, m, lanes=None))(*args))
+    solved = res.success
+    assert solved.sum() >= 12
+    np.testing.assert_array_equal(out.success[solved], True)
+    np.testing.assert_array_equal(out.rounds[solved], res.rounds[solved])
+    np.testing.assert_allclose(out.waypoints[solved], res.waypoints[solved], atol=1e-6)
+    closed = np.array([x[0] == "closed" for x in q])
+    assert not out.success[closed].any() and (out.rounds[closed] == more.rounds).all()
+
+
 def _crossing_ok(wp, gap, tol):
     """Analytic: every segment crossing the wall's faces or mid-plane (x = 0.45, 0.5, 0.55) does so
     inside the gap, up to `tol`: a segment may clip a wall corner by less than the resolution

@@ -36,6 +36,8 @@ ellipses; success when any goal is reached; the goal with the shortest graph pat
 
 from __future__ import annotations
 
+from typing import Optional
+
 import jax
 import jax.numpy as jnp
 
@@ -78,6 +80,12 @@ class GraphPlannerConfig:
     oversample: int = static_field(default=4)  # candidates per kept sample (rejection sampling)
     k: int = static_field(default=8)  # neighbours per new node in round 0
     k_growth: float = static_field(default=0.05)
+    # rounds from this one on (0-based) keep the last grown round's sample count and k (None: all
+    # rounds grow). Every round runs at the largest round's shapes, so rounds past the growth add
+    # node / edge capacity (the neighbour search and Bellman-Ford run over all of it) but leave the
+    # per-round samples, neighbours and edge checks as they are. Motion generation's planner runs
+    # 16 rounds growing for 10 (`PlanConfig.graph`); bench/results/graph_variants_cpu.md
+    growth_rounds: Optional[int] = static_field(default=None)
     max_waypoints: int = static_field(default=32)  # path capacity (graph path and output)
     steer_budget: int = static_field(default=48)  # cap: checked states per graph edge, on average
     heuristic_budget: int = static_field(default=256)  # cap: checked states per heuristic edge
@@ -105,8 +113,9 @@ class GraphPlannerConfig:
         """(n_r, k_r) for every round, static."""
         out = []
         for r in range(self.rounds):
-            n = max(1, int(round(self.samples * (1.0 + self.sample_growth) ** r)))
-            k = max(1, int(round(self.k * (1.0 + self.k_growth) ** r)))
+            g = r if self.growth_rounds is None else min(r, max(self.growth_rounds - 1, 0))
+            n = max(1, int(round(self.samples * (1.0 + self.sample_growth) ** g)))
+            k = max(1, int(round(self.k * (1.0 + self.k_growth) ** g)))
             out.append((n, k))
         return tuple(out)
 

@@ -80,7 +80,11 @@ class PlanConfig:
     # under a table) stay stuck in it, while the planner's path goes around (MotionBenchMaker
     # table_under_pick on the CPU: 4 of 4 first-attempt TRAJOPT_FAILs feasible with its seed)
     graph_seeds_after: int = 1
-    graph: GraphPlannerConfig = GraphPlannerConfig()
+    # the planner is the way out where trajopt from straight seeds is stuck (a reach through the
+    # MotionBenchMaker cage's slots), so it gets six more rounds than plan_path's default, at the
+    # 10th round's shapes: on 119 cage and table_under_pick joint goals (CPU) 116 solved against
+    # 110, each query 41% slower in median (bench/results/graph_variants_cpu.md)
+    graph: GraphPlannerConfig = GraphPlannerConfig(rounds=16, growth_rounds=10)
     # the mesh check (when `plan` is given the robot's CollisionMeshes): the output trajectory
     # re-interpolated every `mesh_fine_dt` s (the grid jaxmotion.validate checks), obstacles grown by
     # `mesh_margin` m; a plan whose meshes touch the world fails the attempt (MESH_COLLISION) and the
