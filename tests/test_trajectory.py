@@ -271,9 +271,11 @@ def test_interpolant_check_is_sound_and_finer_than_the_output_grid():
             d, g, f = float(clearance(world)), bool(grid(world)), bool(fine(world))
             assert not f or d >= 0.0, (k, gap, d)  # sound
             assert not g or f, (k, gap)  # at least as permissive as the output grid
-            seen.add((d > 0.01, g, f))
-    assert (True, False, True) in seen  # clear by > 1 cm: only the output grid rejects it
-    assert any(d is False and not f for d, _, f in seen)  # touched: rejected
+            seen.add((d > 0.01, d < 0.0, g, f))
+    assert (True, False, False, True) in seen  # clear by > 1 cm: only the output grid rejects it
+    assert (False, True, False, False) in seen  # touched: both reject it
+    with pytest.raises(ValueError, match="check_steps"):
+        jm.TrajOptConfig(check_steps=0)
 
 
 def test_trajopt_cost_sees_the_interpolated_trajectory(post_problem):

@@ -74,7 +74,8 @@ class TrajOptConfig:
     # when the samples are far apart. The output grid (output_dt, 400 samples for 10 s) spends most
     # of its samples on the standstill after a 2-4 s motion; 12 per segment (373 for the default
     # horizon) spaces them dt / 12 ~ 8 ms apart. On the 3 MotionBenchMaker problems the CPU still
-    # failed in 3 attempts, the output-grid test alone rejected an otherwise feasible seed in 2
+    # failed in 3 attempts, the output-grid test alone rejected an otherwise feasible seed in 2; the
+    # 24 the H100 had failed: 22 validated against 21 (bench/results/motion_gen_cpu_h100fails_finecheck.md)
     check_steps: int = 12
     position_tolerance: float = 0.005
     rotation_tolerance: float = 0.05
