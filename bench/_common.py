@@ -84,6 +84,18 @@ def loop_time(fn, x, inner: int = 32, **kw) -> float:
     return time_fn(looped, x, **kw)["median"] / inner
 
 
+def typed_override(old, v: str, spec: str):
+    """A `--variant` value `v` typed as the field's default `old`: True / False for a bool (and for a
+    field whose default is None), "None" for None, an int for another field whose default is None."""
+    if v == "None":
+        return None
+    if isinstance(old, bool) or (old is None and v in ("True", "False")):  # bool("False") is True
+        if v not in ("True", "False"):
+            raise SystemExit(f"expected True or False, got {v!r} in --variant {spec!r}")
+        return v == "True"
+    return int(v) if old is None else type(old)(v)
+
+
 def markdown_table(header: list[str], rows: list[list]) -> list[str]:
     """The lines of a markdown table, numbers formatted by `_fmt`."""
     return (["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]

@@ -55,6 +55,22 @@ def load_problems(limit: int | None = None, cage_fix: bool = True) -> list[dict]
     return out
 
 
+def problem_validity(robot, worlds, starts, goals) -> np.ndarray:
+    """(n,) bool: start and goal (n, dof) collision-free in their worlds (stacked, n) and within the
+    joint limits (4 of the 700 MotionBenchMaker goals lie up to 0.086 rad outside the URDF's; the
+    planner reports INVALID_GOAL). Motion generation's start check, `_config_status`, at the
+    planner's 1e-6 limit tolerance."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxmotion import status as jm_status
+    from jaxmotion.planning.motion_gen import _config_status
+
+    codes = jax.jit(jax.vmap(jax.vmap(lambda w, q: _config_status(robot, w, q, 1e-6), (None, 0))))(
+        worlds, jnp.stack([jnp.asarray(starts), jnp.asarray(goals)], axis=1))
+    return (np.asarray(codes) == jm_status.SUCCESS).all(axis=1)
+
+
 def world_capacity(problems):
     from jaxmotion.world import WorldCapacity
 
@@ -130,10 +146,9 @@ def main(argv=None):
     import jax.numpy as jnp
 
     from bench._common import block, time_fn, write_table
-    from jaxmotion.planning.graph import plan_path, plan_path_batch
     from jaxmotion import status as jm_status
+    from jaxmotion.planning.graph import plan_path, plan_path_batch
     from jaxmotion.planning.graph_core import GraphPlannerConfig
-    from jaxmotion.planning.motion_gen import _config_status
     from jaxmotion.robot import load_robot
     from jaxmotion.world import World, stack_worlds
 
@@ -158,12 +173,7 @@ def main(argv=None):
         config = GraphPlannerConfig(resolution=RESOLUTION)
     lanes = (args.lanes or None) if not args.quick else None
 
-    # validity of start and goal under the model: collision-free and within the joint limits (4 of the
-    # 700 MotionBenchMaker goals lie up to 0.086 rad outside the URDF's; the planner reports INVALID_GOAL)
-    # (motion generation's start check, `_config_status`, at the planner's 1e-6 limit tolerance)
-    codes = jax.jit(jax.vmap(jax.vmap(lambda w, q: _config_status(robot, w, q, 1e-6), (None, 0))))(
-        batch_world, jnp.stack([starts, goals], axis=1))
-    valid = (np.asarray(codes) == jm_status.SUCCESS).all(axis=1)
+    valid = problem_validity(robot, batch_world, starts, goals)
     print(f"{n} problems, {valid.sum()} valid (start and goal collision-free and within the joint limits)",
           flush=True)
 

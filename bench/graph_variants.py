@@ -23,8 +23,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def parse_variant(spec: str):
-    """'name=field=value,field=value' -> (name, overrides typed as GraphPlannerConfig's fields; a
-    field whose default is None takes an int, 'None' sets None)."""
+    """'name=field=value,field=value' -> (name, overrides typed as GraphPlannerConfig's fields,
+    `bench._common.typed_override`)."""
+    from bench._common import typed_override
     from jaxmotion.planning.graph_core import GraphPlannerConfig
 
     base = GraphPlannerConfig()
@@ -34,8 +35,7 @@ def parse_variant(spec: str):
         k, _, v = item.partition("=")
         if not hasattr(base, k):
             raise SystemExit(f"unknown GraphPlannerConfig field {k!r} in --variant {spec!r}")
-        old = getattr(base, k)
-        kw[k] = None if v == "None" else (int(v) if old is None else type(old)(v))
+        kw[k] = typed_override(getattr(base, k), v, spec)
     return name, kw
 
 
@@ -56,9 +56,9 @@ def main(argv=None) -> int:
 
     import jaxmotion as jm
     from bench._common import device_name, write_table
-    from bench.graph import load_problems, world_capacity
+    from bench.graph import load_problems, problem_validity, world_capacity
     from jaxmotion.planning.graph_core import GraphPlannerConfig
-    from jaxmotion.world import World
+    from jaxmotion.world import World, stack_worlds
 
     variants = [parse_variant(v) for v in args.variant]
     robot = jm.load_robot("franka_panda")
@@ -71,10 +71,7 @@ def main(argv=None) -> int:
     worlds = [World.from_obstacles(p["obstacles"], cap) for p in problems]
     starts = [jnp.asarray(p["start"], jnp.float32) for p in problems]
     goals = [jnp.asarray(p["goal"], jnp.float32) for p in problems]
-    # valid: start and goal within limits (the planner's own start / goal checks cover collision)
-    lo, up = np.asarray(robot.lower), np.asarray(robot.upper)
-    inside = lambda q: bool(np.all((np.asarray(q) >= lo - 1e-6) & (np.asarray(q) <= up + 1e-6)))  # noqa: E731
-    valid = np.array([inside(s) and inside(g) for s, g in zip(starts, goals)])
+    valid = problem_validity(robot, stack_worlds(worlds), jnp.stack(starts), jnp.stack(goals))
     rows = []
     for spec, (name, kw) in zip(args.variant, variants):
         cfg = dataclasses.replace(GraphPlannerConfig(), **kw)
@@ -99,7 +96,7 @@ def main(argv=None) -> int:
     on_cpu = jax.default_backend() == "cpu"
     notes = (f"Measured on {device_name()}. Franka Panda, 61 spheres + self-collision, joint goals; "
              f"{len(problems)} MotionBenchMaker problems (the first {args.per_scene} of {', '.join(scenes)}), "
-             f"{int(valid.sum())} with start and goal within the joint limits; cage Cube1 shrunk 4 cm per edge. "
+             f"{int(valid.sum())} valid (start and goal collision-free and within the joint limits); cage Cube1 shrunk 4 cm per edge. "
              f"One `plan_path` call per problem after a warm-up call, key fold_in(PRNGKey({args.seed}), i) for "
              "problem i in every variant. Success over valid problems; time per query (median, the warm-up "
              "excluded); path length (rad, L2) mean over successes; node capacity for one goal; compile: the "

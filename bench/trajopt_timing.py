@@ -25,17 +25,11 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
-def _typed(old, v: str, spec: str):
-    if isinstance(old, bool) or (old is None and v in ("True", "False")):  # bool("False") is True
-        if v not in ("True", "False"):
-            raise SystemExit(f"expected True or False, got {v!r} in --variant {spec!r}")
-        return v == "True"
-    return type(old)(v)
-
-
 def parse_variant(spec: str, base_trajopt):
     """'name=field=value,field=value' -> (name, overrides dict typed as the TrajOptConfig's fields);
     'lbfgs.field=value' overrides a field of its LBFGSConfig."""
+    from bench._common import typed_override
+
     name, _, rest = spec.partition("=")
     kw, lbfgs_kw = {}, {}
     for item in filter(None, rest.split(",")):
@@ -43,7 +37,7 @@ def parse_variant(spec: str, base_trajopt):
         target, field, out = (base_trajopt.lbfgs, k[6:], lbfgs_kw) if k.startswith("lbfgs.") else (base_trajopt, k, kw)
         if not hasattr(target, field) or field == "lbfgs":
             raise SystemExit(f"unknown TrajOptConfig field {k!r} in --variant {spec!r}")
-        out[field] = _typed(getattr(target, field), v, spec)
+        out[field] = typed_override(getattr(target, field), v, spec)
     if lbfgs_kw:
         kw["lbfgs"] = dataclasses.replace(base_trajopt.lbfgs, **lbfgs_kw)
     return name, kw
