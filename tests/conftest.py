@@ -2,6 +2,12 @@ import os
 
 # Tests run on the CPU (CI has no GPU); kernels run in interpret mode there.
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+# The suite's time is mostly XLA:CPU compiling planning programs, and LLVM's optimisation passes are
+# a large share of that: at level 0 a motion-generation test ran in 64 s instead of 91 s, and
+# tests/test_trajectory.py in 205 s instead of 246 s (two runs side by side, 2-core CPU). Tests only:
+# the library and the benchmarks keep XLA's default. A user's own level wins.
+if "--xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
 import jaxmotion  # noqa: E402,F401  (sets its XLA CPU flags and thread stacks before jax starts a backend)
 
 import pytest

@@ -218,7 +218,8 @@ def test_graph_seeds_and_goal_set(franka, table, graph_plan):
 
 def test_plan_timed_matches_plan(franka, table, graph_plan):
     start, _, goals, key, res = graph_plan
-    timed, times = jm.plan_timed(franka, table.world, start, goals, GRAPH_CFG, key=key)
+    # no warm-up run: the times then include the compiles, which this test does not judge
+    timed, times = jm.plan_timed(franka, table.world, start, goals, GRAPH_CFG, key=key, warmup=False)
     for k in ("start_validation", "ik", "seeding", "trajopt_stage1", "trajopt_stage2", "finish", "total"):
         assert times[k] > 0.0, k
     stages = sum(times[k] for k in ("start_validation", "ik", "seeding", "trajopt_stage1", "trajopt_stage2", "finish"))
