@@ -59,5 +59,7 @@ __all__ += ["validate_plan", "MeshValidator", "ValidationResult"]
 
 # host-side per-stage profiling of plan
 from jaxmotion.planning.motion_gen import plan_timed  # noqa: E402
+from jaxmotion.planning.mpc import MPCCommand, MPCConfig, MPCRollout, MPCState, mpc_init, mpc_rollout, mpc_step  # noqa: E402,E501
 
 __all__ += ["plan_timed"]
+__all__ += ["MPCConfig", "MPCState", "MPCCommand", "MPCRollout", "mpc_init", "mpc_step", "mpc_rollout"]

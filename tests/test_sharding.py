@@ -187,8 +187,11 @@ def facts(tmp_path_factory):
     out, dump = tmp / "facts.json", tmp / "hlo"
     env = dict(os.environ)
     env["JAX_PLATFORMS"] = "cpu"
+    # conftest's optimisation level 0 is left out: the bitwise identity of sharded and single-device
+    # results checked here holds for XLA's default code generation (what users run), not at level 0
     flags = [f for f in env.get("XLA_FLAGS", "").split() if f.startswith("--")
-             and not f.startswith(("--xla_force_host_platform_device_count", "--xla_dump"))]
+             and not f.startswith(("--xla_force_host_platform_device_count", "--xla_dump",
+                                   "--xla_backend_optimization_level"))]
     flags += [f"--xla_force_host_platform_device_count={N_DEV}", f"--xla_dump_to={dump}",
               "--xla_dump_hlo_module_re=.*(solve_batch|plan_batch|ik_shard_map).*"]
     env["XLA_FLAGS"] = " ".join(flags)
