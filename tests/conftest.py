@@ -28,3 +28,16 @@ def enable_x64():
 def x64():
     with enable_x64():
         yield
+
+
+# pytest-xdist (--dist loadfile) hands whole files to the two workers in collection order, so a heavy
+# file collected late becomes the suite's tail (at 244 tests: 18-22 min wall for 31-33 CPU-min).
+# The heaviest files (most compile time; from --durations) go first; the rest keep their order.
+_HEAVY_FIRST = ("test_motion_gen.py", "test_sharding.py", "test_mesh_collision.py", "test_trajectory.py",
+                "test_pose_lm.py", "test_ik.py", "test_graph.py")
+
+
+def pytest_collection_modifyitems(session, config, items):
+    rank = {name: i for i, name in enumerate(_HEAVY_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: in-file order kept
+
