@@ -30,11 +30,13 @@ def x64():
         yield
 
 
-# pytest-xdist (--dist loadfile) hands whole files to the two workers in collection order, so a heavy
-# file collected late becomes the suite's tail (at 244 tests: 18-22 min wall for 31-33 CPU-min).
-# The heaviest files (most compile time; from --durations) go first; the rest keep their order.
-_HEAVY_FIRST = ("test_motion_gen.py", "test_sharding.py", "test_mesh_collision.py", "test_trajectory.py",
-                "test_pose_lm.py", "test_ik.py", "test_graph.py")
+# pytest-xdist (--dist loadfile) hands whole files to the two workers in collection order, first two
+# files to each worker, then one file to whichever is free. test_motion_gen.py is ~11 of the ~31
+# CPU-minutes: it goes first with a light file, so the other worker starts on the next heaviest and the
+# rest spreads over both (alphabetical order left a heavy file for the end: 18-22 min wall; the
+# heaviest two on one worker: 20 min). The other files keep their order.
+_HEAVY_FIRST = ("test_motion_gen.py", "test_mpc.py", "test_sharding.py", "test_mesh_collision.py",
+                "test_trajectory.py", "test_pose_lm.py", "test_ik.py", "test_graph.py")
 
 
 def pytest_collection_modifyitems(session, config, items):
