@@ -30,11 +30,10 @@ def x64():
         yield
 
 
-# pytest-xdist (--dist loadfile) hands whole files to the two workers in collection order, first two
-# files to each worker, then one file to whichever is free. test_motion_gen.py is ~11 of the ~31
-# CPU-minutes: it goes first with a light file, so the other worker starts on the next heaviest and the
-# rest spreads over both (alphabetical order left a heavy file for the end: 18-22 min wall; the
-# heaviest two on one worker: 20 min). The other files keep their order.
+# pytest-xdist (--dist loadfile --no-loadscope-reorder, pyproject.toml) hands whole files to the two
+# workers in collection order, the next file to a worker with at most two tests left. By default it
+# would order files by their test count: test_motion_gen.py (10 tests, ~11 of ~31 CPU-minutes) then
+# started late and ended alone (18-22 min wall). The heaviest files go first; the rest keep their order.
 _HEAVY_FIRST = ("test_motion_gen.py", "test_mpc.py", "test_sharding.py", "test_mesh_collision.py",
                 "test_trajectory.py", "test_pose_lm.py", "test_ik.py", "test_graph.py")
 
