@@ -23,14 +23,15 @@ from typing import Optional
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxmotion import status as st
 from jaxmotion._pytree import pytree_dataclass, static_field
 from jaxmotion.costs.backend import check_impl, self_cost, world_cost
 from jaxmotion.costs.collision import self_collision_distance, sphere_world_distance
 from jaxmotion.costs.pose import bound_cost, pose_cost_rt, pose_errors_rt
-from jaxmotion.optim.particle import ParticleConfig, ParticleState, particle_update
-from jaxmotion.planning.ik import goal_frames
+from jaxmotion.optim.particle import ParticleConfig, particle_init, particle_shift, particle_update
+from jaxmotion.planning.ik import goal_frames, scaled_pose_error
 from jaxmotion.planning.motion_gen import _as_batch_of_one, _split_goal
 from jaxmotion.robot.kinematics import tool_frames_and_spheres
 from jaxmotion.robot.model import Robot
@@ -94,7 +95,7 @@ class MPCConfig:
 
 @pytree_dataclass
 class MPCState:
-    """The controller's memory between steps: the warm-start action mean and the PRNG key."""
+    """The controller's memory between steps: the warm-start action mean and std, and the PRNG key."""
 
     mean: jax.Array  # (H, dof) accelerations / acceleration limit
     std: jax.Array  # (H, dof) sampling std, same units
@@ -146,8 +147,6 @@ def mpc_init(robot: Robot, config: MPCConfig = MPCConfig(), key=None) -> MPCStat
 
 def _knot_matrix(horizon: int, knots: int):
     """(H, K) linear interpolation from K knots spread over the horizon (static)."""
-    import numpy as np
-
     k = min(max(knots, 1), horizon)
     if k == 1:
         return jnp.ones((horizon, 1), jnp.float32)
@@ -220,13 +219,13 @@ def _command(robot: Robot, q, qd, qdd, a, dt):
     return q + qd * dt + 0.5 * a * dt * dt, qd + a * dt, a
 
 
-def _current_errors(robot, q, gR, gt, goal_q, joint_goal: bool):
+def _current_errors(robot, q, gR, gt, goal_q, cfg: MPCConfig, joint_goal: bool):
     R, t, _ = tool_frames_and_spheres(robot, q)
     if joint_goal:
         z = jnp.zeros((), q.dtype)
         return z, z, jnp.max(jnp.abs(q - goal_q))
     pe, re = pose_errors_rt(R[None], t[None], gR, gt)  # (G, n_tools)
-    best = jnp.argmin(jnp.max(pe, -1) / 0.005 + jnp.max(re, -1) / 0.05)
+    best = jnp.argmin(scaled_pose_error(jnp.max(pe, -1), jnp.max(re, -1), cfg))
     return jnp.max(pe[best]), jnp.max(re[best]), jnp.zeros((), q.dtype)
 
 
@@ -244,9 +243,8 @@ def _step(robot: Robot, world: Optional[World], state: MPCState, q, qd, qdd, goa
     gR, gt = goal_frames(gp)  # (G, n_tools, 3, 3), (G, n_tools, 3)
 
     cost_fn = lambda a: rollout_cost(robot, world, q_s, qd_s, qdd_s, a, gR, gt, gq, cfg, joint_goal)  # noqa: E731
-    ps = ParticleState(mean=state.mean, std=state.std, key=state.key, best_x=state.mean,
-                       best_value=jnp.asarray(jnp.inf, jnp.float32), iteration=jnp.int32(0))
     lower, upper = -jnp.ones_like(state.mean), jnp.ones_like(state.mean)
+    ps = particle_init(state.mean, state.key, config=pcfg, lower=lower, upper=upper, std0=state.std)
 
     M = _knot_matrix(cfg.horizon, cfg.noise_knots)
     brake = _brake_actions(robot, qd_s, cfg)
@@ -280,7 +278,7 @@ def _step(robot: Robot, world: Optional[World], state: MPCState, q, qd, qdd, goa
     hit = hit | jnp.any(self_collision_distance(spheres[0], robot.self_collision_pairs,
                                                 robot.self_collision_buffer) < 0.0)
     out_of_limits = jnp.any(nq < robot.lower - 1e-6) | jnp.any(nq > robot.upper + 1e-6)
-    pe, re, je = _current_errors(robot, q_s, gR, gt, gq, joint_goal)
+    pe, re, je = _current_errors(robot, q_s, gR, gt, gq, cfg, joint_goal)
     at_rest = jnp.max(jnp.abs(qd_s)) <= cfg.speed_tolerance
     reached = at_rest & ((je <= cfg.joint_tolerance) if joint_goal
                          else (pe <= cfg.position_tolerance) & (re <= cfg.rotation_tolerance))
@@ -294,12 +292,12 @@ def _step(robot: Robot, world: Optional[World], state: MPCState, q, qd, qdd, goa
     nq, nqd, na = (jnp.where(goal_ok, x, b) for x, b in ((nq, bq), (nqd, bqd), (na, ba)))
     nq, nqd, na = jnp.where(state_ok, nq, q_s), jnp.where(state_ok, nqd, 0.0), jnp.where(state_ok, na, 0.0)
     good = state_ok & goal_ok
-    # warm start: shift one step, the tail repeats the last action (a bad input restarts the mean)
-    shifted = jnp.concatenate([mean[1:], mean[-1:]], axis=0)
+    # warm start: shift one step, the tail repeats the last action and restarts at init_std (a bad
+    # input restarts the whole mean)
+    shifted = particle_shift(ps, 1, config=pcfg)
     init = jnp.full_like(ps.std, cfg.init_std)
-    std = jnp.concatenate([ps.std[1:], init[-1:]], axis=0)
-    new_state = MPCState(mean=jnp.where(good, shifted, jnp.zeros_like(mean)), std=jnp.where(good, std, init),
-                         key=ps.key, steps=state.steps + 1)
+    new_state = MPCState(mean=jnp.where(good, shifted.mean, jnp.zeros_like(mean)),
+                         std=jnp.where(good, shifted.std, init), key=ps.key, steps=state.steps + 1)
     cmd = MPCCommand(q=nq, qd=nqd, qdd=na, status=status, reached=reached & good, position_error=pe,
                      rotation_error=re, joint_error=je, cost=cost_fn(mean), world_distance=dist)
     return new_state, cmd
