@@ -64,7 +64,10 @@ def cmd_plan(args) -> int:
 
     robot, world, start, goal = _load_problem(args)
     meshes = None
-    if world is not None and not args.no_mesh_check:
+    if world is not None and world.capacity.voxels > 0 and not args.no_mesh_check:
+        print("mesh check    off (the robot-mesh check covers analytic obstacles only; this scene has voxel "
+              "grids or meshes: the sphere model checks them)")
+    elif world is not None and not args.no_mesh_check:
         try:  # the URDF's collision meshes: a plan whose meshes touch the world is retried, never returned
             meshes = jm.load_collision_meshes(robot)
         except ValueError as e:  # an MJCF robot: spheres only

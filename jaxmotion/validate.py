@@ -164,7 +164,11 @@ def quintic_resample(q, qd, qdd, dt: float, fine_dt: float = 1e-3) -> tuple[np.n
 # ---------------------------------------------------------------- world -> fcl
 
 def world_arrays(world) -> dict:
-    """Host-side numpy copy of an unbatched World's used obstacles (picklable, for worker pools)."""
+    """Host-side numpy copy of an unbatched World's used obstacles (picklable, for worker pools).
+
+    Voxel slots built from meshes come as `"mesh": [(vertices, faces, pose)]` (their source
+    triangles, checked exactly); a used voxel slot without a mesh (an ESDF) has no exact shape to
+    validate against, which raises a ValueError naming it."""
     if isinstance(world, Mapping):
         return dict(world)
     if np.ndim(world.cuboid_pose) != 2:
@@ -174,6 +178,17 @@ def world_arrays(world) -> dict:
                          ("capsule", ("pose", "radius", "length")), ("sphere", ("center", "radius"))):
         m = np.asarray(getattr(world, f"{kind}_mask"), bool)
         out[kind] = {f: np.asarray(getattr(world, f"{kind}_{f}"), np.float64)[m] for f in fields}
+    meshes = getattr(world, "meshes", {})
+    names = getattr(world, "names", {}).get("voxel", ())
+    out["mesh"] = []
+    for i in np.flatnonzero(np.asarray(world.voxel_mask, bool)):
+        if int(i) not in meshes:
+            name = names[i] if i < len(names) else f"voxel{i}"
+            raise ValueError(f"validate checks exact obstacle shapes, and voxel grid {name!r} (slot {i}) is an ESDF "
+                             f"without a source mesh; pass its surface as extra_meshes=[(vertices, faces, pose)] "
+                             f"in a World without that slot (world.set_enabled(name, False))")
+        m = meshes[int(i)]
+        out["mesh"].append((m["vertices"], m["faces"], np.asarray(world.voxel_pose[i], np.float64)))
     return out
 
 
@@ -232,7 +247,7 @@ def _world_objects(world, extra_meshes=()) -> list[tuple[str, Any, np.ndarray, n
     for i in range(len(c.get("center", []))):
         r = float(c["radius"][i])
         add(f"sphere{i}", fcl.Sphere(r), np.asarray(c["center"][i], np.float64), [r, r, r])
-    for j, (verts, faces, pose) in enumerate(extra_meshes):
+    for j, (verts, faces, pose) in enumerate(list(arr.get("mesh", ())) + list(extra_meshes)):
         v = np.asarray(verts, np.float64)
         pose = np.asarray(pose, np.float64)
         if pose.shape == (3,):

@@ -26,6 +26,9 @@ pass. This is the autodiff gradient of the reference (sample positions move rigi
 sphere; jump lengths are not differentiated), not cuRobo's projected CHOMP gradient.
 Gradients with respect to the World's leaves are not computed by the kernel: when they are
 requested (they rarely are), the VJP falls back to the reference for them, so they are correct.
+
+Voxel grids (ESDFs, meshes) are not in the kernel: the cost is a sum over obstacles, so on the
+kernel path the kernel takes the analytic primitives and the reference adds the grids' share.
 """
 
 from __future__ import annotations
@@ -384,9 +387,13 @@ def swept_world_collision(world: World, spheres_traj: jax.Array, dt,
                                                sweep_steps, speed_metric)
     *batch, T, S, _ = spheres_traj.shape
     dtype = spheres_traj.dtype if jnp.issubdtype(spheres_traj.dtype, jnp.floating) else jnp.float32
-    return _kernel_path(world, spheres_traj.astype(dtype), tuple(batch), T, S, dt,
+    cost = _kernel_path(world.only(PRIMITIVE_TYPES), spheres_traj.astype(dtype), tuple(batch), T, S, dt,
                         activation_distance, int(sweep_steps), bool(speed_metric), interpret,
                         config)
+    if world.capacity.voxels:
+        cost = cost + swept_world_collision_reference(world.only(("voxel",)), spheres_traj.astype(dtype), dt,
+                                                      activation_distance, sweep_steps, speed_metric)
+    return cost
 
 
 def world_collision(world: World, spheres: jax.Array,
@@ -416,9 +423,11 @@ def world_collision(world: World, spheres: jax.Array,
         return world_collision_reference(world, spheres, activation_distance)
     *batch, S, _ = spheres.shape
     dtype = spheres.dtype if jnp.issubdtype(spheres.dtype, jnp.floating) else jnp.float32
-    cost = _kernel_path(world, spheres.astype(dtype)[..., None, :, :], tuple(batch), 1, S, 1.0,
-                        activation_distance, 0, False, interpret, config)
-    return cost[..., 0, :]
+    cost = _kernel_path(world.only(PRIMITIVE_TYPES), spheres.astype(dtype)[..., None, :, :], tuple(batch), 1, S,
+                        1.0, activation_distance, 0, False, interpret, config)[..., 0, :]
+    if world.capacity.voxels:
+        cost = cost + world_collision_reference(world.only(("voxel",)), spheres.astype(dtype), activation_distance)
+    return cost
 
 
 def _kernel_path(world, spheres_traj, batch, T, S, dt, activation_distance, sweep_steps,

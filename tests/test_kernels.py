@@ -294,7 +294,8 @@ def swept_world(world):
                                                      "capsule_length", "capsule_mask")},
                     **{f: getattr(World.empty(cap), f) for f in (
                         "cylinder_pose", "cylinder_radius", "cylinder_height", "cylinder_mask",
-                        "sphere_center", "sphere_radius", "sphere_mask")}})
+                        "sphere_center", "sphere_radius", "sphere_mask", "voxel_pose", "voxel_center",
+                        "voxel_dims", "voxel_sdf", "voxel_mask")}})
 
 
 def test_swept_collision_matches_reference(swept_world, swept_fns):

@@ -10,7 +10,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from jaxmotion.costs.collision import obstacle_sdf
-from jaxmotion.world import (FAR_DISTANCE, PAD_POSITION, PRIMITIVE_TYPES, World, WorldCapacity, available_scenes,
+from jaxmotion.world import (FAR_DISTANCE, OBSTACLE_TYPES, PAD_POSITION, PRIMITIVE_TYPES, World, WorldCapacity, available_scenes,
                              dump_scene, load_scene, parse_obstacles, read_scene, stack_worlds)
 
 _sdf = jax.jit(obstacle_sdf)  # one compile per capacity and point shape, shared by the tests
@@ -63,7 +63,7 @@ def test_empty_world_is_masked_far_and_zero_sized():
     assert w.capacity == cap
     assert w.cuboid_pose.shape == (5, 7) and w.cuboid_dims.shape == (5, 3) and w.cuboid_mask.dtype == jnp.bool_
     assert w.cylinder_radius.shape == (3,) and w.capsule_length.shape == (2,) and w.sphere_center.shape == (4, 3)
-    assert int(w.n_obstacles) == 0 and w.counts() == {k: 0 for k in PRIMITIVE_TYPES}
+    assert int(w.n_obstacles) == 0 and w.counts() == {k: 0 for k in OBSTACLE_TYPES}
     for k in PRIMITIVE_TYPES:
         assert not np.any(np.asarray(w.mask(k)))
         np.testing.assert_allclose(np.asarray(w.pose(k))[:, :3], PAD_POSITION)
@@ -79,8 +79,8 @@ def test_empty_world_is_masked_far_and_zero_sized():
 def test_mbm_json_and_robometrics_forms_build_the_same_obstacles():
     mbm = World.from_obstacles(MBM_BOOKSHELF_1)
     rm = World.from_obstacles(ROBOMETRICS_BOOKSHELF_0)
-    assert mbm.counts() == {"cuboid": 4, "cylinder": 3, "capsule": 0, "sphere": 0}
-    assert rm.counts() == {"cuboid": 5, "cylinder": 3, "capsule": 0, "sphere": 0}
+    assert mbm.counts() == {"cuboid": 4, "cylinder": 3, "capsule": 0, "sphere": 0, "voxel": 0}
+    assert rm.counts() == {"cuboid": 5, "cylinder": 3, "capsule": 0, "sphere": 0, "voxel": 0}
     assert int(mbm.n_obstacles) == 7 and int(rm.n_obstacles) == 8
     assert mbm.names["cuboid"] == ("shelf_bottom", "shelf_top", "side_left", "side_right")
     assert rm.names["cuboid"][-1] == "cube_robot_stand"
@@ -98,12 +98,16 @@ def test_mbm_json_and_robometrics_forms_build_the_same_obstacles():
 
 def test_bundled_scenes_load_and_mbm_scenes_match_the_json():
     names = available_scenes()
-    assert {"franka_table", "mbm_bookshelf_small_0", "mbm_cage_0"} <= set(names)
+    assert {"franka_table", "mbm_bookshelf_small_0", "mbm_cage_0", "franka_arch"} <= set(names)
     for n in names:
         s = read_scene(n)
-        assert int(s.world.n_obstacles) > 0 and s.world.capacity == WorldCapacity(), n
+        voxels = s.world.counts()["voxel"]  # the default capacity plus a slot per mesh / voxel entry
+        assert int(s.world.n_obstacles) > 0 and s.world.capacity == WorldCapacity(voxels=voxels), n
+    arch = read_scene("franka_arch")
+    assert arch.world.counts()["voxel"] == 1 and arch.world.meshes[0]["faces"].shape == (28, 3)
+    assert len(arch.problems) == 3 and arch.robot == "franka_panda"
     table = read_scene("franka_table")
-    assert all(v > 0 for v in table.world.counts().values()), "the default scene uses every primitive type"
+    assert all(table.world.counts()[k] > 0 for k in PRIMITIVE_TYPES), "the default scene uses every primitive type"
     assert table.robot == "franka_panda" and len(table.problems) >= 3
     for p in table.problems:
         assert len(p["start"]) == 7 and len(p["goal"]) == 7 and p["goal_pose"]["frame"] == "panda_hand"
@@ -139,7 +143,7 @@ P7 = [0, 0, 0, 1, 0, 0, 0]
 
 @pytest.mark.parametrize("obstacles, message", [
     ({"box": {"a": {"dims": [1, 1, 1], "pose": P7}}}, "unknown obstacle type 'box'"),
-    ({"mesh": {"a": {"file_path": "x.obj", "pose": P7}}}, "'mesh' is not supported yet"),
+    ({"mesh": {"a": {"file_path": "x.obj", "pose": P7}}}, "mesh 'a'.file_path: no such file 'x.obj'"),
     ({"cuboid": {"a": {"dims": [1, 1], "pose": P7}}}, r"cuboid 'a'.dims must be 3 numbers"),
     ({"cuboid": {"a": {"dims": [1, 1, 1]}}}, r"cuboid 'a': missing \['pose'\]"),
     ({"cuboid": {"a": {"dims": [1, 1, 1], "pose": [0, 0, 0, 1]}}}, r"cuboid 'a'.pose .* must be 7 numbers"),

@@ -6,8 +6,8 @@ disabled, as in cuRobo's kernels (`if (sphere_cache.w <= 0.0)` -> zero cost). Th
 plain-jnp references; the Pallas kernels in jaxmotion_kernels/ compute the same functions.
 
 Obstacles are stacked along one axis of length N = sum of the capacities, in
-`jaxmotion.world.PRIMITIVE_TYPES` order (cuboids, cylinders, capsules, spheres); masked slots read
-`FAR_DISTANCE`, so they never contribute.
+`jaxmotion.world.OBSTACLE_TYPES` order (cuboids, cylinders, capsules, spheres, voxel grids); masked
+slots read `FAR_DISTANCE`, so they never contribute.
 """
 
 from __future__ import annotations
@@ -18,7 +18,8 @@ import numpy as np
 from jax.custom_derivatives import SymbolicZero
 
 from jaxmotion.geometry import sdf as _sdf
-from jaxmotion.world.world import FAR_DISTANCE, PRIMITIVE_TYPES, World
+from jaxmotion.geometry import voxel as _voxel
+from jaxmotion.world.world import FAR_DISTANCE, OBSTACLE_TYPES, World
 
 DEFAULT_ACTIVATION_DISTANCE = 0.025  # cuRobo's gradient_trajopt.yml / particle configs: 2.5 cm
 DEFAULT_SWEEP_STEPS = 4  # cuRobo's gradient_trajopt.yml `sweep_steps: 4`
@@ -28,6 +29,7 @@ _SDF = {
     "cylinder": (_sdf.cylinder_sdf, _sdf.cylinder_sdf_and_grad),
     "capsule": (_sdf.capsule_sdf, _sdf.capsule_sdf_and_grad),
     "sphere": (_sdf.sphere_sdf, _sdf.sphere_sdf_and_grad),
+    "voxel": (_voxel.voxel_sdf, _voxel.voxel_sdf_and_grad),
 }
 
 
@@ -62,6 +64,10 @@ def _with_analytic_jvp(kind):
         tx, ty, tz, *tparams = tangents
         d, gx, gy, gz = grad_fn(x, y, z, *params)
         dt = gx * tx + gy * ty + gz * tz
+        if kind == "voxel":  # sizes and samples: autodiff of the interpolant (rarely asked for)
+            zero = jnp.zeros_like(x)
+            dt = dt + jax.jvp(value_fn, (x, y, z, *params), (zero, zero, zero, *tparams))[1]
+            return d, dt
         for dp, tp in zip(_size_partials(kind, gx, gy, gz), tparams):
             dt = dt + dp * tp
         return d, dt
@@ -74,7 +80,8 @@ _SDF_AD = {kind: _with_analytic_jvp(kind) for kind in _SDF}
 
 def sdf_params(world: World, kind: str) -> tuple[jax.Array, ...]:
     """The size arguments of the component SDF of `kind`, each (N_kind,): cuboid (hx, hy, hz) half
-    extents; cylinder (radius, half height); capsule (radius, half length); sphere (radius,)."""
+    extents; cylinder (radius, half height); capsule (radius, half length); sphere (radius,);
+    voxel grid (hx, hy, hz) half extents of its box and its samples (N_kind, R, R, R)."""
     if kind == "cuboid":
         h = 0.5 * world.cuboid_dims
         return h[..., 0], h[..., 1], h[..., 2]
@@ -84,6 +91,9 @@ def sdf_params(world: World, kind: str) -> tuple[jax.Array, ...]:
         return world.capsule_radius, 0.5 * world.capsule_length
     if kind == "sphere":
         return (world.sphere_radius,)
+    if kind == "voxel":
+        h = 0.5 * world.voxel_dims
+        return h[..., 0], h[..., 1], h[..., 2], world.voxel_sdf
     raise KeyError(kind)
 
 
@@ -99,7 +109,7 @@ def _per_type_points(world: World, points, paired: bool, frames=None):
     """Yield (kind, R, t, mask, x, y, z) with x/y/z broadcastable to (..., N_kind)."""
     frames = world.local_transforms() if frames is None else frames
     start = 0
-    for kind in PRIMITIVE_TYPES:
+    for kind in OBSTACLE_TYPES:
         R, t = frames[kind]
         n = R.shape[0]
         if paired:
@@ -115,7 +125,7 @@ def _check_points(world: World, points, paired: bool):
     if points.shape[-1:] != (3,):
         raise ValueError(f"points must have shape (..., 3), got {points.shape}")
     if paired:
-        n = sum(world.capacity.of(k) for k in PRIMITIVE_TYPES)
+        n = sum(world.capacity.of(k) for k in OBSTACLE_TYPES)
         if points.ndim < 2 or points.shape[-2] != n:
             raise ValueError(f"paired points must have shape (..., {n}, 3) for this world, got {points.shape}")
     return points

@@ -171,12 +171,25 @@ def _narrow(meshes, Rp, tp, group, round_shape, cand, margin, chunk, stop_at_fir
     return jax.lax.while_loop(cond, body, (jnp.zeros((), rank.dtype), jnp.zeros((N,), bool)))[1]
 
 
+def _check_world(world: World):
+    """The exact mesh check knows boxes and discs; a voxel grid (ESDF or mesh obstacle) has no such
+    closed form, and skipping it would report a touching trajectory as clear."""
+    if world.capacity.voxels > 0:
+        raise ValueError(
+            f"the robot-mesh collision check covers cuboids, cylinders, capsules and spheres; this world has "
+            f"{world.capacity.voxels} voxel-grid slot(s) (voxel or mesh obstacles). Plan with meshes=None (the "
+            f"sphere model sees voxel grids) and check the result exactly with jaxmotion.validate, which tests "
+            f"mesh obstacles mesh-to-mesh")
+
+
 def mesh_world_collision(meshes: CollisionMeshes, robot: Robot, world: World, q, margin: float = DEFAULT_MARGIN,
                          chunk: int = DEFAULT_CHUNK, stop_at_first: bool = False, valid=None):
     """Whether the robot's collision meshes touch the world at configurations q (N, dof): (N,) bool.
 
     `valid` (N,) bool: configurations to check (others report False). With `stop_at_first` the narrow
-    phase may stop once some configuration hits (the others then may report False): for `any`."""
+    phase may stop once some configuration hits (the others then may report False): for `any`.
+    Analytic obstacles only: a world with voxel-grid slots raises (see `_check_world`)."""
+    _check_world(world)
     q = jnp.asarray(q)
     Rp, tp = _part_poses(robot, meshes, q)
     hits = jnp.zeros(q.shape[:1], bool)

@@ -15,7 +15,8 @@ from typing import Any, Mapping
 import jax.numpy as jnp
 import yaml
 
-from jaxmotion.world.world import World, WorldCapacity, parse_obstacles, world_from_parsed, world_to_obstacles
+from jaxmotion.world.world import (World, WorldCapacity, default_capacity, parse_obstacles, world_from_parsed,
+                                   world_to_obstacles)
 
 SCENES_DIR = Path(__file__).resolve().parents[2] / "scenes"
 
@@ -73,7 +74,9 @@ def read_scene(path_or_name: str | Path, capacity: WorldCapacity | None = None, 
     """Parse a scene file (or bundled scene name) into a `Scene`.
 
     Capacity precedence: the `capacity` argument, else the file's `capacity`, else the
-    `WorldCapacity()` default. Keep the default for scenes you want to swap without recompiling.
+    `WorldCapacity()` default (with a voxel slot per voxel / mesh entry). Keep the default for
+    scenes you want to swap without recompiling. Relative mesh and `.npy` paths in the file are
+    resolved against the file's folder.
 
     Raises:
         FileNotFoundError: no such file or bundled scene.
@@ -93,8 +96,8 @@ def read_scene(path_or_name: str | Path, capacity: WorldCapacity | None = None, 
         raise ValueError(f"{where}unknown keys {sorted(unknown)}; allowed: {sorted(_KEYS)}")
     if "obstacles" not in cfg:
         raise ValueError(f"{where}missing the 'obstacles' section")
-    cap = capacity or (_capacity(cfg["capacity"], where) if "capacity" in cfg else WorldCapacity())
-    parsed = parse_obstacles(cfg["obstacles"] or {}, where)
+    parsed = parse_obstacles(cfg["obstacles"] or {}, where, base_dir=path.parent)
+    cap = capacity or (_capacity(cfg["capacity"], where) if "capacity" in cfg else default_capacity(parsed))
     world = world_from_parsed(parsed, cap, jnp.float32 if dtype is None else dtype, where)
     problems = cfg.get("problems") or ()
     if not isinstance(problems, (list, tuple)) or not all(isinstance(p, Mapping) for p in problems):
@@ -115,6 +118,21 @@ def load_scene(path_or_name: str | Path, capacity: WorldCapacity | None = None, 
     return read_scene(path_or_name, capacity=capacity, dtype=dtype).world
 
 
+def _named_entries(value):
+    if isinstance(value, Mapping):
+        return list(value.items())
+    return [(spec.get("name", f"obstacle{i}"), spec) for i, spec in enumerate(value or ())]
+
+
+def _plain(v):
+    """numpy / nested values -> yml-safe python lists and floats."""
+    if hasattr(v, "tolist"):
+        return v.tolist()
+    if isinstance(v, Path):
+        return str(v)
+    return v
+
+
 def dump_scene(path: str | Path, obstacles: Mapping[str, Any] | World, name: str, description: str = "",
                source: str = "", robot: str | None = None, problems=(), license: str = "") -> Path:
     """Write a scene file (name -> spec form) from an obstacle dict or a World; returns the path."""
@@ -122,8 +140,11 @@ def dump_scene(path: str | Path, obstacles: Mapping[str, Any] | World, name: str
         obstacles = world_to_obstacles(obstacles)
     parsed = parse_obstacles(obstacles)  # validate before writing
     out_obs = {}
+    for kind in ("voxel", "mesh"):  # written as given (arrays as nested lists)
+        for name, spec in _named_entries(obstacles.get(kind)):
+            out_obs.setdefault(kind, {})[name] = {k: _plain(v) for k, v in spec.items() if k != "name"}
     for kind, entries in parsed.items():
-        if not entries:
+        if not entries or kind == "voxel":
             continue
         section = {}
         for e in entries:
@@ -140,5 +161,6 @@ def dump_scene(path: str | Path, obstacles: Mapping[str, Any] | World, name: str
     if problems:
         doc["problems"] = [dict(p) for p in problems]
     path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(yaml.safe_dump(doc, sort_keys=False, default_flow_style=None, width=110))
     return path
