@@ -133,9 +133,10 @@ def main(argv=None):
         rows.append([f"mpc_step, batch {b} ({'one call per step' if b == 1 else 'vmapped, per call'})", "-", "-", "-",
                      "-", "-", "-", "-", t["median"] * 1e3, t["p90"] * 1e3])
     if not o.no_peer:  # the alternative to a reactive controller: replan from scratch every cycle
+        from bench.motion_gen import plan_config
         from jaxmotion.planning.motion_gen import PlanConfig
 
-        pcfg = PlanConfig() if not o.quick else _cpu_plan_config()
+        pcfg = PlanConfig() if not o.quick else plan_config("cpu")[0]
         q0, qg, w = scen["ball"][0]
         goal = np.asarray(jm.tool_poses(robot, jnp.asarray(qg)))[0]
         fn = lambda: jm.plan(robot, w, jnp.asarray(q0), jnp.asarray(goal), pcfg)  # noqa: E731
@@ -149,15 +150,6 @@ def main(argv=None):
              "executed state in collision. Step times: wall time of one jitted call, blocked (a control loop's latency).")
     write_table(o.name or ("mpc_cpu" if jax.default_backend() == "cpu" else "mpc"),
                 "MPC (MPPI) in closed loop, and its control-step time", header, rows, notes)
-
-
-def _cpu_plan_config():
-    lb = jm.LBFGSConfig
-    return jm.PlanConfig(ik=jm.IKConfig(num_seeds=8, lbfgs=lb(max_iterations=60, fixed_iterations=True, history=6)),
-                         trajopt=jm.TrajOptConfig(horizon=24, stages=2, finetune_dt_scale=1.0, lbfgs=lb(
-                             max_iterations=30, fixed_iterations=True, history=6, gradient_tol=1e-9,
-                             cost_delta_tol=0.0, line_search_scales=(0.01, 0.1, 0.3, 0.6, 1.0), step_clamp=0.2)),
-                         max_attempts=2, num_goal_seeds=2, graph_seeds_after=-1)
 
 
 if __name__ == "__main__":

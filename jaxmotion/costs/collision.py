@@ -117,6 +117,8 @@ def _per_type_points(world: World, points, paired: bool, frames=None):
         else:
             p = points[..., None, :]
         start += n
+        if n == 0:  # no slots of this type: nothing to trace (zero-width columns add nothing)
+            continue
         yield kind, R, t, world.mask(kind), p[..., 0], p[..., 1], p[..., 2]
 
 
@@ -146,7 +148,12 @@ def obstacle_sdf(world: World, points, paired: bool = False, frames=None) -> jax
     for kind, R, t, mask, x, y, z in _per_type_points(world, points, paired, frames):
         d = _SDF_AD[kind](*_to_local(R, t, x, y, z), *sdf_params(world, kind))
         out.append(jnp.where(mask, d, FAR_DISTANCE))
-    return jnp.concatenate(out, axis=-1)
+    return jnp.concatenate(out, axis=-1) if out else jnp.zeros(_columns_shape(points, paired), points.dtype)
+
+
+def _columns_shape(points, paired: bool) -> tuple:
+    """Shape of a zero-slot world's (..., 0) distance columns."""
+    return (points.shape[:-2] if paired else points.shape[:-1]) + (0,)
 
 
 def obstacle_sdf_and_grad(world: World, points, paired: bool = False) -> tuple[jax.Array, jax.Array]:
@@ -165,6 +172,9 @@ def obstacle_sdf_and_grad(world: World, points, paired: bool = False) -> tuple[j
                        R[:, 0, 2] * gx + R[:, 1, 2] * gy + R[:, 2, 2] * gz], axis=-1)
         ds.append(jnp.where(mask, d, FAR_DISTANCE))
         gs.append(jnp.where(mask[:, None], g, 0.0))
+    if not ds:
+        shape = _columns_shape(points, paired)
+        return jnp.zeros(shape, points.dtype), jnp.zeros(shape + (3,), points.dtype)
     return jnp.concatenate(ds, axis=-1), jnp.concatenate(gs, axis=-2)
 
 

@@ -219,8 +219,8 @@ def _command(robot: Robot, q, qd, qdd, a, dt):
     return q + qd * dt + 0.5 * a * dt * dt, qd + a * dt, a
 
 
-def _current_errors(robot, q, gR, gt, goal_q, cfg: MPCConfig, joint_goal: bool):
-    R, t, _ = tool_frames_and_spheres(robot, q)
+def _current_errors(R, t, q, gR, gt, goal_q, cfg: MPCConfig, joint_goal: bool):
+    """Errors of the measured state q (dof,), its tool frames R (n_tools, 3, 3), t (n_tools, 3)."""
     if joint_goal:
         z = jnp.zeros((), q.dtype)
         return z, z, jnp.max(jnp.abs(q - goal_q))
@@ -269,7 +269,9 @@ def _step(robot: Robot, world: Optional[World], state: MPCState, q, qd, qdd, goa
     nq, nqd, na = _command(robot, q_s, qd_s, qdd_s, mean[0] * robot.acceleration_limit, cfg.dt)
     # report the commanded mean's rollout
     qs, _ = _integrate(q_s, qd_s, mean * robot.acceleration_limit, cfg.dt)
-    spheres = tool_frames_and_spheres(robot, jnp.concatenate([nq[None], qs]))[2]
+    # one FK for the measured state (its goal errors), the command and the commanded rollout
+    R_all, t_all, spheres_all = tool_frames_and_spheres(robot, jnp.concatenate([q_s[None], nq[None], qs]))
+    spheres = spheres_all[1:]
     if world is not None:
         dist = jnp.min(sphere_world_distance(world, spheres[1:]))
         hit = jnp.any(sphere_world_distance(world, spheres[0]) < 0.0)
@@ -278,7 +280,7 @@ def _step(robot: Robot, world: Optional[World], state: MPCState, q, qd, qdd, goa
     hit = hit | jnp.any(self_collision_distance(spheres[0], robot.self_collision_pairs,
                                                 robot.self_collision_buffer) < 0.0)
     out_of_limits = jnp.any(nq < robot.lower - 1e-6) | jnp.any(nq > robot.upper + 1e-6)
-    pe, re, je = _current_errors(robot, q_s, gR, gt, gq, cfg, joint_goal)
+    pe, re, je = _current_errors(R_all[0], t_all[0], q_s, gR, gt, gq, cfg, joint_goal)
     at_rest = jnp.max(jnp.abs(qd_s)) <= cfg.speed_tolerance
     reached = at_rest & ((je <= cfg.joint_tolerance) if joint_goal
                          else (pe <= cfg.position_tolerance) & (re <= cfg.rotation_tolerance))
