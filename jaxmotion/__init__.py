@@ -15,7 +15,7 @@ from jaxmotion.costs import (in_collision, self_collision_cost, sphere_world_dis
 from jaxmotion.costs.pose import pose_cost, pose_errors
 from jaxmotion.geometry.mesh_sdf import mesh_signed_distance, voxel_grid_from_mesh
 from jaxmotion.geometry.sphere_fit import SphereFit, fit_spheres, sphere_fit_quality
-from jaxmotion.geometry.voxel import voxel_distance, voxel_grid_from_occupancy
+from jaxmotion.geometry.voxel import voxel_distance, voxel_grid_from_occupancy, voxel_grid_from_points
 from jaxmotion.optim import (GradientDescentConfig, LBFGSConfig, OptResult, ParticleConfig,
                              gradient_descent_minimize, lbfgs_init, lbfgs_minimize, lbfgs_step, particle_minimize)
 from jaxmotion.planning.graph import GraphPlannerConfig, GraphResult, path_seeds, plan_path, plan_path_batch
@@ -38,7 +38,8 @@ __all__ = [
     "world_collision_cost", "swept_world_collision_cost", "self_collision_cost", "sphere_world_distance",
     "in_collision", "pose_cost", "pose_errors",
     "fit_spheres", "sphere_fit_quality", "SphereFit",
-    "mesh_signed_distance", "voxel_grid_from_mesh", "voxel_grid_from_occupancy", "voxel_distance",
+    "mesh_signed_distance", "voxel_grid_from_mesh", "voxel_grid_from_occupancy", "voxel_grid_from_points",
+    "voxel_distance",
     "LBFGSConfig", "ParticleConfig", "GradientDescentConfig", "OptResult", "lbfgs_init", "lbfgs_step",
     "lbfgs_minimize", "particle_minimize", "gradient_descent_minimize",
     "IKConfig", "IKResult", "solve_ik",

@@ -35,7 +35,8 @@ def x64():
 # would order files by their test count: test_motion_gen.py (10 tests, ~11 of ~31 CPU-minutes) then
 # started late and ended alone (18-22 min wall). The heaviest files go first; the rest keep their order.
 _HEAVY_FIRST = ("test_motion_gen.py", "test_mpc.py", "test_sharding.py", "test_mesh_collision.py",
-                "test_trajectory.py", "test_pose_lm.py", "test_ik.py", "test_graph.py")
+                "test_trajectory.py", "test_pose_lm.py", "test_ik.py", "test_graph.py", "test_voxel_world.py",
+                "test_kernels.py")
 
 
 def pytest_collection_modifyitems(session, config, items):

@@ -339,3 +339,30 @@ def test_validate_checks_mesh_obstacles_exactly(pair):
     esdf = World.from_obstacles({"voxel": {"blob": {"pose": POSE, "dims": [0.2] * 3, "sdf": np.ones((4, 4, 4))}}})
     with pytest.raises(ValueError, match="without a source mesh"):
         val.in_collision(esdf, q[:1])
+
+
+def test_esdf_from_a_point_cloud():
+    m = trimesh.creation.box(extents=BOX)
+    cloud, _ = trimesh.sample.sample_surface_even(m, 20000, seed=0)
+    size = 0.02
+    entry = jm.voxel_grid_from_points(cloud, size, padding=0.12)
+    shape = entry["sdf"].shape
+    w = World.from_obstacles({"voxel": {"cloud": {**entry, "pose": [*entry["pose"][:3], 1, 0, 0, 0]}}},
+                             WorldCapacity(cuboids=0, cylinders=0, capsules=0, spheres=0, voxels=1,
+                                           voxel_resolution=max(shape)))
+    rng = np.random.default_rng(6)
+    p = rng.uniform(-0.5 * BOX - 0.1, 0.5 * BOX + 0.1, (4000, 3))
+    exact = box_sdf_np(p, 0.5 * BOX)
+    out = (exact > 0.03) & (exact < 0.1)
+    d = np.asarray(obstacle_sdf(w, jnp.asarray(p, jnp.float32)))[:, 0]
+    # distances to the sampled surface's voxel shell (centres within half a voxel of the surface,
+    # less half a voxel): conservative by up to a voxel outside, about contact on the surface
+    err = d[out] - exact[out]
+    assert np.all(err < 0.25 * size) and np.all(err > -1.25 * size), (err.min(), err.max())
+    assert np.all(d[np.abs(exact) < 0.005] < 0.5 * size)
+    with pytest.raises(ValueError, match="finite"):
+        jm.voxel_grid_from_points(np.array([[0.0, np.nan, 0.0]]), size)
+    with pytest.raises(ValueError, match="max_voxels"):
+        jm.voxel_grid_from_points(cloud, 1e-4)
+    with pytest.raises(ValueError, match=r"shape \(P >= 1, 3\)"):
+        jm.voxel_grid_from_points(np.zeros((0, 3)), size)

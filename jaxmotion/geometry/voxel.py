@@ -131,4 +131,42 @@ def voxel_grid_from_occupancy(occupancy, voxel_size: float, origin=(0.0, 0.0, 0.
     return {"pose": [*centre.tolist(), 1.0, 0.0, 0.0, 0.0], "dims": dims.tolist(), "sdf": sdf}
 
 
-__all__ = ["voxel_sdf", "voxel_sdf_and_grad", "voxel_distance", "grid_points", "voxel_grid_from_occupancy"]
+def voxel_grid_from_points(points, voxel_size: float, padding: float = 0.15, max_voxels: int = 256 ** 3) -> dict:
+    """An ESDF from a point cloud (a depth camera's, in the frame the entry's pose places), as a World
+    `voxel` entry: the voxels that hold a point are occupied, the grid spans the points' bounding
+    box grown by `padding`, and `voxel_grid_from_occupancy` gives the distances.
+
+    A cloud samples surfaces, so the occupied set is a shell about one voxel thick: distances are
+    to that shell (positive on both sides of a wall the camera sees from one side), which is what a
+    collision cost needs; pick `voxel_size` below the thinnest gap the robot must pass through.
+
+    Args:
+        points: (P, 3) finite points (m), P >= 1.
+        voxel_size: side of a voxel (m), > 0.
+        padding: free margin around the points (m), >= 0: wider than the largest sphere radius plus
+            activation distance a cost uses (outside the grid the distance is extrapolated).
+        max_voxels: refuse grids larger than this (a too-small voxel_size would exhaust memory).
+    """
+    pts = np.asarray(points, np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) == 0:
+        raise ValueError(f"points must have shape (P >= 1, 3), got {pts.shape}")
+    if not np.all(np.isfinite(pts)):
+        raise ValueError("points must be finite (drop a depth image's invalid pixels first)")
+    size, pad = float(voxel_size), float(padding)
+    if not np.isfinite(size) or size <= 0:
+        raise ValueError(f"voxel_size must be a positive number of metres, got {voxel_size!r}")
+    if not np.isfinite(pad) or pad < 0:
+        raise ValueError(f"padding must be a finite number of metres >= 0, got {padding!r}")
+    lo = pts.min(axis=0) - pad
+    shape = np.maximum(np.ceil((pts.max(axis=0) + pad - lo) / size).astype(np.int64) + 1, 2)
+    if int(np.prod(shape)) > max_voxels:
+        raise ValueError(f"a {tuple(shape.tolist())} grid at voxel_size {size} m exceeds max_voxels={max_voxels}; "
+                         f"use larger voxels or crop the cloud")
+    occ = np.zeros(tuple(shape.tolist()), bool)
+    idx = np.clip(np.rint((pts - lo) / size).astype(np.int64), 0, shape - 1)
+    occ[idx[:, 0], idx[:, 1], idx[:, 2]] = True
+    return voxel_grid_from_occupancy(occ, size, origin=lo)
+
+
+__all__ = ["voxel_sdf", "voxel_sdf_and_grad", "voxel_distance", "grid_points", "voxel_grid_from_occupancy",
+           "voxel_grid_from_points"]

@@ -409,8 +409,8 @@ def parse_obstacles(obstacles: Mapping[str, Any], where: str = "", base_dir=None
     for key in obstacles:
         if key in _NOT_YET:
             raise ValueError(f"{where}obstacle type {key!r} is not supported (types: {list(_SECTIONS)}; "
-                             f"a point cloud or TSDF becomes a `voxel` entry via "
-                             f"jaxmotion.geometry.voxel.voxel_grid_from_occupancy)")
+                             f"a point cloud becomes a `voxel` entry via jaxmotion.voxel_grid_from_points, an "
+                             f"occupancy map via jaxmotion.voxel_grid_from_occupancy)")
         if key not in _SECTIONS:
             raise ValueError(f"{where}unknown obstacle type {key!r}; types: {list(_SECTIONS)}")
     parsed = {k: [] for k in OBSTACLE_TYPES}
