@@ -366,3 +366,15 @@ def test_esdf_from_a_point_cloud():
         jm.voxel_grid_from_points(cloud, 1e-4)
     with pytest.raises(ValueError, match=r"shape \(P >= 1, 3\)"):
         jm.voxel_grid_from_points(np.zeros((0, 3)), size)
+
+
+def test_a_coarse_grid_warns():
+    big = trimesh.creation.box(extents=[2.0, 0.3, 0.3])
+    with pytest.warns(UserWarning, match="cm spacing"):
+        World.from_obstacles({"mesh": {"bench": {"pose": POSE, "vertices": big.vertices, "faces": big.faces}}})
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # fine enough at 96 samples per axis: no warning
+        World.from_obstacles({"mesh": {"bench": {"pose": POSE, "vertices": big.vertices, "faces": big.faces}}},
+                             WorldCapacity(voxels=1, voxel_resolution=96))

@@ -567,7 +567,7 @@ def world_from_parsed(parsed: Mapping[str, list], capacity: WorldCapacity, dtype
         names[kind] = tuple(e["name"] for e in entries)
         for i, e in enumerate(entries):
             if kind == "voxel":
-                e = _voxel_fields(e, capacity.voxel_resolution)
+                e = _voxel_fields(e, capacity.voxel_resolution, where)
                 if "mesh" in e:
                     meshes[i] = e.pop("mesh")
             for field, value in e.items():
@@ -583,17 +583,30 @@ def world_from_parsed(parsed: Mapping[str, list], capacity: WorldCapacity, dtype
 _GRID_CACHE: dict = {}  # mesh grids by (mesh bytes, padding, resolution): scenes reload without recomputing
 
 
-def _voxel_fields(entry: dict, resolution: int) -> dict:
+COARSE_SPACING = 0.04  # m: grids coarser than this get a warning (worst error about a third of it)
+
+
+def _voxel_fields(entry: dict, resolution: int, where: str = "") -> dict:
     """A parsed voxel or mesh entry -> the voxel slot's fields, its grid at `resolution`^3."""
     if "mesh" not in entry:
-        return {**entry, "sdf": _resample(entry["sdf"], resolution)}
-    from jaxmotion.geometry.mesh_sdf import voxel_grid_from_mesh
+        out = {**entry, "sdf": _resample(entry["sdf"], resolution)}
+    else:
+        from jaxmotion.geometry.mesh_sdf import voxel_grid_from_mesh
 
-    m = entry["mesh"]
-    key = (hashlib.sha1(m["vertices"].tobytes() + m["faces"].tobytes()).hexdigest(), m["padding"], resolution)
-    if key not in _GRID_CACHE:
-        _GRID_CACHE[key] = voxel_grid_from_mesh(m["vertices"], m["faces"], resolution, m["padding"])
-    return {**entry, **_GRID_CACHE[key]}
+        m = entry["mesh"]
+        key = (hashlib.sha1(m["vertices"].tobytes() + m["faces"].tobytes()).hexdigest(), m["padding"], resolution)
+        if key not in _GRID_CACHE:
+            _GRID_CACHE[key] = voxel_grid_from_mesh(m["vertices"], m["faces"], resolution, m["padding"])
+        out = {**entry, **_GRID_CACHE[key]}
+    spacing = float(np.max(out["dims"])) / (resolution - 1)
+    if spacing > COARSE_SPACING:
+        import warnings
+
+        kind = "mesh" if "mesh" in entry else "voxel"
+        warnings.warn(f"{where}{kind} {entry['name']!r}: a {resolution}^3 grid over {np.round(out['dims'], 3).tolist()} m "
+                      f"has {100 * spacing:.1f} cm spacing; distances near its edges can be off by about a third of "
+                      f"that. Raise WorldCapacity.voxel_resolution or split the obstacle", stacklevel=4)
+    return out
 
 
 def _resample(sdf: np.ndarray, resolution: int) -> np.ndarray:
