@@ -378,3 +378,25 @@ def test_a_coarse_grid_warns():
         warnings.simplefilter("error")  # fine enough at 96 samples per axis: no warning
         World.from_obstacles({"mesh": {"bench": {"pose": POSE, "vertices": big.vertices, "faces": big.faces}}},
                              WorldCapacity(voxels=1, voxel_resolution=96))
+
+
+def test_gradients_with_respect_to_the_grid_and_its_box(pair):
+    """World tangents (samples, extents, pose) through the custom JVP match central differences."""
+    mesh, _ = pair
+    rng = np.random.default_rng(7)
+    pts = jnp.asarray(near_box_points(rng, 64, 0.1)[0], jnp.float32)
+
+    def total(sdf, dims, pose):
+        return jnp.sum(obstacle_sdf(mesh.replace(voxel_sdf=sdf, voxel_dims=dims, voxel_pose=pose), pts)[:, 2])
+
+    args = (mesh.voxel_sdf, mesh.voxel_dims, mesh.voxel_pose)
+    grads = jax.jit(jax.grad(total, argnums=(0, 1, 2)))(*args)
+    assert float(jnp.sum(jnp.abs(grads[0]))) > 0
+    for k, eps in ((0, 1e-2), (1, 1e-3), (2, 1e-3)):
+        direction = jnp.asarray(rng.normal(size=args[k].shape), jnp.float32)
+        if k == 2:
+            direction = direction.at[..., 3:].set(0.0)  # position only
+        plus = [a + eps * direction if i == k else a for i, a in enumerate(args)]
+        minus = [a - eps * direction if i == k else a for i, a in enumerate(args)]
+        fd = (float(total(*plus)) - float(total(*minus))) / (2 * eps)
+        assert float(jnp.sum(grads[k] * direction)) == pytest.approx(fd, rel=2e-2, abs=2e-3), k

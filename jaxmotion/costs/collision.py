@@ -58,20 +58,26 @@ def _with_analytic_jvp(kind):
     def f(x, y, z, *params):
         return value_fn(x, y, z, *params)
 
-    @f.defjvp
     def f_jvp(primals, tangents):
         x, y, z, *params = primals
         tx, ty, tz, *tparams = tangents
+        if kind == "voxel":  # symbolic zeros: the point tangents may be zero, the grid's usually are
+            tx, ty, tz = _instantiate((tx, ty, tz), (x, y, z))
         d, gx, gy, gz = grad_fn(x, y, z, *params)
         dt = gx * tx + gy * ty + gz * tz
-        if kind == "voxel":  # sizes and samples: autodiff of the interpolant (rarely asked for)
-            zero = jnp.zeros_like(x)
-            dt = dt + jax.jvp(value_fn, (x, y, z, *params), (zero, zero, zero, *tparams))[1]
+        if kind == "voxel":
+            if not _is_zero(tparams):  # sizes and samples (rarely asked for): autodiff of the interpolant
+                zero = jnp.zeros_like(x)
+                dt = dt + jax.jvp(value_fn, (x, y, z, *params),
+                                  (zero, zero, zero, *_instantiate(tuple(tparams), tuple(params))))[1]
             return d, dt
         for dp, tp in zip(_size_partials(kind, gx, gy, gz), tparams):
             dt = dt + dp * tp
         return d, dt
 
+    # the voxel JVP skips the grid's tangent pass when nothing asks for it (it would trace a second
+    # interpolation into every gradient); the closed-form size partials of the primitives are cheap
+    f.defjvp(f_jvp, symbolic_zeros=kind == "voxel")
     return f
 
 
