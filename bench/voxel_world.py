@@ -29,7 +29,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench._common import device_name, time_fn, write_table  # noqa: E402
+from bench._common import device_name, markdown_table, time_fn, write_table  # noqa: E402
 import jaxmotion as jm  # noqa: E402
 from jaxmotion.world import World, WorldCapacity, read_scene  # noqa: E402
 
@@ -82,22 +82,15 @@ def accuracy_rows(resolutions):
 
 
 def worlds():
-    mesh_world = World.from_obstacles({"cuboid": SHELF, "mesh": {"box": {"pose": BOX_POSE, "vertices": _box_v(),
-                                                                      "faces": _box_f()}}},
+    import trimesh
+
+    box = trimesh.creation.box(extents=BOX)
+    mesh_world = World.from_obstacles({"cuboid": SHELF, "mesh": {"box": {"pose": BOX_POSE, "vertices": box.vertices,
+                                                                      "faces": box.faces}}},
                                       WorldCapacity(cuboids=8, cylinders=0, capsules=0, spheres=0, voxels=1))
     cub_world = World.from_obstacles({"cuboid": SHELF + [{"name": "box", "dims": BOX.tolist(), "pose": BOX_POSE}]},
                                      WorldCapacity(cuboids=9, cylinders=0, capsules=0, spheres=0))
     return mesh_world, cub_world
-
-
-def _box_v():
-    import trimesh
-    return np.asarray(trimesh.creation.box(extents=BOX).vertices)
-
-
-def _box_f():
-    import trimesh
-    return np.asarray(trimesh.creation.box(extents=BOX).faces)
 
 
 def cost_rows(sizes):
@@ -165,12 +158,12 @@ def main():
     cost = cost_rows([int(s) for s in args.sizes.split(",")])
     print(cost, flush=True)
     sections = ["## Cost time: the box as a voxel grid vs as a cuboid (same 8 other cuboids)", "",
-                *_table(["cost", "box as voxel grid", "box as cuboid (peer)", "unit",
+                *markdown_table(["cost", "box as voxel grid", "box as cuboid (peer)", "unit",
                          "max |cost difference|"], cost)]
     if not args.no_plan:
         sections += ["", "## Planning in scenes/franka_arch.yml (default PlanConfig, no robot-mesh check; "
                      "validated with jaxmotion.validate against the arch's triangles)", "",
-                     *_table(["problem", "status", "validated", "motion time (s)",
+                     *markdown_table(["problem", "status", "validated", "motion time (s)",
                               "min mesh distance (mm; any obstacle: the table is 1 cm below the base)",
                               "plan wall time, warm (ms)"], plan_rows())]
     write_table(f"voxel_world_{tag}", "Voxel grids and mesh obstacles",
@@ -180,11 +173,6 @@ def main():
                        "distance at 20k random points within 10 cm of the surface. Build time includes "
                        "the jit compile of the mesh distance for each new size."),
                 extra_sections="\n".join(sections))
-
-
-def _table(header, rows):
-    from bench._common import markdown_table
-    return markdown_table(header, rows)
 
 
 if __name__ == "__main__":

@@ -15,8 +15,8 @@ from typing import Any, Mapping
 import jax.numpy as jnp
 import yaml
 
-from jaxmotion.world.world import (World, WorldCapacity, default_capacity, parse_obstacles, world_from_parsed,
-                                   world_to_obstacles)
+from jaxmotion.world.world import (World, WorldCapacity, _entries, default_capacity, parse_obstacles,
+                                   world_from_parsed, world_to_obstacles)
 
 SCENES_DIR = Path(__file__).resolve().parents[2] / "scenes"
 
@@ -118,12 +118,6 @@ def load_scene(path_or_name: str | Path, capacity: WorldCapacity | None = None, 
     return read_scene(path_or_name, capacity=capacity, dtype=dtype).world
 
 
-def _named_entries(value):
-    if isinstance(value, Mapping):
-        return list(value.items())
-    return [(spec.get("name", f"obstacle{i}"), spec) for i, spec in enumerate(value or ())]
-
-
 def _plain(v):
     """numpy / nested values -> yml-safe python lists and floats."""
     if hasattr(v, "tolist"):
@@ -141,7 +135,7 @@ def dump_scene(path: str | Path, obstacles: Mapping[str, Any] | World, name: str
     parsed = parse_obstacles(obstacles)  # validate before writing
     out_obs = {}
     for kind in ("voxel", "mesh"):  # written as given (arrays as nested lists)
-        for name, spec in _named_entries(obstacles.get(kind)):
+        for name, spec in _entries(kind, obstacles.get(kind), ""):  # the names parse_obstacles gave
             out_obs.setdefault(kind, {})[name] = {k: _plain(v) for k, v in spec.items() if k != "name"}
     for kind, entries in parsed.items():
         if not entries or kind == "voxel":
