@@ -400,3 +400,23 @@ def test_gradients_with_respect_to_the_grid_and_its_box(pair):
         minus = [a - eps * direction if i == k else a for i, a in enumerate(args)]
         fd = (float(total(*plus)) - float(total(*minus))) / (2 * eps)
         assert float(jnp.sum(grads[k] * direction)) == pytest.approx(fd, rel=2e-2, abs=2e-3), k
+
+
+def test_mesh_grid_cache_reuses_and_stays_bounded(monkeypatch):
+    import jaxmotion.world.world as wmod
+
+    monkeypatch.setattr(wmod, "_GRID_CACHE", type(wmod._GRID_CACHE)())
+    monkeypatch.setattr(wmod, "_GRID_CACHE_SIZE", 2)
+    cap = WorldCapacity(voxels=1, voxel_resolution=8)
+    boxes = [trimesh.creation.box(extents=[0.1 * (i + 1), 0.1, 0.1]) for i in range(3)]
+
+    def load(m):
+        return World.from_obstacles({"mesh": {"m": {"pose": POSE, "vertices": m.vertices, "faces": m.faces}}}, cap)
+
+    first = load(boxes[0])
+    np.testing.assert_array_equal(load(boxes[0]).voxel_sdf, first.voxel_sdf)  # a cache hit
+    assert len(wmod._GRID_CACHE) == 1
+    for m in boxes[1:]:
+        load(m)
+    assert len(wmod._GRID_CACHE) == 2  # the oldest grid was dropped
+    np.testing.assert_array_equal(load(boxes[0]).voxel_sdf, first.voxel_sdf)  # recomputed, the same

@@ -92,6 +92,11 @@ def mesh_signed_distance(vertices, faces, points, chunk: int = 512, return_windi
         (...) distances (float32, or float64 with jax x64), and the winding numbers if asked.
     """
     v, f = _check_mesh(vertices, faces)
+    return _signed_distance(v, f, points, chunk, return_winding)
+
+
+def _signed_distance(v, f, points, chunk, return_winding):
+    """`mesh_signed_distance` on a mesh `_check_mesh` has already passed."""
     pts = np.asarray(points, np.float64)
     if pts.shape[-1:] != (3,):
         raise ValueError(f"points must have shape (..., 3), got {pts.shape}")
@@ -124,7 +129,7 @@ def voxel_grid_from_mesh(vertices, faces, resolution: int = DEFAULT_RESOLUTION,
         raise ValueError(f"padding must be a finite number of metres >= 0, got {padding!r}")
     lo, hi = v.min(axis=0) - pad, v.max(axis=0) + pad
     centre, half = 0.5 * (lo + hi), np.maximum(0.5 * (hi - lo), 1e-6)
-    sdf = mesh_signed_distance(v, f, grid_points(half, (res,) * 3, centre))
+    sdf = _signed_distance(v, f, grid_points(half, (res,) * 3, centre), 512, False)
     return {"center": centre, "dims": 2.0 * half, "sdf": np.asarray(sdf, np.float64)}
 
 

@@ -25,6 +25,7 @@ attribute (`world.names`), `World.replace` keeps them, and a World rebuilt by a 
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import hashlib
 import math
@@ -580,7 +581,10 @@ def world_from_parsed(parsed: Mapping[str, list], capacity: WorldCapacity, dtype
     return world
 
 
-_GRID_CACHE: dict = {}  # mesh grids by (mesh bytes, padding, resolution): scenes reload without recomputing
+# mesh grids by (mesh bytes, padding, resolution), least recently used first: scenes reload without
+# recomputing, and a long session that loads many meshes keeps at most _GRID_CACHE_SIZE grids
+_GRID_CACHE: collections.OrderedDict = collections.OrderedDict()
+_GRID_CACHE_SIZE = 64
 
 
 COARSE_SPACING = 0.04  # m: grids coarser than this get a warning (worst error about a third of it)
@@ -595,8 +599,12 @@ def _voxel_fields(entry: dict, resolution: int, where: str = "") -> dict:
 
         m = entry["mesh"]
         key = (hashlib.sha1(m["vertices"].tobytes() + m["faces"].tobytes()).hexdigest(), m["padding"], resolution)
-        if key not in _GRID_CACHE:
+        if key in _GRID_CACHE:
+            _GRID_CACHE.move_to_end(key)
+        else:
             _GRID_CACHE[key] = voxel_grid_from_mesh(m["vertices"], m["faces"], resolution, m["padding"])
+            while len(_GRID_CACHE) > _GRID_CACHE_SIZE:
+                _GRID_CACHE.popitem(last=False)
         out = {**entry, **_GRID_CACHE[key]}
     spacing = float(np.max(out["dims"])) / (resolution - 1)
     if spacing > COARSE_SPACING:
