@@ -24,7 +24,7 @@ import jax.numpy as jnp
 
 from jaxmotion import status
 from jaxmotion.planning.graph_batch import plan_batch_core
-from jaxmotion.planning.graph_core import GraphPlannerConfig, sample_informed
+from jaxmotion.planning.graph_core import GraphPlannerConfig, sample_informed, sample_local
 from jaxmotion.planning.graph_search import (HOP_PENALTY, bellman_ford, extract_path, predecessors,
                                              random_apply, random_candidates, vertex_apply,
                                              vertex_edges)
@@ -143,6 +143,27 @@ def test_sample_informed_inside_ellipse():
         centre = 0.5 * (start + goals[2])
         assert np.linalg.norm(x[gi == 2].mean(0) - centre) < 0.1 * c_min[gi == 2][0]
         assert set(np.unique(gi)) == {0, 2}  # only the first n_goals_valid of the order
+
+
+def test_sample_local_shares_between_components():
+    N, m = 400, 4000
+    nodes = jnp.arange(N, dtype=jnp.float32)[:, None] * jnp.ones((1, 2))
+    comp_s = jnp.arange(N) < 300  # a big start tree
+    comp_g = (jnp.arange(N) >= 300) & (jnp.arange(N) < 325)  # a small goal tree (25 nodes)
+    f = jax.jit(sample_local, static_argnums=1)
+    for balance, want in ((0.0, 0.5), (1.0, 300 / 325), (0.5, 0.25 + 0.5 * 300 / 325)):
+        c, has = f(jax.random.PRNGKey(3), m, nodes, comp_s, comp_g, balance)
+        idx = np.asarray(c[:, 0]).astype(int)
+        assert np.all(has) and np.all(comp_s[idx] | comp_g[idx])  # centres are component members
+        share = np.mean(np.asarray(comp_g)[idx])
+        assert abs(share - want) < 0.03, (balance, share, want)
+        if balance == 0.0:  # the old rule exactly: odd i from the goals'
+            np.testing.assert_array_equal(np.asarray(comp_g)[idx], np.arange(m) % 2 == 1)
+    # an empty component falls back to the other, whatever the balance
+    c, has = f(jax.random.PRNGKey(4), 64, nodes, comp_s, jnp.zeros(N, bool), 1.0)
+    assert np.all(np.asarray(comp_s)[np.asarray(c[:, 0]).astype(int)]) and np.all(has)
+    c, has = f(jax.random.PRNGKey(4), 64, nodes, jnp.zeros(N, bool), jnp.zeros(N, bool), 1.0)
+    assert not np.any(has)
 
 
 # ----------------------------------------------------------------------------------------------

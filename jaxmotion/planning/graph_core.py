@@ -12,7 +12,8 @@ Algorithm (every set is processed in parallel; no Python loop per node or edge):
    - add n_r collision-free samples from the informed ellipse around start and goal (transverse
      diameter c_max = (c_max0 + r c_max_growth) |goal - start|, a `uniform_fraction` uniform in
      the limits, a `local_fraction` Gaussian around random nodes of the start's and the goals'
-     components, which grows the trees out of pockets such as shelves and cages); they were
+     components, which grows the trees out of pockets such as shelves and cages; with
+     `local_balance` the smaller component gets the larger share of them); they were
      drawn as `oversample x n_r` candidates and checked one step earlier;
    - connect each to its k_r nearest nodes by parallel steering: each neighbour is steered toward
      the new node (at most `steer_range`); all edges are discretised at `resolution` and checked
@@ -105,8 +106,14 @@ class GraphPlannerConfig:
     c_max: float = 1.25  # initial ellipse transverse diameter / |goal - start|
     c_max_growth: float = 0.25  # added to c_max after every failed round
     uniform_fraction: float = 0.1  # share of samples drawn uniformly in the joint limits
-    local_fraction: float = 0.25  # share drawn near the start's / goals' components (Gaussian)
+    # share drawn near the start's / goals' components (Gaussian), and how they split: 0 half per
+    # component, 1 the smaller component gets the larger share (`sample_local`). A goal inside the
+    # MotionBenchMaker cage grows a small tree that half the samples left stuck: 0.75 and 1 solve
+    # 99 of its 100 joint goals against 89 at 0.25 and 0; 139 of 139 valid problems over all 7 scenes
+    # (the first 20 each) against 135 (bench/results/graph_variants_cage_cpu.md, _balance_cpu.md)
+    local_fraction: float = 0.75
     local_sigma: float = 0.5  # rad, std of those local samples around a random component node
+    local_balance: float = 1.0
     min_prefix_length: float = 0.1  # rad, shorter valid prefixes add no node
 
     def round_schedule(self) -> tuple[tuple[int, int], ...]:
@@ -201,13 +208,16 @@ def _householder_to(a: jax.Array) -> jax.Array:
     return jnp.where(safe, H, jnp.eye(dof, dtype=a.dtype))
 
 
-def sample_local(key, m: int, nodes, comp_start, comp_goal) -> tuple:
-    """(m, dof) centres: random members of the start's component (even i) or the goals' (odd i).
+def sample_local(key, m: int, nodes, comp_start, comp_goal, balance=0.0) -> tuple:
+    """(m, dof) centres: random members of the start's component or the goals'.
 
-    A component with no member falls back to the other; with neither, centre 0 (unused). Returns
-    (centres, has_centre (m,)).
+    balance = 0: even i from the start's, odd i from the goals'. balance b in (0, 1]: i draws from
+    the goals' component with probability (1 - b) / 2 + b n_start / (n_start + n_goal), so the
+    smaller component (a goal deep in a cage) gets the larger share, as RRTConnect grows its
+    smaller tree. A component with no member falls back to the other; with neither, centre 0
+    (unused). Returns (centres, has_centre (m,)).
     """
-    k_s, k_g = jax.random.split(key)
+    k_s, k_g, k_b = jax.random.split(key, 3)
     picks = []
     for k, comp in ((k_s, comp_start), (k_g, comp_goal)):
         cum = jnp.cumsum(comp.astype(jnp.int32))
@@ -215,8 +225,12 @@ def sample_local(key, m: int, nodes, comp_start, comp_goal) -> tuple:
         picks.append((jnp.minimum(jnp.searchsorted(cum, u, side="right"), nodes.shape[0] - 1),
                       cum[-1] > 0))
     (i_s, has_s), (i_g, has_g) = picks
-    odd = (jnp.arange(m) % 2) == 1
-    use_g = (odd & has_g) | ~has_s
+    n_s = jnp.sum(comp_start).astype(nodes.dtype)
+    n_g = jnp.sum(comp_goal).astype(nodes.dtype)
+    p_goal = 0.5 * (1.0 - balance) + balance * n_s / jnp.maximum(n_s + n_g, 1.0)
+    drawn = jax.random.uniform(k_b, (m,), nodes.dtype) < p_goal
+    pick_g = jnp.where(balance > 0, drawn, (jnp.arange(m) % 2) == 1)
+    use_g = (pick_g & has_g) | ~has_s
     idx = jnp.where(use_g, i_g, i_s)
     return nodes[idx], jnp.broadcast_to(has_s | has_g, (m,))
 
@@ -336,7 +350,7 @@ def step_state(valid_fn: ValidFn, state: GraphState, config: GraphPlannerConfig)
         c_factor = cfg.c_max + r.astype(st.start.dtype) * cfg.c_max_growth
         x = sample_informed(k_e, L.m, st.lower, st.upper, st.start, st.goals, goal_order,
                             n_goals_valid, c_factor, cfg.uniform_fraction)
-        centre, has = sample_local(k_l, L.m, nodes, comp_start, comp_goal)
+        centre, has = sample_local(k_l, L.m, nodes, comp_start, comp_goal, cfg.local_balance)
         local = centre + cfg.local_sigma * jax.random.normal(k_n, centre.shape, centre.dtype)
         use = has & (jax.random.uniform(k_m, (L.m,)) < cfg.local_fraction)
         return jnp.where(use[:, None], jnp.clip(local, st.lower, st.upper), x)
