@@ -135,6 +135,8 @@ def main(argv=None):
     ap.add_argument("--lanes", type=int, default=128,
                     help="batched call: queries advanced per iteration (0: all, plain vmap)")
     ap.add_argument("--no-ompl", action="store_true")
+    ap.add_argument("--no-batch", action="store_true",
+                    help="skip the batched call (on a 2-core CPU it compiles for minutes and runs for more)")
     ap.add_argument("--ompl-limit", type=int, default=None, help="OMPL: problems per scene")
     ap.add_argument("--ompl-workers", type=int, default=None)
     ap.add_argument("--ompl-time-limit", type=float, default=20.0)
@@ -196,16 +198,18 @@ def main(argv=None):
           flush=True)
 
     # ---- all problems in one batched call
-    bkey = jax.random.PRNGKey(1)
-    t0 = time.perf_counter()
-    rb = block(plan_path_batch(robot, batch_world, starts, goals, config, bkey, lanes=lanes))
-    compile_batch = time.perf_counter() - t0
-    tb = time_fn(lambda: plan_path_batch(robot, batch_world, starts, goals, config, bkey, lanes=lanes),
-                 warmup=1, repeat=3 if args.quick else 5, min_time=0.0)
-    b_success = np.asarray(rb.success)
-    b_length = np.asarray(rb.length)
-    b_rounds = np.asarray(rb.rounds)
-    print(f"batch: compile {compile_batch:.1f}s, {tb['median']*1e3:.1f} ms", flush=True)
+    batched = not args.no_batch
+    if batched:
+        bkey = jax.random.PRNGKey(1)
+        t0 = time.perf_counter()
+        rb = block(plan_path_batch(robot, batch_world, starts, goals, config, bkey, lanes=lanes))
+        compile_batch = time.perf_counter() - t0
+        tb = time_fn(lambda: plan_path_batch(robot, batch_world, starts, goals, config, bkey, lanes=lanes),
+                     warmup=1, repeat=3 if args.quick else 5, min_time=0.0)
+        b_success = np.asarray(rb.success)
+        b_length = np.asarray(rb.length)
+        b_rounds = np.asarray(rb.rounds)
+        print(f"batch: compile {compile_batch:.1f}s, {tb['median']*1e3:.1f} ms", flush=True)
 
     def tables(ompl, ompl_note):
         """Write the table (again): first without OMPL, so that a run stopped during it keeps the rest."""
@@ -234,10 +238,13 @@ def main(argv=None):
                      ms(np.median(s_time)), ms(s_time.mean()), ms(np.percentile(s_time, 90)),
                      float(s_len[s_succ].mean()) if s_succ.any() else "-",
                      float(np.mean([s_len[i] for i in both])) if both else "-"])
-        rows.append([f"jaxmotion plan_path_batch (all {n} in one call, lanes={lanes})", n,
-                     pct(b_success, valid), pct(b_success), f"{ms(tb['median']):.1f} per call",
-                     ms(tb["median"] / n), "-", float(b_length[b_success].mean()) if b_success.any() else "-",
-                     "-"])
+        if batched:
+            rows.append([f"jaxmotion plan_path_batch (all {n} in one call, lanes={lanes})", n,
+                         pct(b_success, valid), pct(b_success), f"{ms(tb['median']):.1f} per call",
+                         ms(tb["median"] / n), "-", float(b_length[b_success].mean()) if b_success.any() else "-",
+                         "-"])
+        else:
+            rows.append([f"jaxmotion plan_path_batch (all {n} in one call)", "not run (--no-batch)"] + ["-"] * 7)
         if ompl:
             valid_o = valid[o_idx]
             rows.append(["OMPL RRTConnect + simplify (CPU, 1 core per problem)", len(o_idx),
@@ -260,7 +267,7 @@ def main(argv=None):
             lines.append(
                 f"| {sc} | {int(valid[sel].sum())}/{int(sel.sum())} | {pct(s_succ, sel)} | "
                 f"{ms(np.median(s_time[sel])):.2f} | {s_len[sel & s_succ].mean() if (sel & s_succ).any() else float('nan'):.3f} | "
-                f"{pct(b_success, sel)} | "
+                f"{pct(b_success, sel) if batched else '-'} | "
                 + (f"{100 * np.mean(o_ok):.0f}% | {ms(np.median([ompl[i]['time'] for i in osel])):.0f} | "
                    f"{np.mean([ompl[i]['length'] for i in osel if ompl[i]['success']]) if any(o_ok) else float('nan'):.3f} |"
                    if osel else "- | - | - |"))
@@ -272,11 +279,13 @@ def main(argv=None):
                   f"- statuses (plan_path): {statuses}",
                   f"- rounds used (plan_path): 0 (heuristics) {int((rounds == 0).sum())}, "
                   + ", ".join(f"{r}: {int((rounds == r).sum())}" for r in range(1, config.rounds + 1)),
-                  f"- rounds used (batch): mean {b_rounds.mean():.2f}",
                   f"- shortcutting shortens the graph path by {100 * shortcut_gain:.1f}% on average",
-                  f"- compile: plan_path {compile_single:.1f} s, plan_path_batch {compile_batch:.1f} s (first call)",
-                  f"- batch call timing: median {ms(tb['median']):.1f} ms, p10 {ms(tb['p10']):.1f}, p90 {ms(tb['p90']):.1f} "
-                  f"over {tb['n']} calls"]
+                  f"- compile: plan_path {compile_single:.1f} s (first call)"]
+        if batched:
+            lines += [f"- rounds used (batch): mean {b_rounds.mean():.2f}",
+                      f"- compile: plan_path_batch {compile_batch:.1f} s (first call)",
+                      f"- batch call timing: median {ms(tb['median']):.1f} ms, p10 {ms(tb['p10']):.1f}, "
+                      f"p90 {ms(tb['p90']):.1f} over {tb['n']} calls"]
         if ompl:
             vc = np.array([ompl[i]["validity_calls"] for i in o_idx])
             st = np.array([ompl[i]["states_checked"] for i in o_idx])
