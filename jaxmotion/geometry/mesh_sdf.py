@@ -65,6 +65,9 @@ def _mesh_sdf(points, tri, chunk: int):
     return d.reshape(-1)[:P], wn.reshape(-1)[:P]
 
 
+CHUNK = 512  # query points per step of the exact distance (memory: CHUNK x F)
+
+
 def _check_mesh(vertices, faces):
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces)
@@ -79,7 +82,7 @@ def _check_mesh(vertices, faces):
     return v, f.astype(np.int64)
 
 
-def mesh_signed_distance(vertices, faces, points, chunk: int = 512, return_winding: bool = False):
+def mesh_signed_distance(vertices, faces, points, chunk: int = CHUNK, return_winding: bool = False):
     """Exact signed distance from points to a triangle mesh (negative inside).
 
     Args:
@@ -129,7 +132,7 @@ def voxel_grid_from_mesh(vertices, faces, resolution: int = DEFAULT_RESOLUTION,
         raise ValueError(f"padding must be a finite number of metres >= 0, got {padding!r}")
     lo, hi = v.min(axis=0) - pad, v.max(axis=0) + pad
     centre, half = 0.5 * (lo + hi), np.maximum(0.5 * (hi - lo), 1e-6)
-    sdf = _signed_distance(v, f, grid_points(half, (res,) * 3, centre), 512, False)
+    sdf = _signed_distance(v, f, grid_points(half, (res,) * 3, centre), CHUNK, False)
     return {"center": centre, "dims": 2.0 * half, "sdf": np.asarray(sdf, np.float64)}
 
 

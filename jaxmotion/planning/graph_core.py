@@ -223,10 +223,10 @@ def sample_local(key, m: int, nodes, comp_start, comp_goal, balance=0.0) -> tupl
         cum = jnp.cumsum(comp.astype(jnp.int32))
         u = jax.random.uniform(k, (m,)) * cum[-1]
         picks.append((jnp.minimum(jnp.searchsorted(cum, u, side="right"), nodes.shape[0] - 1),
-                      cum[-1] > 0))
-    (i_s, has_s), (i_g, has_g) = picks
-    n_s = jnp.sum(comp_start).astype(nodes.dtype)
-    n_g = jnp.sum(comp_goal).astype(nodes.dtype)
+                      cum[-1]))
+    (i_s, n_s), (i_g, n_g) = picks  # member index draws, component sizes
+    has_s, has_g = n_s > 0, n_g > 0
+    n_s, n_g = n_s.astype(nodes.dtype), n_g.astype(nodes.dtype)
     p_goal = 0.5 * (1.0 - balance) + balance * n_s / jnp.maximum(n_s + n_g, 1.0)
     drawn = jax.random.uniform(k_b, (m,), nodes.dtype) < p_goal
     pick_g = jnp.where(balance > 0, drawn, (jnp.arange(m) % 2) == 1)
