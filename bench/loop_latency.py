@@ -31,6 +31,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 TRIPS = 200
 CMDBUF = "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
 PARALLEL = "--xla_gpu_enable_llvm_module_compilation_parallelism"
+# (the parallelism flag is unknown to the jax 0.11.2 image's XLA, which aborts on it: bench/results/
+# loop_latency_compile.md)
 PRESETS = {"command-buffers": ["default=", f"command buffers with while/conditional={CMDBUF}",
                                f"same, graphs of any size={CMDBUF} --xla_gpu_graph_min_graph_size=1"],
            # XLA:GPU compiles a program's kernels as one LLVM module unless told to split it over threads

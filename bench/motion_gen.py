@@ -498,6 +498,30 @@ CSV_FIELDS = ["scene", "index", "problem", "position", "goal", "mode", "valid", 
 
 # ----------------------------------------------------------------------------- main
 
+def write_launches(name: str, fn, call, median_ms, label: str) -> None:
+    """`<name>.md`: the kernel launches and host syncs of one run of the plan program as compiled
+    here (`bench.plan_launches.launch_counts`), beside the run's median plan time."""
+    from bench._common import write_table
+    from bench.plan_launches import launch_counts, loop_section
+
+    try:
+        t0 = time.perf_counter()
+        c = launch_counts(fn.lower(*call[0], **call[1]).compile().as_text())
+        print(f"launch count: {time.perf_counter() - t0:.1f} s", flush=True)
+    except Exception as e:  # the run's result stands without it
+        print(f"launch count failed: {type(e).__name__}: {e}", flush=True)
+        return
+    per = f"{median_ms * 1e3 / c['launches']:.3g}" if median_ms else "-"
+    write_table(name, f"Launches of the plan program, {label}",
+                ["program", "median plan ms", "launches", "host syncs", "us per launch", "loops", "dynamic loops"],
+                [["plan (one problem)", median_ms if median_ms else "-", c["launches"], c["syncs"], per,
+                  len(c["loops"]), sum(lp["trips"] is None for lp in c["loops"])]],
+                "Counted from the compiled program's optimised HLO by bench.plan_launches.launch_counts: loops "
+                "of unknown trip count (the attempt loop, early-exit solver loops) at one trip each, so the "
+                "launches are those of a first-attempt success; us per launch = median plan time / launches.",
+                extra_sections="\n".join(loop_section("loops", c, 25)))
+
+
 def build_parser():
     ap = argparse.ArgumentParser(prog="python -m bench.motion_gen", description=__doc__.split("\n")[0])
     ap.add_argument("--dataset", default="mbm", choices=["mbm", "robometrics"])
@@ -526,6 +550,8 @@ def build_parser():
     ap.add_argument("--ompl-time-limit", type=float, default=5.0, help="s per problem")
     ap.add_argument("--ompl-limit", type=int, default=None, help="OMPL: problems per scene (default: all run)")
     ap.add_argument("--no-validate", action="store_true")
+    ap.add_argument("--launches", action="store_true",
+                    help="latency: after the run, count the plan program's kernel launches (<name>_launches_<goal>.md)")
     ap.add_argument("--validate-workers", type=int, default=None, help="default: cores - 2 (1: in-process)")
     ap.add_argument("--validate-fine-dt", type=float, default=1e-3, help="re-interpolation step (s); 0: off")
     ap.add_argument("--distance-stride", type=int, default=4,
@@ -722,6 +748,10 @@ def main(argv=None) -> int:
             stage(label)
             goals = [jm.JointGoal(jnp.asarray(g)) for g in goal_q] if goal_mode == "joint" else \
                 [jnp.asarray(g) for g in goal_pose]
+            if args.launches:  # keep the plan program's arguments to count its launches after the run
+                from bench.plan_launches import capture
+                from jaxmotion.planning import motion_gen as mg_mod
+                seen, originals = capture(mg_mod, ["_plan_batch_jit"])
             t0 = time.perf_counter()
             block(jm.plan(robot, worlds[0], dev_starts[0], goals[0], cfg, keys[0], meshes))
             compile_s = time.perf_counter() - t0
@@ -748,6 +778,10 @@ def main(argv=None) -> int:
                                                                          stopped=stopped)
             if stopped is not None:
                 skipped.append(f"{label}: stopped after {stopped}/{n} problems (budget)")
+            if args.launches:
+                mg_mod._plan_batch_jit = originals["_plan_batch_jit"]
+                write_launches(f"{name}_launches_{goal_mode}", originals["_plan_batch_jit"], seen["_plan_batch_jit"],
+                               float(np.median([r["plan_time"] for r in recs])) * 1e3 if recs else None, label)
             end(label)
 
     # ---- validation of every plan that reports success

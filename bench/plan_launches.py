@@ -144,16 +144,31 @@ def launch_counts(text: str, dynamic_trips: int = 1) -> dict:
     return {"launches": total, "syncs": syncs, "loops": loops}
 
 
-def _capture(module, names):
+def loop_section(label: str, counts: dict, top: int) -> list[str]:
+    """Markdown lines: the `top` loops of `launch_counts` output by launches over all their runs."""
+    loops = sorted(counts["loops"], key=lambda lp: -lp["launches"] * lp["calls"])[:top]
+    return ([f"### {label}", "", "| loop (innermost jaxmotion frames) | depth | trips | launches per trip |"
+             " launches, all trips | runs |", "|---|---|---|---|---|---|"]
+            + [f"| {lp['where']} | {lp['depth']} | {lp['trips'] if lp['trips'] is not None else 'dynamic'} | "
+               f"{lp['per_trip']} | {lp['launches']} | {lp['calls']} |" for lp in loops] + [""])
+
+
+def capture(module, names):
     """Wrap the module's jitted functions `names` so their first call's arguments are kept."""
     seen: dict = {}
     originals = {n: getattr(module, n) for n in names}
 
-    def wrap(n, fn):
-        def call(*a, **kw):
-            seen.setdefault(n, (a, kw))
-            return fn(*a, **kw)
-        return call
+    class Wrapped:  # forwards everything else (e.g. `_cache_size`, which compile_count reads)
+        def __init__(self, n, fn):
+            self.n, self.fn = n, fn
+
+        def __call__(self, *a, **kw):
+            seen.setdefault(self.n, (a, kw))
+            return self.fn(*a, **kw)
+
+        def __getattr__(self, attr):
+            return getattr(self.fn, attr)
+    wrap = Wrapped
     for n, fn in originals.items():
         setattr(module, n, wrap(n, fn))
     return seen, originals
@@ -196,7 +211,7 @@ def main(argv=None) -> int:
     order = [s[i] for i in range(100) for s in by_scene.values() if i < len(s)][:args.problems]
     fk_hand = jax.jit(lambda q: jm.forward_kinematics(robot, q).tool_poses[..., 0, :])
     meshes = jm.load_collision_meshes(robot) if args.mesh_check else None
-    seen, originals = _capture(mg, [n for n, _ in STAGES])
+    seen, originals = capture(mg, [n for n, _ in STAGES])
     times: dict = {}
     ok = 0
     try:
@@ -228,12 +243,7 @@ def main(argv=None) -> int:
         wall = ms[0] if ms else "-"
         rows.append([label, wall, c["launches"], c["syncs"], (wall * 1e3 / c["launches"]) if ms else "-",
                      len(c["loops"]), sum(lp["trips"] is None for lp in c["loops"])])
-        top = sorted(c["loops"], key=lambda lp: -lp["launches"] * lp["calls"])[:args.top]
-        sections += [f"### {label}", "", "| loop (innermost jaxmotion frames) | depth | trips | launches per trip |"
-                     " launches, all trips | runs |", "|---|---|---|---|---|---|"]
-        sections += [f"| {lp['where']} | {lp['depth']} | {lp['trips'] if lp['trips'] is not None else 'dynamic'} | "
-                     f"{lp['per_trip']} | {lp['launches']} | {lp['calls']} |" for lp in top]
-        sections.append("")
+        sections += loop_section(label, c, args.top)
     attempts = times.get("attempts", [])
     notes = (f"Config: {cfg_label}. {len(order)} MotionBenchMaker pose-goal problems (the first of each scene in "
              f"turn), {ok} solved; attempts per problem {attempts}. Wall: median over the problems of the stage's "
