@@ -506,7 +506,12 @@ def write_launches(name: str, fn, call, median_ms, label: str) -> None:
 
     try:
         t0 = time.perf_counter()
-        c = launch_counts(fn.lower(*call[0], **call[1]).compile().as_text())
+        text = fn.lower(*call[0], **call[1]).compile().as_text()
+        c = launch_counts(text)
+        if os.environ.get("OUT"):  # the optimised HLO itself, for a closer look on another machine
+            import gzip
+            with gzip.open(Path(os.environ["OUT"]) / f"{name}_hlo.txt.gz", "wt") as f:
+                f.write(text)
         print(f"launch count: {time.perf_counter() - t0:.1f} s", flush=True)
     except Exception as e:  # the run's result stands without it
         print(f"launch count failed: {type(e).__name__}: {e}", flush=True)
@@ -543,6 +548,8 @@ def build_parser():
                     help="PlanConfig: default (GPU), trialgrad (default with every line-search trial's gradient), "
                          "the small CPU one (default with --quick) or wide (more seeds)")
     ap.add_argument("--max-attempts", type=int, default=None, help="override the config's PlanConfig.max_attempts")
+    ap.add_argument("--lm-impl", default=None, choices=["reference", "auto", "kernel"],
+                    help="override the config's IKConfig.lm_impl (the LM steps: jnp, or the kernel on a GPU)")
     ap.add_argument("--no-mesh-check", action="store_true",
                     help="plan without the planner's mesh check (plan(..., meshes=)): spheres only")
     ap.add_argument("--no-ompl", action="store_true")
@@ -601,6 +608,11 @@ def main(argv=None) -> int:
             raise SystemExit(f"--max-attempts must be >= 1, got {args.max_attempts}")
         cfg = dataclasses.replace(cfg, max_attempts=args.max_attempts)
         cfg_label += f"; max_attempts={args.max_attempts}"
+    if args.lm_impl is not None:
+        cfg = dataclasses.replace(cfg, ik=dataclasses.replace(cfg.ik, lm_impl=args.lm_impl))
+        cfg_label += f"; IK lm_impl={args.lm_impl!r}"
+    from jaxmotion.robot.kinematics import fk_layout
+    cfg_label += f"; FK layout {fk_layout()!r}" + (" (JAXMOTION_FK_LAYOUT)" if os.environ.get("JAXMOTION_FK_LAYOUT") else "")
     limit = 1 if args.quick and args.limit is None else args.limit
     if args.problems is not None:
         limit = None
