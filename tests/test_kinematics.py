@@ -138,6 +138,34 @@ def test_other_fk_layouts_match_dense(layout, monkeypatch):
         jm.forward_kinematics(robot, q)
 
 
+def test_fk_layout_scope(monkeypatch):
+    """`fk_layout_scope` sets the layout of the FK traced inside it (the backend's default outside);
+    JAXMOTION_FK_LAYOUT overrides it; a bad layout is a clear error."""
+    from jaxmotion.robot.kinematics import default_layout, fk_layout, fk_layout_scope
+
+    robot = jm.load_robot("franka_panda")
+    q = jnp.asarray(_random_q(robot, 4, seed=3), jnp.float32)
+
+    def primitives():
+        jaxpr = jax.make_jaxpr(lambda q: jm.forward_kinematics(robot, q).spheres)(q).jaxpr
+        return {e.primitive.name for e in jaxpr.eqns}
+
+    assert fk_layout() == default_layout() == "dense"
+    assert "optimization_barrier" not in primitives()
+    with fk_layout_scope("linkwise"):
+        assert fk_layout() == "linkwise"
+        assert "optimization_barrier" in primitives()  # linkwise's barrier after every link
+        with fk_layout_scope(None):  # None keeps the enclosing choice
+            assert fk_layout() == "linkwise"
+        monkeypatch.setenv("JAXMOTION_FK_LAYOUT", "dense")
+        assert fk_layout() == "dense" and "optimization_barrier" not in primitives()
+        monkeypatch.delenv("JAXMOTION_FK_LAYOUT")
+    assert fk_layout() == "dense"
+    with pytest.raises(ValueError, match="FK layout"):
+        with fk_layout_scope("sparse"):
+            pass
+
+
 def test_gradients_wrt_robot_leaves():
     robot = jm.load_robot("franka_panda")
     q = robot.retract

@@ -249,6 +249,36 @@ def test_plan_timed_matches_plan(franka, table, graph_plan):
     np.testing.assert_allclose(float(timed.motion_time), float(res.motion_time), rtol=0.1)
 
 
+def test_fk_layout_choice_reaches_the_program(franka, monkeypatch):
+    """PlanConfig.fk_layout: "auto" is the FK kernel for small batches on a GPU and the backend's
+    default otherwise; the choice is in force while plan's program is traced."""
+    from jaxmotion.planning import motion_gen as mg
+    from jaxmotion.robot.kinematics import fk_layout
+
+    with pytest.raises(ValueError, match="fk_layout"):
+        jm.PlanConfig(fk_layout="sparse")
+    assert mg.plan_fk_layout("auto", 1) == "dense"  # this CPU
+    assert mg.plan_fk_layout("linkwise", 1) == "linkwise"
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    assert mg.plan_fk_layout("auto", 1) == "kernel"
+    assert mg.plan_fk_layout("auto", mg.KERNEL_FK_MAX_BATCH + 1) == "linkwise"
+    monkeypatch.undo()
+    seen = []
+
+    def spy(robot, world, start, goal_pose, goal_q, key, cfg, joint_goal, attempts, meshes):
+        seen.append(fk_layout())
+        return start
+
+    monkeypatch.setattr(mg, "_plan_one", spy)
+    B = 3
+    args = (franka, None, jnp.zeros((B, 7)), jnp.zeros((B, 1, 1, 7)), jnp.zeros((B, 7)),
+            jax.random.split(jax.random.PRNGKey(0), B))
+    for choice, want in (("auto", "dense"), ("linkwise", "linkwise"), ("kernel", "kernel")):
+        mg._plan_batch(*args, cfg=jm.PlanConfig(fk_layout=choice), joint_goal=False, batched_world=False)
+        assert seen[-1] == want
+    assert fk_layout() == "dense"  # the scope ends with the trace
+
+
 def test_bad_inputs_are_clear_errors(franka, table):
     with pytest.raises(ValueError, match="start"):
         jm.plan(franka, table.world, jnp.zeros(6), jnp.zeros(7), CFG)

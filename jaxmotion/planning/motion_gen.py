@@ -27,7 +27,7 @@ from jaxmotion.planning.graph_core import GraphPlannerConfig, plan_path_core
 from jaxmotion.planning.ik import IKConfig, _solve_one
 from jaxmotion.planning.trajopt import (TrajOptConfig, TrajOptResult, check_horizon, finish_stages,
                                        linear_seed, optimize_trajectory, prepare_seeds, trajopt_stage, via_seed)
-from jaxmotion.robot.kinematics import forward_kinematics
+from jaxmotion.robot.kinematics import LAYOUTS, default_layout, fk_layout_scope, forward_kinematics
 from jaxmotion.robot.meshes import CollisionMeshes
 from jaxmotion.robot.model import Robot
 from jaxmotion.world.world import World, stack_worlds
@@ -68,9 +68,7 @@ class PlanConfig:
     it after its start / goal checks. With k = -1 none of it is compiled.
     """
 
-    # the LM steps in jnp: the LM kernel (IKConfig's "auto") is timed on a GPU in solve_ik, not yet
-    # inside plan's program
-    ik: IKConfig = IKConfig(num_seeds=32, lm_impl="reference")
+    ik: IKConfig = IKConfig(num_seeds=32)
     # the trajectory's collision cost starts no farther from obstacles than IK's (1 cm): with
     # TrajOptConfig's 2.5 cm the held terminal state was pushed off IK goals in tight spots (the
     # MotionBenchMaker bookshelf goal has 1.03 cm clearance: TRAJOPT_FAIL at 3.4 cm, now reached)
@@ -103,6 +101,32 @@ class PlanConfig:
     # jit). Host-side only, so left out of the hash: changing them reuses the compiled programs
     retry_fraction: float = dataclasses.field(default=0.25, compare=False)
     retry_min_batch: int = dataclasses.field(default=32, compare=False)
+    # the FK layout of every FK call in the program (`robot.kinematics`): "auto" is `plan_fk_layout`'s
+    # choice by backend and batch size; or one of LAYOUTS. JAXMOTION_FK_LAYOUT overrides it
+    fk_layout: str = "auto"
+
+    def __post_init__(self):
+        if self.fk_layout != "auto" and self.fk_layout not in LAYOUTS:
+            raise ValueError(f"fk_layout must be 'auto' or one of {LAYOUTS}, got {self.fk_layout!r}")
+
+
+# `plan_fk_layout("auto", B)`: one Pallas kernel per FK call on a GPU for B <= this many problems. On an
+# H200, one MotionBenchMaker problem per call (56 problems, mesh check on, with the LM kernel) took
+# 63.3 ms median against 91.3 ms with the linkwise layout in the same run, from 19.0k kernel launches
+# against 39.4k, and compiled in 86 s against 245 s (bench/results/motion_gen_latency_fkkernel.md,
+# motion_gen_latency_baseline8.md, motion_gen_latency_pose_mesh.md). Larger batches keep linkwise, the
+# layout the batched runs were measured with (the kernel was 2.2x slower in batch-1000 IK,
+# bench/results/ik_kernel.md); the crossover is not measured.
+KERNEL_FK_MAX_BATCH = 8
+
+
+def plan_fk_layout(choice: str, batch: int) -> str:
+    """The FK layout plan uses for `PlanConfig.fk_layout = choice` at `batch` problems per call."""
+    if choice != "auto":
+        return choice
+    if jax.default_backend() == "cpu":
+        return default_layout()
+    return "kernel" if batch <= KERNEL_FK_MAX_BATCH else default_layout()
 
 
 @pytree_dataclass
@@ -301,7 +325,9 @@ def _plan_one(robot: Robot, world: Optional[World], start, goal_pose, goal_q, ke
 def _plan_batch(robot, worlds, starts, goal_poses, goal_qs, keys, cfg: PlanConfig, joint_goal: bool,
                 batched_world: bool, attempts=None, meshes=None):
     fn = lambda w, s, gp, gq, k: _plan_one(robot, w, s, gp, gq, k, cfg, joint_goal, attempts, meshes)  # noqa: E731
-    return jax.vmap(fn, in_axes=(0 if batched_world else None, 0, 0, 0, 0))(worlds, starts, goal_poses, goal_qs, keys)
+    with fk_layout_scope(plan_fk_layout(cfg.fk_layout, starts.shape[0])):  # B is static: part of the jit key
+        return jax.vmap(fn, in_axes=(0 if batched_world else None, 0, 0, 0, 0))(worlds, starts, goal_poses, goal_qs,
+                                                                                keys)
 
 
 _plan_batch_jit = jax.jit(_plan_batch, static_argnames=("cfg", "joint_goal", "batched_world"))
@@ -452,16 +478,24 @@ def plan(robot: Robot, world: Optional[World], start, goal, config: PlanConfig =
 # `plan` is one XLA program, so it cannot time its stages on the device. `plan_timed` runs the same
 # stage functions as separately jitted programs, blocking after each, with the same keys.
 
-_t_prepare = jax.jit(_prepare, static_argnames=("cfg", "joint_goal"))
-_t_ik = jax.jit(_ik_targets, static_argnames=("cfg", "joint_goal"))
-_t_seeds = jax.jit(lambda robot, world, start, targets, target_ok, attempt, k_graph, cfg: prepare_seeds(
-    _seeds(robot, world, start, targets, target_ok, attempt, k_graph, cfg)[0], cfg.trajopt.seed_timing),
-    static_argnames=("cfg",))
-_t_graph_ok = jax.jit(lambda robot, world, start, targets, target_ok, attempt, k_graph, cfg: _seeds(
-    robot, world, start, targets, target_ok, attempt, k_graph, cfg)[1], static_argnames=("cfg",))
-_t_stage = jax.jit(trajopt_stage, static_argnames=("cfg", "joint_goal"))
-_t_finish = jax.jit(finish_stages, static_argnames=("cfg", "joint_goal"))
-_t_mesh = jax.jit(_mesh_check, static_argnames=("cfg",))
+def _scoped(fn):
+    """`fn` traced under the FK layout of a static `layout` argument, as plan's program is."""
+    def run(*args, layout, **kwargs):
+        with fk_layout_scope(layout):
+            return fn(*args, **kwargs)
+    return run
+
+
+_t_prepare = jax.jit(_scoped(_prepare), static_argnames=("cfg", "joint_goal", "layout"))
+_t_ik = jax.jit(_scoped(_ik_targets), static_argnames=("cfg", "joint_goal", "layout"))
+_t_seeds = jax.jit(_scoped(lambda robot, world, start, targets, target_ok, attempt, k_graph, cfg: prepare_seeds(
+    _seeds(robot, world, start, targets, target_ok, attempt, k_graph, cfg)[0], cfg.trajopt.seed_timing)),
+    static_argnames=("cfg", "layout"))
+_t_graph_ok = jax.jit(_scoped(lambda robot, world, start, targets, target_ok, attempt, k_graph, cfg: _seeds(
+    robot, world, start, targets, target_ok, attempt, k_graph, cfg)[1]), static_argnames=("cfg", "layout"))
+_t_stage = jax.jit(_scoped(trajopt_stage), static_argnames=("cfg", "joint_goal", "layout"))
+_t_finish = jax.jit(_scoped(finish_stages), static_argnames=("cfg", "joint_goal", "layout"))
+_t_mesh = jax.jit(_scoped(_mesh_check), static_argnames=("cfg", "layout"))
 _t_make = jax.jit(_make_plan, static_argnames=("cfg",))
 _t_keys = jax.jit(lambda k, i: _attempt_keys(jax.random.fold_in(k, i)))
 
@@ -483,8 +517,9 @@ def _plan_staged(robot, world, start, goal_pose, goal_q, key, cfg: PlanConfig, j
     def add(name, dt):
         times[name] = times.get(name, 0.0) + dt
 
+    lay = plan_fk_layout(cfg.fk_layout, 1)
     (start_code, start_c, goal_ok, goal_pose, goal_q), dt = _timed(
-        _t_prepare, robot, world, start, goal_pose, goal_q, cfg=cfg, joint_goal=joint_goal, meshes=meshes)
+        _t_prepare, robot, world, start, goal_pose, goal_q, cfg=cfg, joint_goal=joint_goal, meshes=meshes, layout=lay)
     add("start_validation", dt)
     tc = cfg.trajopt
     check_horizon(tc)
@@ -493,26 +528,28 @@ def _plan_staged(robot, world, start, goal_pose, goal_q, key, cfg: PlanConfig, j
         for i in range(cfg.max_attempts):
             k_ik, k_traj, k_graph = _t_keys(key, jnp.int32(i))
             (targets, target_ok, ik_ok), dt = _timed(_t_ik, robot, world, start_c, goal_pose, goal_q, k_ik,
-                                                     cfg=cfg, joint_goal=joint_goal)
+                                                     cfg=cfg, joint_goal=joint_goal, layout=lay)
             add("ik", dt)
             attempt = jnp.int32(i)
-            traj, dt = _timed(_t_seeds, robot, world, start_c, targets, target_ok, attempt, k_graph, cfg=cfg)
+            traj, dt = _timed(_t_seeds, robot, world, start_c, targets, target_ok, attempt, k_graph, cfg=cfg,
+                              layout=lay)
             add("seeding", dt)
-            graph_ok = (_t_graph_ok(robot, world, start_c, targets, target_ok, attempt, k_graph, cfg=cfg)
+            graph_ok = (_t_graph_ok(robot, world, start_c, targets, target_ok, attempt, k_graph, cfg=cfg, layout=lay)
                         if cfg.graph_seeds_after >= 0 else jnp.asarray(False))
             dts = jnp.full((traj.shape[0],), tc.initial_dt, traj.dtype)
             last, last_dt = traj, dts
             for s in range(tc.stages):
                 prev, prev_dt, last_dt = last, last_dt, dts
                 (traj, dts, last), dt = _timed(_t_stage, robot, world, start_c, traj, dts, goal_pose, targets[0],
-                                               k_traj, jnp.int32(s), cfg=tc, joint_goal=joint_goal)
+                                               k_traj, jnp.int32(s), cfg=tc, joint_goal=joint_goal,
+                                               layout=lay)
                 add(f"trajopt_stage{s + 1}", dt)
             res, dt = _timed(_t_finish, robot, world, last, last_dt, prev, prev_dt, goal_pose, targets[0], cfg=tc,
-                             joint_goal=joint_goal)
+                             joint_goal=joint_goal, layout=lay)
             add("finish", dt)
             mesh_hit = jnp.zeros((), bool)
             if meshes is not None and world is not None:
-                (res, mesh_hit), dt = _timed(_t_mesh, robot, world, meshes, res, cfg=cfg)
+                (res, mesh_hit), dt = _timed(_t_mesh, robot, world, meshes, res, cfg=cfg, layout=lay)
                 add("mesh_check", dt)
             source = jnp.asarray(_seed_layout(cfg), jnp.int32)[res.seed_index]
             out, n = (res, ik_ok, targets[0], source, graph_ok, mesh_hit), i + 1

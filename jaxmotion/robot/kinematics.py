@@ -29,11 +29,15 @@ The chain is unrolled over links at trace time. Four layouts of the same maths:
   ms against linkwise's 2.55 ms, batch-1 IK 10.9 ms against 14.3 ms, but batch-1000 IK 187 ms
   against 85 ms (bench/results/fk_kernel_check.md, ik_kernel.md), so not a default.
 
-`JAXMOTION_FK_LAYOUT=elementwise|dense|linkwise|kernel` overrides the choice.
+`JAXMOTION_FK_LAYOUT=elementwise|dense|linkwise|kernel` overrides every choice (experiments); inside
+`fk_layout_scope(layout)` (at trace time: motion generation's `PlanConfig.fk_layout`) that layout
+replaces the backend's default.
 """
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import os
 
 import jax
@@ -63,13 +67,35 @@ def default_layout() -> str:
     return "dense" if jax.default_backend() == "cpu" else "linkwise"
 
 
+# the layout `fk_layout_scope` sets for the FK calls traced inside it (None: the backend's default)
+_SCOPED = contextvars.ContextVar("jaxmotion_fk_layout", default=None)
+
+
+def check_layout(layout: str) -> str:
+    if layout not in LAYOUTS:
+        raise ValueError(f"FK layout must be one of {LAYOUTS}, got {layout!r}")
+    return layout
+
+
+@contextlib.contextmanager
+def fk_layout_scope(layout: str | None):
+    """FK traced inside uses `layout` (one of LAYOUTS; None: no change) unless JAXMOTION_FK_LAYOUT
+    is set. A trace-time switch: a jitted function that calls FK must be retraced (e.g. carry the
+    layout in a static argument) for another layout to take effect."""
+    token = _SCOPED.set(check_layout(layout) if layout is not None else _SCOPED.get())
+    try:
+        yield
+    finally:
+        _SCOPED.reset(token)
+
+
 def fk_layout() -> str:
     env = os.environ.get("JAXMOTION_FK_LAYOUT")
     if env:
         if env not in LAYOUTS:
             raise ValueError(f"JAXMOTION_FK_LAYOUT must be one of {LAYOUTS}, got {env!r}")
         return env
-    return default_layout()
+    return _SCOPED.get() or default_layout()
 
 
 def _joint_value(robot: Robot, q, i):
@@ -208,9 +234,7 @@ def link_frames(robot: Robot, q, layout: str | None = None):
     q = jnp.asarray(q)
     if not jnp.issubdtype(q.dtype, jnp.floating):
         q = q.astype(jnp.float32)
-    layout = layout or fk_layout()
-    if layout not in LAYOUTS:
-        raise ValueError(f"FK layout must be one of {LAYOUTS}, got {layout!r}")
+    layout = check_layout(layout or fk_layout())
     if layout == "kernel":
         R, t, _ = _kernel_fk(robot, q, None, False)
         return R, t
