@@ -548,6 +548,10 @@ def build_parser():
                     help="PlanConfig: default (GPU), trialgrad (default with every line-search trial's gradient), "
                          "the small CPU one (default with --quick) or wide (more seeds)")
     ap.add_argument("--max-attempts", type=int, default=None, help="override the config's PlanConfig.max_attempts")
+    ap.add_argument("--fk-layout", default=None, choices=["auto", "dense", "linkwise", "kernel"],
+                    help="override PlanConfig.fk_layout (the FK layout inside plan)")
+    ap.add_argument("--retry-clearance", type=float, default=None,
+                    help="override PlanConfig.retry_clearance (m of extra world clearance from the second attempt on)")
     ap.add_argument("--lm-impl", default=None, choices=["reference", "auto", "kernel"],
                     help="override the config's IKConfig.lm_impl (the LM steps: jnp, or the kernel on a GPU)")
     ap.add_argument("--no-mesh-check", action="store_true",
@@ -608,6 +612,11 @@ def main(argv=None) -> int:
             raise SystemExit(f"--max-attempts must be >= 1, got {args.max_attempts}")
         cfg = dataclasses.replace(cfg, max_attempts=args.max_attempts)
         cfg_label += f"; max_attempts={args.max_attempts}"
+    if args.fk_layout is not None:
+        cfg = dataclasses.replace(cfg, fk_layout=args.fk_layout)
+    if args.retry_clearance is not None:
+        cfg = dataclasses.replace(cfg, retry_clearance=args.retry_clearance)
+        cfg_label += f"; retry_clearance={args.retry_clearance:g} m"
     if args.lm_impl is not None:
         cfg = dataclasses.replace(cfg, ik=dataclasses.replace(cfg.ik, lm_impl=args.lm_impl))
         cfg_label += f"; IK lm_impl={args.lm_impl!r}"

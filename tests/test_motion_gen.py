@@ -251,12 +251,18 @@ def test_plan_timed_matches_plan(franka, table, graph_plan):
 
 def test_fk_layout_choice_reaches_the_program(franka, monkeypatch):
     """PlanConfig.fk_layout: "auto" is the FK kernel for small batches on a GPU and the backend's
-    default otherwise; the choice is in force while plan's program is traced."""
+    default otherwise; the choice is in force while plan's program is traced. (And the checks of
+    PlanConfig.retry_clearance, which applies from the second attempt on.)"""
     from jaxmotion.planning import motion_gen as mg
     from jaxmotion.robot.kinematics import fk_layout
 
     with pytest.raises(ValueError, match="fk_layout"):
         jm.PlanConfig(fk_layout="sparse")
+    with pytest.raises(ValueError, match="retry_clearance"):
+        jm.PlanConfig(retry_clearance=-0.01)
+    on = jm.PlanConfig(retry_clearance=0.02)  # the first attempt keeps the plain cost
+    assert [float(mg._retry_clearance(jnp.int32(i), on)) for i in range(3)] == pytest.approx([0.0, 0.02, 0.02])
+    assert mg._retry_clearance(jnp.int32(2), jm.PlanConfig()) == 0.0
     assert mg.plan_fk_layout("auto", 1) == "dense"  # this CPU
     assert mg.plan_fk_layout("linkwise", 1) == "linkwise"
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")

@@ -223,12 +223,13 @@ def post_problem(tmp_path_factory):
     lbfgs = jm.LBFGSConfig(max_iterations=30, fixed_iterations=True, history=6, gradient_tol=1e-9,
                            cost_delta_tol=0.0, line_search_scales=(0.01, 0.1, 0.3, 0.6, 1.0), step_clamp=0.2)
 
-    def run(**kw):
+    def run(clearance=0.0, **kw):
         # 4 s of output: the swing takes 2.8-3.3 s (the interpolant's acceleration bound bends it)
         cfg = jm.TrajOptConfig(horizon=10, sweep_steps=1, lbfgs=lbfgs, stages=1, max_output_steps=160, **kw)
-        fn = jax.jit(lambda w, s, g: optimize_trajectory(robot, w, s, linear_seed(s, g, cfg.horizon)[None],
-                                                         jnp.zeros((1, 1, 7)), g, jax.random.PRNGKey(0), cfg, True))
-        return cfg, fn(world, start, goal)
+        fn = jax.jit(lambda w, s, g, c: optimize_trajectory(robot, w, s, linear_seed(s, g, cfg.horizon)[None],
+                                                            jnp.zeros((1, 1, 7)), g, jax.random.PRNGKey(0), cfg, True,
+                                                            c))
+        return cfg, fn(world, start, goal, jnp.float32(clearance))
 
     return robot, world, run
 
@@ -296,6 +297,32 @@ def test_trajopt_cost_sees_the_interpolated_trajectory(post_problem):
     assert float(np.asarray(new.coarse)[:, 1].min()) < 0.19  # drawn in past the post
     free, within = jax.jit(lambda x, dt, w: interpolated_feasible(x, dt, robot, w, cfg))(new.coarse, new.dt, world)
     assert bool(free) and bool(within)
+
+
+def test_clearance_grows_the_spheres_of_the_world_term(post_problem):
+    """`clearance` (motion generation's `retry_clearance`) is the world term of a robot whose spheres
+    are that much larger, on the interpolated samples and on the swept waypoints alike, gradient
+    included; near the post it raises the cost. (The slider arm has one sphere, no self-collision
+    pairs, so the whole cost must agree.) The optimised swing stays feasible under the unchanged
+    sphere model."""
+    import jaxmotion as jm
+    from jaxmotion.planning.trajopt import linear_seed, trajectory_cost
+
+    robot, world, run = post_problem
+    start, goal = jnp.array([-1.2, 0.2]), jnp.array([1.2, 0.2])
+    c = 0.03
+    grown = robot.replace(sphere_radii=robot.sphere_radii + c)
+    x = hold_ends(linear_seed(start, goal, 10))
+    for m in (0, 3):
+        cfg = jm.TrajOptConfig(horizon=10, sweep_steps=1, interp_steps=m)
+        f = jax.jit(jax.value_and_grad(lambda x, r, k: trajectory_cost(x, 0.3, r, world, start, jnp.zeros((1, 1, 7)),
+                                                                       goal, cfg, True, clearance=k)))
+        (v, g), (v_ref, g_ref), (v0, _) = f(x, robot, c), f(x, grown, 0.0), f(x, robot, 0.0)
+        np.testing.assert_allclose(v, v_ref, rtol=1e-5)
+        np.testing.assert_allclose(g, g_ref, rtol=1e-4, atol=1e-3)
+        assert float(v) > float(v0)  # the straight swing passes the post within reach of the grown spheres
+    _, far = run(clearance=c)
+    assert bool(far.success) and bool(far.collision_free)
 
 
 def test_final_choice_falls_back_to_the_previous_stage(post_problem):

@@ -104,10 +104,17 @@ class PlanConfig:
     # the FK layout of every FK call in the program (`robot.kinematics`): "auto" is `plan_fk_layout`'s
     # choice by backend and batch size; or one of LAYOUTS. JAXMOTION_FK_LAYOUT overrides it
     fk_layout: str = "auto"
+    # from the second attempt on, the trajectory's world-collision cost keeps this much more clearance
+    # (m; every sphere grown by it in that term only, the feasibility and mesh checks unchanged): a
+    # retry after a MESH_COLLISION, where the spheres under-cover a mesh (panda_link5), then stays
+    # farther from the obstacle. 0: retries only draw new seeds
+    retry_clearance: float = 0.0
 
     def __post_init__(self):
         if self.fk_layout != "auto" and self.fk_layout not in LAYOUTS:
             raise ValueError(f"fk_layout must be 'auto' or one of {LAYOUTS}, got {self.fk_layout!r}")
+        if not self.retry_clearance >= 0:
+            raise ValueError(f"retry_clearance must be >= 0 (m), got {self.retry_clearance!r}")
 
 
 # `plan_fk_layout("auto", B)`: one Pallas kernel per FK call on a GPU for B <= this many problems. On an
@@ -266,10 +273,16 @@ def _attempt(robot, world, start, goal_pose, goal_q, key, attempt, cfg: PlanConf
     k_ik, k_traj, k_graph = _attempt_keys(key)
     targets, target_ok, ik_ok = _ik_targets(robot, world, start, goal_pose, goal_q, k_ik, cfg, joint_goal)
     seeds, graph_ok = _seeds(robot, world, start, targets, target_ok, attempt, k_graph, cfg)
-    res = optimize_trajectory(robot, world, start, seeds, goal_pose, targets[0], k_traj, cfg.trajopt, joint_goal)
+    res = optimize_trajectory(robot, world, start, seeds, goal_pose, targets[0], k_traj, cfg.trajopt, joint_goal,
+                              _retry_clearance(attempt, cfg))
     res, mesh_hit = _mesh_check(robot, world, meshes, res, cfg)
     source = jnp.asarray(_seed_layout(cfg), jnp.int32)[res.seed_index]
     return res, ik_ok, targets[0], source, graph_ok, mesh_hit
+
+
+def _retry_clearance(attempt, cfg: PlanConfig):
+    """Attempt `attempt`'s extra world clearance in trajopt's cost (`PlanConfig.retry_clearance`)."""
+    return jnp.where(attempt >= 1, cfg.retry_clearance, 0.0) if cfg.retry_clearance else 0.0
 
 
 def _attempt_zeros(dof: int, cfg: PlanConfig, dtype):
@@ -541,8 +554,8 @@ def _plan_staged(robot, world, start, goal_pose, goal_q, key, cfg: PlanConfig, j
             for s in range(tc.stages):
                 prev, prev_dt, last_dt = last, last_dt, dts
                 (traj, dts, last), dt = _timed(_t_stage, robot, world, start_c, traj, dts, goal_pose, targets[0],
-                                               k_traj, jnp.int32(s), cfg=tc, joint_goal=joint_goal,
-                                               layout=lay)
+                                               k_traj, jnp.int32(s), clearance=_retry_clearance(attempt, cfg), cfg=tc,
+                                               joint_goal=joint_goal, layout=lay)
                 add(f"trajopt_stage{s + 1}", dt)
             res, dt = _timed(_t_finish, robot, world, last, last_dt, prev, prev_dt, goal_pose, targets[0], cfg=tc,
                              joint_goal=joint_goal, layout=lay)

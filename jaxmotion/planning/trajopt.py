@@ -166,8 +166,11 @@ def _assemble(x, start, goal_q, joint_goal: bool):
 
 
 def trajectory_cost(x, dt, robot: Robot, world: Optional[World], start, goal_pose, goal_q,
-                    cfg: TrajOptConfig, joint_goal: bool, interp_bounds=1.0, end_jerk_bounds=1.0):
+                    cfg: TrajOptConfig, joint_goal: bool, interp_bounds=1.0, end_jerk_bounds=1.0, clearance=0.0):
     """Cost of one seed x (T, dof) at timestep dt.
+
+    `clearance` (m, may be traced): every sphere grown by it in the world-collision term only (motion
+    generation's retries, `PlanConfig.retry_clearance`).
 
     With `cfg.interp_steps = m > 0` the world-collision and position-limit terms also see the
     interpolated trajectory that `finish_trajectories` returns (`sample_segments`: m samples per
@@ -217,14 +220,16 @@ def trajectory_cost(x, dt, robot: Robot, world: Optional[World], start, goal_pos
                                                          robot.self_collision_buffer, cfg.collision_impl))
     if world is not None:
         if qs is None:
+            grown = jnp.concatenate([spheres[..., :3], jnp.where(spheres[..., 3:] > 0, spheres[..., 3:] + clearance,
+                                                                 spheres[..., 3:])], axis=-1)
             cost += cfg.world_collision_weight * jnp.sum(swept_cost(
-                world, spheres, dt, cfg.activation_distance, cfg.sweep_steps, True, cfg.collision_impl))
+                world, grown, dt, cfg.activation_distance, cfg.sweep_steps, True, cfg.collision_impl))
         else:
-            cost += cfg.world_collision_weight * interpolated_world_cost(samples, dt, world, cfg)
+            cost += cfg.world_collision_weight * interpolated_world_cost(samples, dt, world, cfg, clearance)
     return cost
 
 
-def interpolated_world_cost(samples, dt, world: World, cfg: TrajOptConfig):
+def interpolated_world_cost(samples, dt, world: World, cfg: TrajOptConfig, clearance=0.0):
     """World-collision cost of sphere samples (n, S, 4) of the interpolated trajectory, taken
     `cfg.interp_steps` = m per segment at a waypoint spacing dt (`sample_segments` + kinematics).
 
@@ -234,13 +239,13 @@ def interpolated_world_cost(samples, dt, world: World, cfg: TrajOptConfig):
     clearance a between-sample test on the output grid demands (clearances at both ends adding up
     to 1.05 x the travel), with some to spare for the final retime; `interpolated_feasible` samples
     finer (`check_steps`) and needs less. Summed and divided by m, so the term weighs like one
-    discrete cost per waypoint."""
+    discrete cost per waypoint. `clearance`: grown by that much more (`trajectory_cost`)."""
     m = cfg.interp_steps
     c, r = samples[..., :3], samples[..., 3]
     step = jnp.sqrt(jnp.sum((c[1:] - c[:-1]) ** 2, axis=-1) + 1e-12)  # (n-1, S), per dt / m
     step = jnp.maximum(jnp.pad(step, ((1, 0), (0, 0))), jnp.pad(step, ((0, 1), (0, 0))))
     margin = jax.lax.stop_gradient(cfg.interp_margin * step * (cfg.output_dt * m / dt))
-    inflated = jnp.concatenate([c, jnp.where(r > 0, r + margin, r)[..., None]], axis=-1)
+    inflated = jnp.concatenate([c, jnp.where(r > 0, r + margin + clearance, r)[..., None]], axis=-1)
     return jnp.sum(world_cost(world, inflated, cfg.activation_distance, cfg.collision_impl)) / m
 
 
@@ -289,7 +294,7 @@ def interpolated_feasible(traj, dt, robot: Robot, world: Optional[World], cfg: T
 
 
 def _optimize_seeds(seeds, dts, robot, world, start, goal_pose, goal_q, cfg, joint_goal, lbfgs_cfg, key,
-                    interp_bounds=1.0, end_jerk_bounds=1.0):
+                    interp_bounds=1.0, end_jerk_bounds=1.0, clearance=0.0):
     def one(x0, dt, k):
         gq, jg = goal_q, joint_goal
         if cfg.hold_pose_goal_end and not joint_goal:
@@ -297,7 +302,7 @@ def _optimize_seeds(seeds, dts, robot, world, start, goal_pose, goal_q, cfg, joi
             # letting the collision term push it off a goal that sits within the activation distance
             gq, jg = x0[-1], True
         fun = lambda x: trajectory_cost(x, dt, robot, world, start, goal_pose, gq, cfg, jg, interp_bounds,  # noqa
-                                        end_jerk_bounds)
+                                        end_jerk_bounds, clearance)
         if cfg.particle is not None and cfg.particle.iterations > 0:
             x0 = particle_minimize(fun, x0, k, config=cfg.particle, lower=robot.lower, upper=robot.upper).x
         res = lbfgs_minimize(fun, x0, config=lbfgs_cfg, lower=robot.lower, upper=robot.upper)
@@ -321,14 +326,14 @@ def prepare_seeds(seeds, timing: str = "trapezoid"):
 
 
 def trajopt_stage(robot: Robot, world: Optional[World], start, traj, dt, goal_pose, goal_q, key, i,
-                  cfg: TrajOptConfig, joint_goal: bool):
-    """Stage i: optimise all seeds (N, T, dof) at their dts (N,), then retime each to its limits on its
-    interpolant, times `cfg.finetune_dt_scale`. Returns (the next stage's trajectories: the optimised
+                  cfg: TrajOptConfig, joint_goal: bool, clearance=0.0):
+    """Stage i: optimise all seeds (N, T, dof) at their dts (N,) (world term grown by `clearance`,
+    `trajectory_cost`), then retime each to its limits on its interpolant, times `cfg.finetune_dt_scale`. Returns (the next stage's trajectories: the optimised
     ones, re-spaced before a next stage, new dts, the optimised trajectories as they are)."""
     vmax, amax, jmax = robot.velocity_limit, robot.acceleration_limit, robot.jerk_limit
     interp_bounds = jnp.where(i >= cfg.interp_bounds_from_stage, 1.0, 0.0)
     traj = optimised = _optimize_seeds(traj, dt, robot, world, start, goal_pose, goal_q, cfg, joint_goal, cfg.lbfgs,
-                                       jax.random.fold_in(key, i), interp_bounds, jnp.where(i >= 1, 1.0, 0.0))
+                                       jax.random.fold_in(key, i), interp_bounds, jnp.where(i >= 1, 1.0, 0.0), clearance)
     if cfg.respace_timing != "none" and cfg.stages > 1:
         spaced = jax.vmap(lambda x: respace(x, 1.0 / vmax, timing=cfg.respace_timing))(traj)
         traj = jnp.where(i < cfg.stages - 1, spaced, traj)
@@ -383,13 +388,14 @@ def finish_trajectories(robot: Robot, world: Optional[World], traj2, dt1, goal_p
 
 
 def optimize_trajectory(robot: Robot, world: Optional[World], start, seeds, goal_pose, goal_q, key,
-                        cfg: TrajOptConfig, joint_goal: bool) -> TrajOptResult:
+                        cfg: TrajOptConfig, joint_goal: bool, clearance=0.0) -> TrajOptResult:
     """Optimise all seeds (N, T, dof) for one problem, with dt re-optimisation; pick the best.
 
     goal_pose: (G, n_tools, 7) goal set (G = 1 for one pose; ignored for a joint goal); goal_q: (dof,)
     (ignored for a pose goal).
     Seeds are resampled onto the held layout (`prepare_seeds`); their ends are replaced by the start
-    and (joint goals) the goal.
+    and (joint goals) the goal. `clearance` (m): extra world clearance of the cost (`trajectory_cost`);
+    the final feasibility check is the unchanged sphere model's.
     """
     check_horizon(cfg)
     N = seeds.shape[0]
@@ -401,7 +407,7 @@ def optimize_trajectory(robot: Robot, world: Optional[World], start, seeds, goal
     def stage(i, carry):
         traj, dt, last, last_dt, _, _ = carry
         nxt, new_dt, optimised = trajopt_stage(robot, world, start, traj, dt, goal_pose, goal_q, key, i, cfg,
-                                               joint_goal)
+                                               joint_goal, clearance)
         return nxt, new_dt, optimised, dt, last, last_dt
 
     _, _, last, last_dt, prev, prev_dt = jax.lax.fori_loop(0, cfg.stages, stage, (seeds, dt0) * 3)
