@@ -620,11 +620,11 @@ def main(argv=None) -> int:
     if args.lm_impl is not None:
         cfg = dataclasses.replace(cfg, ik=dataclasses.replace(cfg.ik, lm_impl=args.lm_impl))
         cfg_label += f"; IK lm_impl={args.lm_impl!r}"
-    from jaxmotion.planning.motion_gen import plan_fk_layout
+    from jaxmotion.robot.kinematics import layout_for_batch
     env_layout = os.environ.get("JAXMOTION_FK_LAYOUT")
     cfg_label += (f"; FK layout {env_layout!r} (JAXMOTION_FK_LAYOUT)" if env_layout else
-                  f"; FK layout (fk_layout={cfg.fk_layout!r}) {plan_fk_layout(cfg.fk_layout, 1)!r} one problem per call, "
-                  f"{plan_fk_layout(cfg.fk_layout, 700)!r} batched")
+                  f"; FK layout (fk_layout={cfg.fk_layout!r}) {layout_for_batch(cfg.fk_layout, 1)!r} one problem per "
+                  f"call, {layout_for_batch(cfg.fk_layout, 700)!r} batched")
     limit = 1 if args.quick and args.limit is None else args.limit
     if args.problems is not None:
         limit = None

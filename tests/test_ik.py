@@ -180,3 +180,18 @@ def test_traced_and_host_argument_paths_agree(franka):
     out = jax.jit(lambda g: jm.solve_ik(franka, g, config=tiny, key=key))(jnp.asarray(bad))
     assert int(out.status[1, 2]) == st.INVALID_GOAL and not bool(out.success[1, 2])
     assert np.all(np.isfinite(np.asarray(out.q)))
+
+
+def test_fk_layout_of_the_ik_program(franka, monkeypatch):
+    """IKConfig.fk_layout is the layout of solve_ik's whole program ("auto": the backend's default
+    here, the FK kernel for a few goals on a GPU); JAXMOTION_FK_LAYOUT still overrides it."""
+    goal = jm.forward_kinematics(franka, franka.retract).tool_poses[0]
+
+    def traced(cfg):  # linkwise puts an optimization barrier after every link; dense has none
+        return str(jax.make_jaxpr(lambda g: jm.solve_ik(franka, g, None, cfg).q)(goal))
+
+    small = dict(num_seeds=4, lm_iterations=2, refine_iterations=0)
+    assert "optimization_barrier" not in traced(jm.IKConfig(**small))
+    assert "optimization_barrier" in traced(jm.IKConfig(fk_layout="linkwise", **small))
+    monkeypatch.setenv("JAXMOTION_FK_LAYOUT", "dense")  # read at trace time: another config, a new trace
+    assert "optimization_barrier" not in traced(jm.IKConfig(fk_layout="linkwise", **dict(small, num_seeds=5)))

@@ -254,20 +254,22 @@ def test_fk_layout_choice_reaches_the_program(franka, monkeypatch):
     default otherwise; the choice is in force while plan's program is traced. (And the checks of
     PlanConfig.retry_clearance, which applies from the second attempt on.)"""
     from jaxmotion.planning import motion_gen as mg
-    from jaxmotion.robot.kinematics import fk_layout
+    from jaxmotion.robot.kinematics import KERNEL_FK_MAX_BATCH, fk_layout, layout_for_batch
 
     with pytest.raises(ValueError, match="fk_layout"):
         jm.PlanConfig(fk_layout="sparse")
+    with pytest.raises(ValueError, match="fk_layout"):
+        jm.IKConfig(fk_layout="sparse")
     with pytest.raises(ValueError, match="retry_clearance"):
         jm.PlanConfig(retry_clearance=-0.01)
     on = jm.PlanConfig(retry_clearance=0.02)  # the first attempt keeps the plain cost
     assert [float(mg._retry_clearance(jnp.int32(i), on)) for i in range(3)] == pytest.approx([0.0, 0.02, 0.02])
     assert mg._retry_clearance(jnp.int32(2), jm.PlanConfig()) == 0.0
-    assert mg.plan_fk_layout("auto", 1) == "dense"  # this CPU
-    assert mg.plan_fk_layout("linkwise", 1) == "linkwise"
+    assert layout_for_batch("auto", 1) == "dense"  # this CPU
+    assert layout_for_batch("linkwise", 1) == "linkwise"
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
-    assert mg.plan_fk_layout("auto", 1) == "kernel"
-    assert mg.plan_fk_layout("auto", mg.KERNEL_FK_MAX_BATCH + 1) == "linkwise"
+    assert layout_for_batch("auto", 1) == "kernel"
+    assert layout_for_batch("auto", KERNEL_FK_MAX_BATCH + 1) == "linkwise"
     monkeypatch.undo()
     seen = []
 

@@ -31,7 +31,8 @@ from jaxmotion.costs.pose import bound_cost, cspace_distance, pose_cost_rt, pose
 from jaxmotion.geometry.rotation import quat_normalize, quat_to_matrix
 from jaxmotion.optim import LBFGSConfig, ParticleConfig, lbfgs_minimize, particle_minimize
 from jaxmotion.planning.sampling import sample_configurations
-from jaxmotion.robot.kinematics import fk_layout, frames_and_spheres_xla, tool_frames_and_spheres
+from jaxmotion.robot.kinematics import (check_config_layout, fk_layout, fk_layout_scope, frames_and_spheres_xla,
+                                        layout_for_batch, tool_frames_and_spheres)
 from jaxmotion.robot.model import Robot
 from jaxmotion.world.world import World
 
@@ -100,8 +101,13 @@ class IKConfig:
     # "kernel" or "reference". On an H100 without a world, 60 steps: batch 1 in 6.0 ms against
     # 12.7 ms, batch 1000 in 6.1 ms against 31.3 ms, 100% either way (bench/results/ik_lm.md)
     lm_impl: str = "auto"
+    # the FK layout of solve_ik's program ("auto": `kinematics.layout_for_batch` by backend and batch
+    # size, the Pallas FK kernel for a few goals on a GPU; or one of LAYOUTS). Inside `plan` its
+    # PlanConfig.fk_layout decides instead
+    fk_layout: str = "auto"
 
     def __post_init__(self):
+        check_config_layout(self.fk_layout, "IKConfig")
         check_impl(self.collision_impl)
         check_impl(self.lm_impl)
         if self.lm_iterations < 0 or not self.lm_step_clamp > 0:
@@ -294,8 +300,9 @@ def _solve_one(robot: Robot, world: Optional[World], goals, key, seed_q, retract
 
 
 def _solve_batch(robot, world, goals, keys, seed_q, retract, valid_goal, cfg: IKConfig) -> IKResult:
-    q_all, ok, pe, re, g, status, best = jax.vmap(
-        lambda gl, k, s, r: _solve_one(robot, world, gl, k, s, r, cfg))(goals, keys, seed_q, retract)
+    with fk_layout_scope(layout_for_batch(cfg.fk_layout, goals.shape[0])):  # B is static: part of the jit key
+        q_all, ok, pe, re, g, status, best = jax.vmap(
+            lambda gl, k, s, r: _solve_one(robot, world, gl, k, s, r, cfg))(goals, keys, seed_q, retract)
     take = lambda a: jnp.take_along_axis(a, best[:, None], axis=1)[:, 0]  # noqa: E731
     q = jnp.take_along_axis(q_all, best[:, None, None], axis=1)[:, 0]
     success = take(ok) & valid_goal

@@ -27,7 +27,7 @@ from jaxmotion.planning.graph_core import GraphPlannerConfig, plan_path_core
 from jaxmotion.planning.ik import IKConfig, _solve_one
 from jaxmotion.planning.trajopt import (TrajOptConfig, TrajOptResult, check_horizon, finish_stages,
                                        linear_seed, optimize_trajectory, prepare_seeds, trajopt_stage, via_seed)
-from jaxmotion.robot.kinematics import LAYOUTS, default_layout, fk_layout_scope, forward_kinematics
+from jaxmotion.robot.kinematics import check_config_layout, fk_layout_scope, forward_kinematics, layout_for_batch
 from jaxmotion.robot.meshes import CollisionMeshes
 from jaxmotion.robot.model import Robot
 from jaxmotion.world.world import World, stack_worlds
@@ -101,8 +101,9 @@ class PlanConfig:
     # jit). Host-side only, so left out of the hash: changing them reuses the compiled programs
     retry_fraction: float = dataclasses.field(default=0.25, compare=False)
     retry_min_batch: int = dataclasses.field(default=32, compare=False)
-    # the FK layout of every FK call in the program (`robot.kinematics`): "auto" is `plan_fk_layout`'s
-    # choice by backend and batch size; or one of LAYOUTS. JAXMOTION_FK_LAYOUT overrides it
+    # the FK layout of every FK call in the program (`robot.kinematics`): "auto" is `layout_for_batch`'s
+    # choice by backend and problems per call (the Pallas kernel for a few on a GPU); or one of LAYOUTS.
+    # JAXMOTION_FK_LAYOUT overrides it
     fk_layout: str = "auto"
     # from the second attempt on, the trajectory's world-collision cost keeps this much more clearance
     # (m; every sphere grown by it in that term only, the feasibility and mesh checks unchanged): a
@@ -111,29 +112,9 @@ class PlanConfig:
     retry_clearance: float = 0.0
 
     def __post_init__(self):
-        if self.fk_layout != "auto" and self.fk_layout not in LAYOUTS:
-            raise ValueError(f"fk_layout must be 'auto' or one of {LAYOUTS}, got {self.fk_layout!r}")
+        check_config_layout(self.fk_layout, "PlanConfig")
         if not self.retry_clearance >= 0:
             raise ValueError(f"retry_clearance must be >= 0 (m), got {self.retry_clearance!r}")
-
-
-# `plan_fk_layout("auto", B)`: one Pallas kernel per FK call on a GPU for B <= this many problems. On an
-# H200, one MotionBenchMaker problem per call (56 problems, mesh check on, with the LM kernel) took
-# 63.3 ms median against 91.3 ms with the linkwise layout in the same run, from 19.0k kernel launches
-# against 39.4k, and compiled in 86 s against 245 s (bench/results/motion_gen_latency_fkkernel.md,
-# motion_gen_latency_baseline8.md, motion_gen_latency_pose_mesh.md). Larger batches keep linkwise, the
-# layout the batched runs were measured with (the kernel was 2.2x slower in batch-1000 IK,
-# bench/results/ik_kernel.md); the crossover is not measured.
-KERNEL_FK_MAX_BATCH = 8
-
-
-def plan_fk_layout(choice: str, batch: int) -> str:
-    """The FK layout plan uses for `PlanConfig.fk_layout = choice` at `batch` problems per call."""
-    if choice != "auto":
-        return choice
-    if jax.default_backend() == "cpu":
-        return default_layout()
-    return "kernel" if batch <= KERNEL_FK_MAX_BATCH else default_layout()
 
 
 @pytree_dataclass
@@ -338,7 +319,7 @@ def _plan_one(robot: Robot, world: Optional[World], start, goal_pose, goal_q, ke
 def _plan_batch(robot, worlds, starts, goal_poses, goal_qs, keys, cfg: PlanConfig, joint_goal: bool,
                 batched_world: bool, attempts=None, meshes=None):
     fn = lambda w, s, gp, gq, k: _plan_one(robot, w, s, gp, gq, k, cfg, joint_goal, attempts, meshes)  # noqa: E731
-    with fk_layout_scope(plan_fk_layout(cfg.fk_layout, starts.shape[0])):  # B is static: part of the jit key
+    with fk_layout_scope(layout_for_batch(cfg.fk_layout, starts.shape[0])):  # B is static: part of the jit key
         return jax.vmap(fn, in_axes=(0 if batched_world else None, 0, 0, 0, 0))(worlds, starts, goal_poses, goal_qs,
                                                                                 keys)
 
@@ -530,7 +511,7 @@ def _plan_staged(robot, world, start, goal_pose, goal_q, key, cfg: PlanConfig, j
     def add(name, dt):
         times[name] = times.get(name, 0.0) + dt
 
-    lay = plan_fk_layout(cfg.fk_layout, 1)
+    lay = layout_for_batch(cfg.fk_layout, 1)
     (start_code, start_c, goal_ok, goal_pose, goal_q), dt = _timed(
         _t_prepare, robot, world, start, goal_pose, goal_q, cfg=cfg, joint_goal=joint_goal, meshes=meshes, layout=lay)
     add("start_validation", dt)

@@ -89,6 +89,32 @@ def fk_layout_scope(layout: str | None):
         _SCOPED.reset(token)
 
 
+# `layout_for_batch("auto", B)`: one Pallas kernel per FK call on a GPU for programs of B <= this many
+# problems (motion generation's `plan`, `solve_ik`). On an H200, one MotionBenchMaker problem per plan
+# call (56 problems, mesh check on, with the LM kernel) took 63.3 ms median against 91.3 ms with the
+# linkwise layout in the same run, from 19.0k kernel launches against 39.4k (its IK L-BFGS iterations
+# 55 launches each against 142, its trajopt iterations 81 against 146), and compiled in 86 s against
+# 245 s (bench/results/motion_gen_latency_fkkernel*.md, motion_gen_latency_baseline8*.md). Larger
+# batches keep the XLA layout they were measured with (the kernel was 2.2x slower in batch-1000 IK,
+# bench/results/ik_kernel.md); the crossover is not measured.
+KERNEL_FK_MAX_BATCH = 8
+
+
+def layout_for_batch(choice: str, batch: int) -> str:
+    """The layout of a program solving `batch` problems for a config's `fk_layout = choice` ("auto"
+    or one of LAYOUTS); its FK calls see it through `fk_layout_scope`."""
+    if choice != "auto":
+        return check_layout(choice)
+    if jax.default_backend() == "cpu":
+        return default_layout()
+    return "kernel" if batch <= KERNEL_FK_MAX_BATCH else default_layout()
+
+
+def check_config_layout(choice: str, owner: str) -> None:
+    if choice != "auto" and choice not in LAYOUTS:
+        raise ValueError(f"{owner}.fk_layout must be 'auto' or one of {LAYOUTS}, got {choice!r}")
+
+
 def fk_layout() -> str:
     env = os.environ.get("JAXMOTION_FK_LAYOUT")
     if env:
