@@ -108,7 +108,9 @@ class PlanConfig:
     # from the second attempt on, the trajectory's world-collision cost keeps this much more clearance
     # (m; every sphere grown by it in that term only, the feasibility and mesh checks unchanged): a
     # retry after a MESH_COLLISION, where the spheres under-cover a mesh (panda_link5), then stays
-    # farther from the obstacle. 0: retries only draw new seeds
+    # farther from the obstacle. 0 (off): at 0.02 on 20 hard MotionBenchMaker problems (CPU) one mesh
+    # failure was solved and one other problem lost, with longer motions (bench/results/
+    # motion_gen_cpu_retry_clear2.md); retries then only draw new seeds
     retry_clearance: float = 0.0
 
     def __post_init__(self):
