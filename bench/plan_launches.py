@@ -16,7 +16,9 @@ counts are of the program's thunks either way.
     python -m bench.plan_launches --problems 7            # the first problem of each scene
     XLA_FLAGS=... python -m bench.plan_launches --name plan_launches_cmdbuf
 
-Writes bench/results/plan_launches.md (or --name).
+Writes bench/results/plan_launches.md (or --name). On an H100 (2026-12-21) the stage programs of the
+default config did not finish compiling within 215 s; `python -m bench.motion_gen --launches` counts
+the one plan program that run compiles anyway (bench/results/*_launches_pose.md).
 """
 
 from __future__ import annotations

@@ -328,8 +328,9 @@ def prepare_seeds(seeds, timing: str = "trapezoid"):
 def trajopt_stage(robot: Robot, world: Optional[World], start, traj, dt, goal_pose, goal_q, key, i,
                   cfg: TrajOptConfig, joint_goal: bool, clearance=0.0):
     """Stage i: optimise all seeds (N, T, dof) at their dts (N,) (world term grown by `clearance`,
-    `trajectory_cost`), then retime each to its limits on its interpolant, times `cfg.finetune_dt_scale`. Returns (the next stage's trajectories: the optimised
-    ones, re-spaced before a next stage, new dts, the optimised trajectories as they are)."""
+    `trajectory_cost`), then retime each to its limits on its interpolant, times
+    `cfg.finetune_dt_scale`. Returns (the next stage's trajectories: the optimised ones, re-spaced
+    before a next stage, new dts, the optimised trajectories as they are)."""
     vmax, amax, jmax = robot.velocity_limit, robot.acceleration_limit, robot.jerk_limit
     interp_bounds = jnp.where(i >= cfg.interp_bounds_from_stage, 1.0, 0.0)
     traj = optimised = _optimize_seeds(traj, dt, robot, world, start, goal_pose, goal_q, cfg, joint_goal, cfg.lbfgs,

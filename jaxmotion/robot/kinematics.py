@@ -27,10 +27,11 @@ The chain is unrolled over links at trace time. Four layouts of the same maths:
   layout's VJP. Reverse-mode AD only (a custom_vjp: no jvp / jacfwd). On the CPU it runs in Pallas
   interpret mode (slow, for tests). On an H100: 1M configurations' tool frames + spheres in 1.15
   ms against linkwise's 2.55 ms, batch-1 IK 10.9 ms against 14.3 ms, but batch-1000 IK 187 ms
-  against 85 ms (bench/results/fk_kernel_check.md, ik_kernel.md), so not a default.
+  against 85 ms (bench/results/fk_kernel_check.md, ik_kernel.md), so the default only inside plan /
+  solve_ik programs of a few problems on a GPU (`layout_for_batch`).
 
 `JAXMOTION_FK_LAYOUT=elementwise|dense|linkwise|kernel` overrides every choice (experiments); inside
-`fk_layout_scope(layout)` (at trace time: motion generation's `PlanConfig.fk_layout`) that layout
+`fk_layout_scope(layout)` (at trace time: `PlanConfig.fk_layout`, `IKConfig.fk_layout`) that layout
 replaces the backend's default.
 """
 
