@@ -95,7 +95,8 @@ def fk_layout_scope(layout: str | None):
 # call (56 problems, mesh check on, with the LM kernel) took 63.3 ms median against 91.3 ms with the
 # linkwise layout in the same run, from 19.0k kernel launches against 39.4k (its IK L-BFGS iterations
 # 55 launches each against 142, its trajopt iterations 81 against 146), and compiled in 86 s against
-# 245 s (bench/results/motion_gen_latency_fkkernel*.md, motion_gen_latency_baseline8*.md). Larger
+# 245 s (bench/results/motion_gen_latency_fkkernel*.md, motion_gen_latency_baseline8*.md; the 245 s
+# compile is the same program's in motion_gen_latency_pose_mesh.md, same card and commit). Larger
 # batches keep the XLA layout they were measured with (the kernel was 2.2x slower in batch-1000 IK,
 # bench/results/ik_kernel.md); the crossover is not measured.
 KERNEL_FK_MAX_BATCH = 8
