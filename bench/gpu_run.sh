@@ -18,10 +18,10 @@ GPU_XLA_FLAGS="${GPU_XLA_FLAGS---xla_gpu_autotune_level=0 --xla_gpu_enable_trito
 if [ -n "$GPU_XLA_FLAGS" ] && XLA_FLAGS="${XLA_FLAGS:-} $GPU_XLA_FLAGS" python -c "import jax, jax.numpy as jnp; (jnp.ones((64, 3, 3)) @ jnp.ones((3, 3))).block_until_ready()" >> "$OUT/log.txt" 2>&1; then
   export XLA_FLAGS="${XLA_FLAGS:-} $GPU_XLA_FLAGS"
 fi
-# XLA:GPU compiles each program's kernels as one LLVM module by default; split over the host's threads
-# (NVIDIA's JAX-Toolbox recommends it; bench.loop_latency --preset compile measures it). Checked alone,
-# so an image that does not know the flag keeps the flags above
-GPU_COMPILE_FLAGS="${GPU_COMPILE_FLAGS---xla_gpu_enable_llvm_module_compilation_parallelism=true}"
+# Extra compile flags, checked alone so an image that does not know one keeps the flags above. None by
+# default: the jax 0.11.2 image's XLA does not know --xla_gpu_enable_llvm_module_compilation_parallelism
+# (bench/results/loop_latency_compile.md)
+GPU_COMPILE_FLAGS="${GPU_COMPILE_FLAGS-}"
 if [ -n "$GPU_COMPILE_FLAGS" ] && XLA_FLAGS="${XLA_FLAGS:-} $GPU_COMPILE_FLAGS" python -c "import jax, jax.numpy as jnp; jnp.ones(3).sum().block_until_ready()" >> "$OUT/log.txt" 2>&1; then
   export XLA_FLAGS="${XLA_FLAGS:-} $GPU_COMPILE_FLAGS"
 fi
