@@ -138,6 +138,15 @@ def load_dataset(dataset: str, limit: int | None, cage_fix: bool, only: str | No
     return sel, allp
 
 
+def scenes_interleaved(problems) -> list:
+    """The problems round-robin over their scenes: the first of each scene, then the second, ..."""
+    by_scene: dict = {}
+    for p in problems:
+        by_scene.setdefault(p["scene"], []).append(p)
+    n = max((len(s) for s in by_scene.values()), default=0)
+    return [s[i] for i in range(n) for s in by_scene.values() if i < len(s)]
+
+
 def capacity_for(problems):
     from jaxmotion.world import WorldCapacity
     from jaxmotion.world.world import parse_obstacles

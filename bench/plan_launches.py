@@ -170,9 +170,8 @@ def capture(module, names):
 
         def __getattr__(self, attr):
             return getattr(self.fn, attr)
-    wrap = Wrapped
     for n, fn in originals.items():
-        setattr(module, n, wrap(n, fn))
+        setattr(module, n, Wrapped(n, fn))
     return seen, originals
 
 
@@ -200,17 +199,14 @@ def main(argv=None) -> int:
 
     import jaxmotion as jm
     from bench._common import device_name, write_table
-    from bench.motion_gen import capacity_for, load_dataset, plan_config
+    from bench.motion_gen import capacity_for, load_dataset, plan_config, scenes_interleaved
     from jaxmotion.planning import motion_gen as mg
 
     cfg, cfg_label = plan_config(args.config)
     robot = jm.load_robot("franka_panda")
     problems, allp = load_dataset("mbm", None, cage_fix=True)
     cap = capacity_for(allp)
-    by_scene: dict = {}
-    for q in problems:
-        by_scene.setdefault(q["scene"], []).append(q)
-    order = [s[i] for i in range(100) for s in by_scene.values() if i < len(s)][:args.problems]
+    order = scenes_interleaved(problems)[:args.problems]
     fk_hand = jax.jit(lambda q: jm.forward_kinematics(robot, q).tool_poses[..., 0, :])
     meshes = jm.load_collision_meshes(robot) if args.mesh_check else None
     seen, originals = capture(mg, [n for n, _ in STAGES])

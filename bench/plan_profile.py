@@ -35,7 +35,7 @@ def main(argv=None) -> int:
     import numpy as np
 
     from bench._common import LiveRows, device_name, time_fn, write_table
-    from bench.motion_gen import capacity_for, load_dataset, plan_config
+    from bench.motion_gen import capacity_for, load_dataset, plan_config, scenes_interleaved
     import dataclasses
 
     from jaxmotion.costs.backend import self_cost, world_cost
@@ -51,10 +51,7 @@ def main(argv=None) -> int:
     robot = jm.load_robot("franka_panda")
     problems, allp = load_dataset("mbm", None, cage_fix=True)
     cap = capacity_for(allp)
-    by_scene: dict = {}
-    for q in problems:
-        by_scene.setdefault(q["scene"], []).append(q)
-    order = [s[i] for i in range(100) for s in by_scene.values() if i < len(s)]  # scenes interleaved
+    order = scenes_interleaved(problems)
     fk_hand = jax.jit(lambda q: jm.forward_kinematics(robot, q).tool_poses[..., 0, :])
     n_seeds = len(mg._seed_layout(cfg))
     ls = len(tc.lbfgs.line_search_scales)
