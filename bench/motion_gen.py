@@ -560,7 +560,8 @@ def build_parser():
     ap.add_argument("--fk-layout", default=None, choices=["auto", "dense", "linkwise", "kernel"],
                     help="override PlanConfig.fk_layout (the FK layout inside plan)")
     ap.add_argument("--retry-clearance", type=float, default=None,
-                    help="override PlanConfig.retry_clearance (m of extra world clearance from the second attempt on)")
+                    help="override PlanConfig.retry_clearance (m of extra IK and trajectory world clearance for the "
+                         "links whose meshes touched in an earlier attempt; 0: off)")
     ap.add_argument("--lm-impl", default=None, choices=["reference", "auto", "kernel"],
                     help="override the config's IKConfig.lm_impl (the LM steps: jnp, or the kernel on a GPU)")
     ap.add_argument("--no-mesh-check", action="store_true",
@@ -652,7 +653,8 @@ def main(argv=None) -> int:
 
         meshes = load_collision_meshes(robot)
         cfg_label += (f"; mesh check on (collision meshes vs the world every {cfg.mesh_fine_dt * 1e3:g} ms, "
-                      f"margin {cfg.mesh_margin * 1e3:g} mm; a hit retries)")
+                      f"margin {cfg.mesh_margin * 1e3:g} mm; a hit retries, IK solutions that touch are rejected; "
+                      f"retry_clearance {cfg.retry_clearance * 1e3:g} mm for the links that touched)")
     else:
         cfg_label += "; mesh check off (spheres only)"
     cap = capacity_for(allp)

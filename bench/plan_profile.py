@@ -77,7 +77,7 @@ def main(argv=None) -> int:
         keys = jax.random.split(jax.random.PRNGKey(0), B)
 
         ik = jax.jit(jax.vmap(lambda w, s, g, q, k: mg._ik_targets(robot, w, s, g, q, k, cfg, False)))
-        targets, target_ok, _ = ik(worlds, starts, gp, gq, keys)
+        targets, target_ok = ik(worlds, starts, gp, gq, keys)[:2]
         seeds_fn = jax.jit(jax.vmap(lambda w, s, t, ok, k: to.prepare_seeds(
             mg._seeds(robot, w, s, t, ok, jnp.int32(0), k, cfg)[0], tc.seed_timing)))
         seeds = seeds_fn(worlds, starts, targets, target_ok, keys)

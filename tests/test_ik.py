@@ -130,6 +130,32 @@ def test_collision_free_ik_never_collides_and_goal_sets(franka, shelf, shelf_ik)
     assert np.all(np.asarray(res.status)[bad] != st.SUCCESS)
 
 
+def test_clearance_grows_the_spheres_of_the_world_cost(franka, shelf):
+    """IK's cost with `clearance` (motion generation's per-link retry clearance, () or per sphere) is the
+    world term of a robot whose spheres are that much larger, value and gradient; without
+    self-collision the whole cost agrees. Zero clearance is the plain cost."""
+    import dataclasses
+
+    from jaxmotion.planning.ik import _ik_cost
+
+    cfg = dataclasses.replace(CFG, self_collision_weight=0.0)
+    rng = np.random.default_rng(3)
+    q = rng.uniform(np.asarray(franka.lower), np.asarray(franka.upper), (256, 7)).astype(np.float32)
+    q = jnp.asarray(q[np.asarray(_IN_COLLISION(franka, shelf, jnp.asarray(q)))][:16])  # world terms active
+    assert q.shape[0] == 16
+    goals = _TOOLS(franka, q[::-1])[:, None]  # (16, G=1, n_tools, 7)
+    r = np.asarray(franka.sphere_radii)
+    c = np.where(np.arange(r.shape[0]) % 3 == 0, 0.03, 0.0).astype(np.float32)  # some spheres only
+    grown = franka.replace(sphere_radii=jnp.asarray(np.where(r > 0, r + c, r)))
+    f = jax.jit(jax.vmap(jax.value_and_grad(lambda x, g, rb, k: _ik_cost(x, rb, shelf, g, franka.retract, cfg, k)),
+                         in_axes=(0, 0, None, None)))
+    (v, g), (v_ref, g_ref) = f(q, goals, franka, jnp.asarray(c)), f(q, goals, grown, jnp.zeros_like(c))
+    np.testing.assert_allclose(v, v_ref, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(g, g_ref, rtol=1e-4, atol=1e-3)
+    v0 = jax.vmap(lambda x, gl: _ik_cost(x, franka, shelf, gl, franka.retract, cfg))(q, goals)
+    assert np.all(np.asarray(v) >= np.asarray(v0) - 1e-5) and np.any(np.asarray(v) > np.asarray(v0) + 1e-3)
+
+
 def test_deterministic_for_a_key(franka, shelf, shelf_ik):
     # the same compiled program as the goal-set problems (a 1000-problem rerun costs ~30 s on 2 cores)
     sets, _, res = shelf_ik

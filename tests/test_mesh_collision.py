@@ -115,6 +115,29 @@ def test_obstacle_inside_a_link_is_a_collision(franka, meshes):
         assert bool(CHECK(meshes, franka, w, q, 0.0)[0]) == expect
 
 
+def test_parts_hit_name_the_touching_link(franka, meshes):
+    """`per_part`: a small box at the centroid of one part's vertices (inside its convex hull, so a
+    hit by the containment test) reports that part as hit; the parts hit are a superset of it only
+    where neighbouring parts' meshes reach the same spot, and a box far from the robot hits none."""
+    from jaxmotion.costs.mesh_collision import _part_poses
+
+    q = jnp.asarray(franka.retract)[None]
+    Rp, tp = (np.asarray(a[0]) for a in _part_poses(franka, meshes, q))
+    each = jax.jit(lambda w: mesh_world_collision(meshes, franka, w, q, per_part=True))
+    cap = jm.WorldCapacity(cuboids=1)
+    box = lambda c: jm.World.from_obstacles({"cuboid": [{"name": "b", "dims": [0.005] * 3,  # noqa: E731
+                                                         "pose": list(map(float, c)) + [1.0, 0.0, 0.0, 0.0]}]}, cap)
+    alone = 0
+    for p in range(meshes.n_parts):
+        v = np.asarray(meshes.triangles[p][np.asarray(meshes.triangle_mask[p])]).reshape(-1, 3).mean(0)
+        hits, parts = (np.asarray(a) for a in each(box(Rp[p] @ v + tp[p])))
+        assert hits[0] and parts[p], meshes.part_names[p]
+        alone += int(parts.sum() == 1)
+    assert alone >= meshes.n_parts // 2  # most centroids lie in one part only
+    hits, parts = (np.asarray(a) for a in each(box([2.0, 2.0, 2.0])))
+    assert not hits[0] and not parts.any()
+
+
 def test_triangulated_primitives_enclose_the_shape():
     """URDF boxes, cylinders and spheres become meshes whose convex hull holds the exact primitive."""
     import trimesh
@@ -167,6 +190,10 @@ def test_trajectory_check_under_jit_and_vmap(franka, meshes):
     got, got_blocks = (np.asarray(fn(qs, jnp.asarray([10, first, 10, 10]), jnp.asarray([True, True, False, True])))
                        for fn in fns)
     np.testing.assert_array_equal(got, got_blocks)
+    per_part = jax.jit(jax.vmap(lambda q, n, on: trajectory_mesh_collision(
+        meshes, franka, w, q, zeros, zeros, 0.025, n, active=on, per_part=True)))
+    np.testing.assert_array_equal(np.asarray(per_part(qs, jnp.asarray([10, first, 10, 10]), jnp.asarray(
+        [True, True, False, True]))).any(-1), got)
     # cut before its first colliding sample: only the grid up to sample `first - 1` counts
     x, valid = fine_samples(jnp.asarray(traj), jnp.asarray(zeros), jnp.asarray(zeros), 0.025, first)
     expect_cut = bool(np.any(np.asarray(CHECK(meshes, franka, w, x[np.asarray(valid)], 0.0))))
@@ -203,9 +230,11 @@ def test_plan_with_meshes(franka, meshes, mesh_plans):
     table, p, ok, bad, bad_start, compiles = mesh_plans
     assert compiles == 1
     assert np.all(np.asarray(ok.success)), [st.name(s) for s in ok.status]
-    # every attempt's trajectory ends in the table with the grown hand: a status, never a success
+    # every IK solution puts the grown hand in the table: none is aimed at as a success (the sphere
+    # model alone reaches the goal, ok.ik_success), and the status says the meshes block the goal
     assert not np.any(np.asarray(bad.success))
     assert np.all(np.asarray(bad.status) == st.MESH_COLLISION), [st.name(s) for s in bad.status]
+    assert np.all(np.asarray(ok.ik_success)) and not np.any(np.asarray(bad.ik_success))
     assert np.all(np.asarray(bad.attempts) == CFG.max_attempts)
     # a start whose meshes touch the world is an invalid start, found before any attempt
     assert np.all(np.asarray(bad_start.status) == st.INVALID_START_COLLISION), [st.name(s) for s in bad_start.status]

@@ -252,7 +252,7 @@ def test_plan_timed_matches_plan(franka, table, graph_plan):
 def test_fk_layout_choice_reaches_the_program(franka, monkeypatch):
     """PlanConfig.fk_layout: "auto" is the FK kernel for small batches on a GPU and the backend's
     default otherwise; the choice is in force while plan's program is traced. (And the checks of
-    PlanConfig.retry_clearance, which applies from the second attempt on.)"""
+    PlanConfig.retry_clearance, which grows the spheres of the links whose meshes touched.)"""
     from jaxmotion.planning import motion_gen as mg
     from jaxmotion.robot.kinematics import KERNEL_FK_MAX_BATCH, fk_layout, layout_for_batch
 
@@ -262,9 +262,19 @@ def test_fk_layout_choice_reaches_the_program(franka, monkeypatch):
         jm.IKConfig(fk_layout="sparse")
     with pytest.raises(ValueError, match="retry_clearance"):
         jm.PlanConfig(retry_clearance=-0.01)
-    on = jm.PlanConfig(retry_clearance=0.02)  # the first attempt keeps the plain cost
-    assert [float(mg._retry_clearance(jnp.int32(i), on)) for i in range(3)] == pytest.approx([0.0, 0.02, 0.02])
-    assert mg._retry_clearance(jnp.int32(2), jm.PlanConfig()) == 0.0
+    from jaxmotion.robot.meshes import load_collision_meshes
+
+    meshes = load_collision_meshes(franka)
+    on = jm.PlanConfig(retry_clearance=0.02)
+    link5 = franka.link_names.index("panda_link5")
+    parts = jnp.asarray([n == "panda_link5" for n in meshes.part_names])
+    got = np.asarray(mg._sphere_clearance(franka, meshes, parts, on))
+    want = np.where(np.asarray(franka.sphere_link.array) == link5, 0.02, 0.0)
+    assert want.max() == 0.02 and want.min() == 0.0
+    np.testing.assert_allclose(got, want)
+    np.testing.assert_allclose(np.asarray(mg._sphere_clearance(franka, meshes, jnp.zeros_like(parts), on)), 0.0)
+    assert mg._sphere_clearance(franka, meshes, parts, jm.PlanConfig()) == 0.0  # off
+    assert mg._sphere_clearance(franka, None, jnp.zeros((0,), bool), on) == 0.0  # no mesh check
     assert layout_for_batch("auto", 1) == "dense"  # this CPU
     assert layout_for_batch("linkwise", 1) == "linkwise"
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")

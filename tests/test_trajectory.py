@@ -320,6 +320,9 @@ def test_clearance_grows_the_spheres_of_the_world_term(post_problem):
         (v, g), (v_ref, g_ref), (v0, _) = f(x, robot, c), f(x, grown, 0.0), f(x, robot, 0.0)
         np.testing.assert_allclose(v, v_ref, rtol=1e-5)
         np.testing.assert_allclose(g, g_ref, rtol=1e-4, atol=1e-3)
+        v_s, g_s = f(x, robot, jnp.full(robot.sphere_radii.shape, c))  # per sphere (S,), as plan passes it
+        np.testing.assert_allclose(v_s, v_ref, rtol=1e-5)
+        np.testing.assert_allclose(g_s, g_ref, rtol=1e-4, atol=1e-3)
         assert float(v) > float(v0)  # the straight swing passes the post within reach of the grown spheres
     _, far = run(clearance=c)
     assert bool(far.success) and bool(far.collision_free)

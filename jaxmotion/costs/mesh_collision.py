@@ -146,7 +146,8 @@ def _pair_hits(meshes, Rp, tp, group, round_shape, margin, n, p, m):
 
 
 def _narrow(meshes, Rp, tp, group, round_shape, cand, margin, chunk, stop_at_first):
-    """Every candidate pair of `cand` (N, P, M) through the narrow phase: (N,) bool hits."""
+    """Every candidate pair of `cand` (N, P, M) through the narrow phase: ((N,) bool hits per
+    configuration, (P,) bool hits per part)."""
     N, P, M = cand.shape
     flat = cand.reshape(-1)
     rank = jnp.cumsum(flat) - 1
@@ -154,21 +155,22 @@ def _narrow(meshes, Rp, tp, group, round_shape, cand, margin, chunk, stop_at_fir
     K = min(chunk, max(flat.shape[0], 1))
 
     def body(c):
-        i, hits = c
+        i, hits, parts = c
         sel = flat & (rank >= i * K) & (rank < (i + 1) * K)
         (idx,) = jnp.nonzero(sel, size=K, fill_value=0)
         valid = jnp.arange(K) < jnp.minimum(total - i * K, K)
         n, rest = jnp.divmod(idx, P * M)
         p, m = jnp.divmod(rest, M)
         h = _pair_hits(meshes, Rp, tp, group, round_shape, margin, n, p, m) & valid
-        return i + 1, hits.at[n].max(h)
+        return i + 1, hits.at[n].max(h), parts.at[p].max(h)
 
     def cond(c):
-        i, hits = c
+        i, hits, _ = c
         go = i * K < total
         return go & ~jnp.any(hits) if stop_at_first else go
 
-    return jax.lax.while_loop(cond, body, (jnp.zeros((), rank.dtype), jnp.zeros((N,), bool)))[1]
+    init = (jnp.zeros((), rank.dtype), jnp.zeros((N,), bool), jnp.zeros((P,), bool))
+    return jax.lax.while_loop(cond, body, init)[1:]
 
 
 def _check_world(world: World):
@@ -183,24 +185,26 @@ def _check_world(world: World):
 
 
 def mesh_world_collision(meshes: CollisionMeshes, robot: Robot, world: World, q, margin: float = DEFAULT_MARGIN,
-                         chunk: int = DEFAULT_CHUNK, stop_at_first: bool = False, valid=None):
+                         chunk: int = DEFAULT_CHUNK, stop_at_first: bool = False, valid=None, per_part: bool = False):
     """Whether the robot's collision meshes touch the world at configurations q (N, dof): (N,) bool.
 
     `valid` (N,) bool: configurations to check (others report False). With `stop_at_first` the narrow
     phase may stop once some configuration hits (the others then may report False): for `any`.
+    `per_part` (static): also return (P,) bool, the parts (`meshes.part_names`) found touching.
     Analytic obstacles only: a world with voxel-grid slots raises (see `_check_world`)."""
     _check_world(world)
     q = jnp.asarray(q)
     Rp, tp = _part_poses(robot, meshes, q)
-    hits = jnp.zeros(q.shape[:1], bool)
+    hits, parts = jnp.zeros(q.shape[:1], bool), jnp.zeros((meshes.n_parts,), bool)
     for group, round_shape in obstacle_groups(world):
         if group[4].shape[0] == 0:
             continue
         cand = _candidates(meshes, Rp, tp, group, margin)
         if valid is not None:
             cand = cand & valid[:, None, None]
-        hits = hits | _narrow(meshes, Rp, tp, group, round_shape, cand, margin, chunk, stop_at_first)
-    return hits
+        h, ph = _narrow(meshes, Rp, tp, group, round_shape, cand, margin, chunk, stop_at_first)
+        hits, parts = hits | h, parts | ph
+    return (hits, parts) if per_part else hits
 
 
 def fine_samples(q, qd, qdd, dt: float, length, fine_dt: float = 1e-3):
@@ -218,12 +222,13 @@ def fine_samples(q, qd, qdd, dt: float, length, fine_dt: float = 1e-3):
 
 def trajectory_mesh_collision(meshes: CollisionMeshes, robot: Robot, world: World, q, qd, qdd, dt: float, length,
                               fine_dt: float = 1e-3, margin: float = DEFAULT_MARGIN, chunk: int = DEFAULT_CHUNK,
-                              active=True, block: int = DEFAULT_BLOCK):
+                              active=True, block: int = DEFAULT_BLOCK, per_part: bool = False):
     """Whether an output trajectory (q, qd, qdd (n, dof) at `dt`, first `length` samples) touches the
     world with its meshes, at every output sample and on the `fine_dt` re-interpolation: () bool.
     `active` () bool: False checks nothing and reports False (a traced switch, for vmap). The grid is
     checked `block` samples at a time (bounded memory: FK and broad phase of one block), stopping at
-    the first hit or past the last valid sample."""
+    the first hit or past the last valid sample. `per_part` (static): instead (P,) bool, the parts
+    found touching in the block of the first hit (any of them: the trajectory touches)."""
     x, valid = fine_samples(q, qd, qdd, dt, length, fine_dt)
     valid = valid & active
     M = x.shape[0]
@@ -238,10 +243,11 @@ def trajectory_mesh_collision(meshes: CollisionMeshes, robot: Robot, world: Worl
         b, _ = c
         xb = jax.lax.dynamic_slice_in_dim(x, b * block, block)
         vb = jax.lax.dynamic_slice_in_dim(valid, b * block, block)
-        return b + 1, jnp.any(mesh_world_collision(meshes, robot, world, xb, margin, chunk, True, vb))
+        return b + 1, mesh_world_collision(meshes, robot, world, xb, margin, chunk, True, vb, per_part=True)[1]
 
     def cond(c):
-        b, hit = c
-        return ~hit & (b * block < n_valid)
+        b, parts = c
+        return ~jnp.any(parts) & (b * block < n_valid)
 
-    return jax.lax.while_loop(cond, body, (jnp.zeros((), jnp.int32), jnp.zeros((), bool)))[1]
+    parts = jax.lax.while_loop(cond, body, (jnp.zeros((), jnp.int32), jnp.zeros((meshes.n_parts,), bool)))[1]
+    return parts if per_part else jnp.any(parts)

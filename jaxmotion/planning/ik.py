@@ -159,15 +159,18 @@ def _goal_terms(robot: Robot, q, goals, cfg: IKConfig):
     return c, pe.max(-1), re.max(-1), spheres
 
 
-def _ik_cost(q, robot: Robot, world: Optional[World], goals, retract, cfg: IKConfig):
+def _ik_cost(q, robot: Robot, world: Optional[World], goals, retract, cfg: IKConfig, clearance=0.0):
+    """`clearance` (m; () or per sphere (S,), may be traced): spheres grown by it in the world term."""
     c, _, _, spheres = _goal_terms(robot, q, goals, cfg)
     cost = jnp.min(c)  # a goal set pulls each seed to its nearest goal
     cost = cost + cfg.limit_weight * bound_cost(q, robot.lower, robot.upper)
     if cfg.retract_weight:
         cost = cost + cfg.retract_weight * cspace_distance(q, retract)
     if world is not None:
+        grown = spheres if isinstance(clearance, float) and clearance == 0.0 else spheres.at[..., 3].add(
+            jnp.where(spheres[..., 3] > 0, clearance, 0.0))
         cost = cost + cfg.world_collision_weight * jnp.sum(
-            world_cost(world, spheres, cfg.activation_distance, cfg.collision_impl))
+            world_cost(world, grown, cfg.activation_distance, cfg.collision_impl))
         cost = cost + cfg.self_collision_weight * self_cost(
             spheres, robot.self_collision_pairs, robot.self_collision_buffer, cfg.collision_impl)
     return cost
@@ -243,14 +246,15 @@ def refine_pose(robot: Robot, q, goals, iterations: int, damping: float = 1.0, s
     return jnp.where(jnp.sum(r * r) < best_e, x, best)
 
 
-def _solve_one(robot: Robot, world: Optional[World], goals, key, seed_q, retract, cfg: IKConfig):
-    """One problem: goals (G, n_tools, 7), seed_q (n_given, dof) user seeds (may be empty)."""
+def _solve_one(robot: Robot, world: Optional[World], goals, key, seed_q, retract, cfg: IKConfig, clearance=0.0):
+    """One problem: goals (G, n_tools, 7), seed_q (n_given, dof) user seeds (may be empty);
+    `clearance`: of the world-collision cost (`_ik_cost`; motion generation's retries)."""
     k_seed, k_particle = jax.random.split(key)
     seeds = sample_configurations(k_seed, cfg.num_seeds, robot.lower, robot.upper)
     if seed_q.shape[0]:
         n = min(seed_q.shape[0], cfg.num_seeds)
         seeds = seeds.at[:n].set(jnp.clip(seed_q[:n], robot.lower, robot.upper))
-    fun = lambda q: _ik_cost(q, robot, world, goals, retract, cfg)  # noqa: E731
+    fun = lambda q: _ik_cost(q, robot, world, goals, retract, cfg, clearance)  # noqa: E731
     n_first = cfg.pose_first_iterations() if world is not None else 0
     # phase 1 (with a world): pose and limits only, see IKConfig.pose_first_fraction
     fun1 = (lambda q: _ik_cost(q, robot, None, goals, retract, cfg)) if n_first else fun  # noqa: E731

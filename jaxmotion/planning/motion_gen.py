@@ -90,7 +90,8 @@ class PlanConfig:
     # the mesh check (when `plan` is given the robot's CollisionMeshes): the output trajectory
     # re-interpolated every `mesh_fine_dt` s (the grid jaxmotion.validate checks), obstacles grown by
     # `mesh_margin` m; a plan whose meshes touch the world fails the attempt (MESH_COLLISION) and the
-    # next attempt runs. `mesh_chunk`: narrow-phase pairs per step (memory vs loop trips)
+    # next attempt runs; IK solutions whose meshes touch the world are not aimed at (`_ik_targets`).
+    # `mesh_chunk`: narrow-phase pairs per step (memory vs loop trips)
     mesh_fine_dt: float = 1e-3
     mesh_margin: float = DEFAULT_MARGIN
     mesh_chunk: int = DEFAULT_CHUNK
@@ -105,13 +106,16 @@ class PlanConfig:
     # choice by backend and problems per call (the Pallas kernel for a few on a GPU); or one of LAYOUTS.
     # JAXMOTION_FK_LAYOUT overrides it
     fk_layout: str = "auto"
-    # from the second attempt on, the trajectory's world-collision cost keeps this much more clearance
-    # (m; every sphere grown by it in that term only, the feasibility and mesh checks unchanged): a
-    # retry after a MESH_COLLISION, where the spheres under-cover a mesh (panda_link5), then stays
-    # farther from the obstacle. 0 (off): at 0.02 on 20 hard MotionBenchMaker problems (CPU) one mesh
-    # failure was solved and one other problem lost, with longer motions (bench/results/
-    # motion_gen_cpu_retry_clear2.md); retries then only draw new seeds
-    retry_clearance: float = 0.0
+    # after an attempt whose meshes touched the world (the mesh check), the IK and trajectory
+    # world-collision costs of the next attempts keep this much more clearance (m) for the spheres of
+    # the links whose meshes touched (accumulated over attempts; the feasibility and mesh checks are
+    # unchanged): where the spheres under-cover a mesh (panda_link5) the retry stays farther from the
+    # obstacle with that link only (the links touching in rejected IK solutions count too). 0: off.
+    # The earlier form, every sphere grown from the second attempt on, solved one of 4 MotionBenchMaker
+    # mesh failures at 0.02 and lost a problem whose retry was not about meshes (bench/results/
+    # motion_gen_cpu_retry_clear2.md); per link, 0.02 solved that mesh failure (693) and kept the other
+    # (320); 0.05 lost 693 again (bench/results/motion_gen_cpu_meshik.md)
+    retry_clearance: float = 0.02
 
     def __post_init__(self):
         check_config_layout(self.fk_layout, "PlanConfig")
@@ -188,17 +192,33 @@ def _prepare(robot: Robot, world, start, goal_pose, goal_q, cfg: PlanConfig, joi
     return start_code, start_c, goal_ok, goal_pose, goal_q
 
 
-def _ik_targets(robot, world, start, goal_pose, goal_q, k_ik, cfg: PlanConfig, joint_goal: bool):
-    """IK stage: (targets (K, dof) best first, target_ok (K,), ik_ok ())."""
+def _ik_targets(robot, world, start, goal_pose, goal_q, k_ik, cfg: PlanConfig, joint_goal: bool, meshes=None,
+               clearance=0.0):
+    """IK stage: (targets (K, dof) best first, target_ok (K,), ik_ok (), mesh_blocked (), parts hit (P,)).
+
+    With `meshes` (and a world), a solution whose meshes touch the world is not a success: every
+    trajectory held at it fails the mesh check, so all attempts would end in MESH_COLLISION (3 of the
+    4 MotionBenchMaker mesh failures on the H200 aimed at such IK solutions in every attempt, where
+    the spheres under-cover panda_link5; on the CPU 2 of those 3 then succeeded). mesh_blocked: IK had
+    sphere-model solutions, all touching; parts hit: the mesh parts that touched in the solutions
+    rejected so (P = 0 without meshes). `clearance`: of IK's world cost (`_sphere_clearance`)."""
+    no_block = jnp.zeros((), bool)
+    parts = jnp.zeros((meshes.n_parts if meshes is not None and world is not None else 0,), bool)
     if joint_goal:
         ik_ok = _config_status(robot, world, goal_q, 1e-6) == st.SUCCESS
-        return goal_q[None], ik_ok[None], ik_ok
+        return goal_q[None], ik_ok[None], ik_ok, no_block, parts
     q_all, ok, pe, re, g, status, best = _solve_one(robot, world, goal_pose, k_ik, jnp.zeros((0, robot.dof)),
-                                                    start, cfg.ik)
+                                                    start, cfg.ik, clearance)
+    mesh_blocked = no_block
+    if meshes is not None and world is not None:
+        hit, parts = mesh_world_collision(meshes, robot, world, q_all, cfg.mesh_margin, cfg.mesh_chunk, valid=ok,
+                                          per_part=True)
+        mesh_blocked = jnp.any(ok) & ~jnp.any(ok & ~hit)
+        ok = ok & ~hit
     # successful solutions closest to the start first
     dist = jnp.sum((q_all - start) ** 2, -1)
     order = jnp.argsort(jnp.where(ok, dist, 1e6 + pe))[:cfg.num_goal_seeds]
-    return q_all[order], ok[order], jnp.any(ok)
+    return q_all[order], ok[order], jnp.any(ok), mesh_blocked, parts
 
 
 def _valid_fn(robot: Robot, world: Optional[World]):
@@ -240,32 +260,43 @@ def _attempt_keys(key):
 
 
 def _mesh_check(robot, world, meshes: Optional[CollisionMeshes], res: TrajOptResult, cfg: PlanConfig):
-    """(result with success cleared where the meshes touch the world, mesh hit ()). Only a successful
-    result is checked (for a failed one, `active=False`, the check's loop does not run)."""
+    """(result with success cleared where the meshes touch the world, mesh hit (), parts hit (P,);
+    P = 0 without meshes). Only a successful result is checked (for a failed one, `active=False`, the
+    check's loop does not run)."""
     if meshes is None or world is None:
-        return res, jnp.zeros((), bool)
+        return res, jnp.zeros((), bool), jnp.zeros((0,), bool)
     tc = cfg.trajopt
-    hit = trajectory_mesh_collision(meshes, robot, world, res.q, res.qd, res.qdd, tc.output_dt, res.length,
-                                    cfg.mesh_fine_dt, cfg.mesh_margin, cfg.mesh_chunk, active=res.success)
-    return res.replace(success=res.success & ~hit), hit
+    parts = trajectory_mesh_collision(meshes, robot, world, res.q, res.qd, res.qdd, tc.output_dt, res.length,
+                                      cfg.mesh_fine_dt, cfg.mesh_margin, cfg.mesh_chunk, active=res.success,
+                                      per_part=True)
+    hit = jnp.any(parts)
+    return res.replace(success=res.success & ~hit), hit, parts
 
 
-def _attempt(robot, world, start, goal_pose, goal_q, key, attempt, cfg: PlanConfig, joint_goal: bool, meshes=None):
-    """One attempt: IK (pose goals) -> seeds -> trajopt -> mesh check. Returns (TrajOptResult, ik_ok,
-    aimed goal q, seed source, graph found, meshes hit)."""
+def _sphere_clearance(robot: Robot, meshes: Optional[CollisionMeshes], parts_hit, cfg: PlanConfig):
+    """Per-sphere extra clearance (S,) of an attempt's collision costs (`PlanConfig.retry_clearance`):
+    the spheres of the links whose meshes touched the world in an earlier attempt (parts_hit (P,),
+    accumulated), or 0.0 when off."""
+    if not cfg.retry_clearance or meshes is None or parts_hit.shape[0] == 0:
+        return 0.0
+    link_hit = jnp.zeros((robot.n_links,), bool).at[jnp.asarray(meshes.part_link.array)].max(parts_hit)
+    return jnp.where(link_hit[jnp.asarray(robot.sphere_link.array)], cfg.retry_clearance, 0.0)
+
+
+def _attempt(robot, world, start, goal_pose, goal_q, key, attempt, cfg: PlanConfig, joint_goal: bool, meshes=None,
+             clearance=0.0):
+    """One attempt: IK (pose goals) -> seeds -> trajopt -> mesh check, the collision costs with
+    `clearance` (`_sphere_clearance`). Returns ((TrajOptResult, ik_ok, aimed goal q, seed source,
+    graph found, meshes hit), mesh parts that touched (P,): in rejected IK solutions or the trajectory)."""
     k_ik, k_traj, k_graph = _attempt_keys(key)
-    targets, target_ok, ik_ok = _ik_targets(robot, world, start, goal_pose, goal_q, k_ik, cfg, joint_goal)
+    targets, target_ok, ik_ok, blocked, ik_parts = _ik_targets(robot, world, start, goal_pose, goal_q, k_ik, cfg,
+                                                               joint_goal, meshes, clearance)
     seeds, graph_ok = _seeds(robot, world, start, targets, target_ok, attempt, k_graph, cfg)
     res = optimize_trajectory(robot, world, start, seeds, goal_pose, targets[0], k_traj, cfg.trajopt, joint_goal,
-                              _retry_clearance(attempt, cfg))
-    res, mesh_hit = _mesh_check(robot, world, meshes, res, cfg)
+                              clearance)
+    res, mesh_hit, parts = _mesh_check(robot, world, meshes, res, cfg)
     source = jnp.asarray(_seed_layout(cfg), jnp.int32)[res.seed_index]
-    return res, ik_ok, targets[0], source, graph_ok, mesh_hit
-
-
-def _retry_clearance(attempt, cfg: PlanConfig):
-    """Attempt `attempt`'s extra world clearance in trajopt's cost (`PlanConfig.retry_clearance`)."""
-    return jnp.where(attempt >= 1, cfg.retry_clearance, 0.0) if cfg.retry_clearance else 0.0
+    return (res, ik_ok, targets[0], source, graph_ok, mesh_hit | (blocked & ~res.success)), parts | ik_parts
 
 
 def _attempt_zeros(dof: int, cfg: PlanConfig, dtype):
@@ -279,8 +310,8 @@ def _make_plan(res, n, ik_ok, aimed, source, graph_ok, mesh_hit, start_code, sta
     status = jnp.where(~goal_ok, st.INVALID_GOAL,
                        jnp.where(start_code != st.SUCCESS, start_code,
                                  jnp.where(res.success, st.SUCCESS,
-                                           jnp.where(~ik_ok, st.IK_FAIL,
-                                                     jnp.where(mesh_hit, st.MESH_COLLISION,
+                                           jnp.where(mesh_hit, st.MESH_COLLISION,
+                                                     jnp.where(~ik_ok, st.IK_FAIL,
                                                                st.TRAJOPT_FAIL))))).astype(jnp.int32)
     success = res.success & (status == st.SUCCESS)
     q = jnp.where(n > 0, res.q, start_c)
@@ -299,22 +330,26 @@ def _plan_one(robot: Robot, world: Optional[World], start, goal_pose, goal_q, ke
     compacted retries) continues the same sequence."""
     start_code, start_c, goal_ok, goal_pose, goal_q = _prepare(robot, world, start, goal_pose, goal_q, cfg,
                                                                joint_goal, meshes)
-    attempt = lambda i: _attempt(robot, world, start_c, goal_pose, goal_q, jax.random.fold_in(key, i), i,  # noqa: E731
-                                 cfg, joint_goal, meshes)
+    attempt = lambda i, parts: _attempt(robot, world, start_c, goal_pose, goal_q, jax.random.fold_in(key, i),  # noqa
+                                        i, cfg, joint_goal, meshes, _sphere_clearance(robot, meshes, parts, cfg))
     init = _attempt_zeros(robot.dof, cfg, start_c.dtype)
+    parts0 = jnp.zeros((meshes.n_parts if meshes is not None and world is not None else 0,), bool)
     runnable = (start_code == st.SUCCESS) & goal_ok
     first, last = (0, cfg.max_attempts) if attempts is None else attempts
     last = jnp.minimum(last, cfg.max_attempts)
 
     def cond(c):
-        i, out = c
+        i, out, _ = c
         return runnable & (i < last) & ~out[0].success
 
     def body(c):
-        i, _ = c
-        return i + 1, attempt(i)
+        i, _, parts = c
+        out, hit = attempt(i, parts)
+        return i + 1, out, parts | hit
 
-    n, out = jax.lax.while_loop(cond, body, (jnp.asarray(first, jnp.int32), init))
+    # (plan_batch's compacted retries start from attempt 1 without the parts of attempt 0: a retry
+    # after a mesh hit there runs without the clearance until its own attempts hit)
+    n, out, _ = jax.lax.while_loop(cond, body, (jnp.asarray(first, jnp.int32), init, parts0))
     return _make_plan(*out[:1], n, *out[1:], start_code, start_c, goal_ok, cfg)
 
 
@@ -520,11 +555,15 @@ def _plan_staged(robot, world, start, goal_pose, goal_q, key, cfg: PlanConfig, j
     tc = cfg.trajopt
     check_horizon(tc)
     out, n = None, 0
+    parts = jnp.zeros((meshes.n_parts if meshes is not None and world is not None else 0,), bool)
     if bool(start_code == st.SUCCESS) and bool(goal_ok):
         for i in range(cfg.max_attempts):
             k_ik, k_traj, k_graph = _t_keys(key, jnp.int32(i))
-            (targets, target_ok, ik_ok), dt = _timed(_t_ik, robot, world, start_c, goal_pose, goal_q, k_ik,
-                                                     cfg=cfg, joint_goal=joint_goal, layout=lay)
+            clearance = _sphere_clearance(robot, meshes, parts, cfg)
+            (targets, target_ok, ik_ok, blocked, ik_parts), dt = _timed(
+                _t_ik, robot, world, start_c, goal_pose, goal_q, k_ik, cfg=cfg, joint_goal=joint_goal, meshes=meshes,
+                clearance=clearance, layout=lay)
+            parts = parts | ik_parts
             add("ik", dt)
             attempt = jnp.int32(i)
             traj, dt = _timed(_t_seeds, robot, world, start_c, targets, target_ok, attempt, k_graph, cfg=cfg,
@@ -537,7 +576,7 @@ def _plan_staged(robot, world, start, goal_pose, goal_q, key, cfg: PlanConfig, j
             for s in range(tc.stages):
                 prev, prev_dt, last_dt = last, last_dt, dts
                 (traj, dts, last), dt = _timed(_t_stage, robot, world, start_c, traj, dts, goal_pose, targets[0],
-                                               k_traj, jnp.int32(s), clearance=_retry_clearance(attempt, cfg), cfg=tc,
+                                               k_traj, jnp.int32(s), clearance=clearance, cfg=tc,
                                                joint_goal=joint_goal, layout=lay)
                 add(f"trajopt_stage{s + 1}", dt)
             res, dt = _timed(_t_finish, robot, world, last, last_dt, prev, prev_dt, goal_pose, targets[0], cfg=tc,
@@ -545,10 +584,11 @@ def _plan_staged(robot, world, start, goal_pose, goal_q, key, cfg: PlanConfig, j
             add("finish", dt)
             mesh_hit = jnp.zeros((), bool)
             if meshes is not None and world is not None:
-                (res, mesh_hit), dt = _timed(_t_mesh, robot, world, meshes, res, cfg=cfg, layout=lay)
+                (res, mesh_hit, hit_parts), dt = _timed(_t_mesh, robot, world, meshes, res, cfg=cfg, layout=lay)
+                parts = parts | hit_parts
                 add("mesh_check", dt)
             source = jnp.asarray(_seed_layout(cfg), jnp.int32)[res.seed_index]
-            out, n = (res, ik_ok, targets[0], source, graph_ok, mesh_hit), i + 1
+            out, n = (res, ik_ok, targets[0], source, graph_ok, mesh_hit | (blocked & ~res.success)), i + 1
             if bool(res.success):
                 break
     if out is None:

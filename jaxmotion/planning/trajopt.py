@@ -169,8 +169,8 @@ def trajectory_cost(x, dt, robot: Robot, world: Optional[World], start, goal_pos
                     cfg: TrajOptConfig, joint_goal: bool, interp_bounds=1.0, end_jerk_bounds=1.0, clearance=0.0):
     """Cost of one seed x (T, dof) at timestep dt.
 
-    `clearance` (m, may be traced): every sphere grown by it in the world-collision term only (motion
-    generation's retries, `PlanConfig.retry_clearance`).
+    `clearance` (m, may be traced; () or per sphere (S,)): spheres grown by it in the world-collision
+    term only (motion generation's retries after a mesh hit, `PlanConfig.retry_clearance`).
 
     With `cfg.interp_steps = m > 0` the world-collision and position-limit terms also see the
     interpolated trajectory that `finish_trajectories` returns (`sample_segments`: m samples per
@@ -220,8 +220,8 @@ def trajectory_cost(x, dt, robot: Robot, world: Optional[World], start, goal_pos
                                                          robot.self_collision_buffer, cfg.collision_impl))
     if world is not None:
         if qs is None:
-            grown = jnp.concatenate([spheres[..., :3], jnp.where(spheres[..., 3:] > 0, spheres[..., 3:] + clearance,
-                                                                 spheres[..., 3:])], axis=-1)
+            grown = jnp.concatenate([spheres[..., :3], jnp.where(spheres[..., 3:] > 0, spheres[..., 3:] + jnp.asarray(
+                clearance)[..., None], spheres[..., 3:])], axis=-1)
             cost += cfg.world_collision_weight * jnp.sum(swept_cost(
                 world, grown, dt, cfg.activation_distance, cfg.sweep_steps, True, cfg.collision_impl))
         else:
