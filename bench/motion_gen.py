@@ -562,6 +562,11 @@ def build_parser():
     ap.add_argument("--retry-clearance", type=float, default=None,
                     help="override PlanConfig.retry_clearance (m of extra IK and trajectory world clearance for the "
                          "links whose meshes touched in an earlier attempt; 0: off)")
+    ap.add_argument("--trajopt-iterations", type=int, default=None,
+                    help="override the L-BFGS iterations of each trajopt stage (TrajOptConfig.lbfgs.max_iterations)")
+    ap.add_argument("--trajopt-stages", type=int, default=None, help="override TrajOptConfig.stages")
+    ap.add_argument("--no-freeze", action="store_true",
+                    help="trajopt's L-BFGS with freeze_finished=False (no per-iteration selects of finished seeds)")
     ap.add_argument("--lm-impl", default=None, choices=["reference", "auto", "kernel"],
                     help="override the config's IKConfig.lm_impl (the LM steps: jnp, or the kernel on a GPU)")
     ap.add_argument("--no-mesh-check", action="store_true",
@@ -627,6 +632,21 @@ def main(argv=None) -> int:
     if args.retry_clearance is not None:
         cfg = dataclasses.replace(cfg, retry_clearance=args.retry_clearance)
         cfg_label += f"; retry_clearance={args.retry_clearance:g} m"
+    tc = cfg.trajopt
+    if args.trajopt_iterations is not None:
+        if args.trajopt_iterations < 1:
+            raise SystemExit(f"--trajopt-iterations must be >= 1, got {args.trajopt_iterations}")
+        tc = dataclasses.replace(tc, lbfgs=dataclasses.replace(tc.lbfgs, max_iterations=args.trajopt_iterations))
+        cfg_label += f"; trajopt {args.trajopt_iterations} L-BFGS iterations per stage"
+    if args.trajopt_stages is not None:
+        if args.trajopt_stages < 1:
+            raise SystemExit(f"--trajopt-stages must be >= 1, got {args.trajopt_stages}")
+        tc = dataclasses.replace(tc, stages=args.trajopt_stages)
+        cfg_label += f"; {args.trajopt_stages} trajopt stages"
+    if args.no_freeze:
+        tc = dataclasses.replace(tc, lbfgs=dataclasses.replace(tc.lbfgs, freeze_finished=False))
+        cfg_label += "; trajopt L-BFGS freeze_finished=False"
+    cfg = dataclasses.replace(cfg, trajopt=tc)
     if args.lm_impl is not None:
         cfg = dataclasses.replace(cfg, ik=dataclasses.replace(cfg.ik, lm_impl=args.lm_impl))
         cfg_label += f"; IK lm_impl={args.lm_impl!r}"

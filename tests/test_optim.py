@@ -283,6 +283,21 @@ def test_converged_problems_stop_changing(batch, armijo_batch):
     assert np.any(xs[slow, iters[fast]:] != xs[slow, iters[fast] - 1])  # the others run on
 
 
+def test_unfrozen_fixed_iterations_keep_the_best_point(batch, armijo_batch):
+    """freeze_finished=False (fixed iterations): converged problems step on instead of being held, and
+    the result, the best point seen, is the frozen run's or better, problem by problem (until a problem
+    converges both runs take the same steps). It needs fixed iterations."""
+    iters = int(np.asarray(armijo_batch[0].iterations).max()) + 3
+    tight = {k: v for k, v in TIGHT.items() if k != "max_iterations"}
+    frozen, free = (batch_solver(LBFGSConfig(max_iterations=iters, fixed_iterations=True, freeze_finished=f,
+                                             **tight))(*batch) for f in (True, False))
+    vf, vu = np.asarray(frozen.value), np.asarray(free.value)
+    assert np.all(vu <= vf + 1e-12 * (1 + np.abs(vf)))
+    assert np.all(np.isfinite(np.asarray(free.x)))
+    with pytest.raises(ValueError, match="fixed_iterations"):
+        LBFGSConfig(freeze_finished=False)
+
+
 def test_two_loop_direction_matches_textbook():
     """Directions from the stored inner products equal Nocedal & Wright Alg. 7.4 on the buffers,
     before and after the history fills, with the inner products consistent with the buffers."""

@@ -69,6 +69,10 @@ class LBFGSConfig:
             the chosen one (K forward passes + 1 backward instead of K backward, the same steps; a
             2.8x faster trajopt stage on a CPU, bench/results/plan_profile_cpu.md); None (default):
             False for armijo, True otherwise.
+        freeze_finished: (static) True: a finished (converged / non-finite) problem's state is held
+            (one select per state leaf each iteration). False, with `fixed_iterations` only: it steps
+            on; the result, the best point seen, can still only improve, but the status is that of
+            the last step. Saves those selects per iteration on a GPU, where each is a kernel launch.
         c1, c2: Armijo and curvature constants, 0 < c1 < c2 < 1.
         gradient_tol: converged when ||projected gradient||_2 <= this.
         cost_delta_tol: converged when an Armijo-accepted step changes the cost by at most this,
@@ -83,6 +87,7 @@ class LBFGSConfig:
     line_search: str = static_field(default="armijo")
     fixed_iterations: bool = static_field(default=False)
     trial_gradients: Optional[bool] = static_field(default=None)
+    freeze_finished: bool = static_field(default=True)
     c1: float = 1e-4
     c2: float = 0.9
     gradient_tol: float = 1e-5
@@ -94,6 +99,9 @@ class LBFGSConfig:
         if not isinstance(self.history, int) or self.history < 1:
             raise ValueError(f"history must be a positive int, got {self.history!r}")
         descent.validate_descent_config(self)
+        if not self.freeze_finished and not self.fixed_iterations:
+            raise ValueError("freeze_finished=False needs fixed_iterations=True (a while loop stops only when "
+                             "every problem has finished, so finished problems must stay finished)")
 
 
 @pytree_dataclass
@@ -278,6 +286,8 @@ def lbfgs_step(state: LBFGSState, fun: Optional[Callable] = None, *args, config:
     # no finite trial: clear the history (retry along steepest descent); give up if that was it
     fields = descent.step_fields(state, ls, config, give_up=steepest)
     fields.update(_update_history(state, ls, ls.any_finite))
+    if not config.freeze_finished:
+        return state.replace(**fields)
     return descent.freeze_finished(state, state.replace(**fields))
 
 
