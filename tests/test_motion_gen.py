@@ -273,7 +273,8 @@ def test_fk_layout_choice_reaches_the_program(franka, monkeypatch):
     assert want.max() == 0.02 and want.min() == 0.0
     np.testing.assert_allclose(got, want)
     np.testing.assert_allclose(np.asarray(mg._sphere_clearance(franka, meshes, jnp.zeros_like(parts), on)), 0.0)
-    assert mg._sphere_clearance(franka, meshes, parts, jm.PlanConfig()) == 0.0  # off
+    assert jm.PlanConfig().retry_clearance == 0.02  # on by default
+    assert mg._sphere_clearance(franka, meshes, parts, jm.PlanConfig(retry_clearance=0.0)) == 0.0  # off
     assert mg._sphere_clearance(franka, None, jnp.zeros((0,), bool), on) == 0.0  # no mesh check
     assert layout_for_batch("auto", 1) == "dense"  # this CPU
     assert layout_for_batch("linkwise", 1) == "linkwise"

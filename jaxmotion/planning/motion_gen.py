@@ -113,8 +113,8 @@ class PlanConfig:
     # obstacle with that link only (the links touching in rejected IK solutions count too). 0: off.
     # The earlier form, every sphere grown from the second attempt on, solved one of 4 MotionBenchMaker
     # mesh failures at 0.02 and lost a problem whose retry was not about meshes (bench/results/
-    # motion_gen_cpu_retry_clear2.md); per link, 0.02 solved that mesh failure (693) and kept the other
-    # (320); 0.05 lost 693 again (bench/results/motion_gen_cpu_meshik.md)
+    # motion_gen_cpu_retry_clear2.md); per link, with the mesh-checked IK targets, 0.02 solved that mesh
+    # failure (693) and kept the other problem (320) (bench/results/motion_gen_cpu_meshik.md)
     retry_clearance: float = 0.02
 
     def __post_init__(self):
