@@ -133,7 +133,7 @@ def test_collision_free_ik_never_collides_and_goal_sets(franka, shelf, shelf_ik)
 def test_clearance_grows_the_spheres_of_the_world_cost(franka, shelf):
     """IK's cost with `clearance` (motion generation's per-link retry clearance, () or per sphere) is the
     world term of a robot whose spheres are that much larger, value and gradient; without
-    self-collision the whole cost agrees. Zero clearance is the plain cost."""
+    self-collision the whole cost agrees. At colliding configurations it raises the cost."""
     import dataclasses
 
     from jaxmotion.planning.ik import _ik_cost
