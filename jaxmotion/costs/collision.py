@@ -208,6 +208,15 @@ def _check_spheres(spheres, name="spheres"):
     return spheres
 
 
+def grow_spheres(spheres, clearance):
+    """spheres (..., S, 4) with every real sphere (radius > 0; padding keeps its 0) grown by
+    `clearance` (m; () or per sphere (S,), may be traced). A Python 0 returns them unchanged."""
+    if isinstance(clearance, (int, float)) and clearance == 0:
+        return spheres
+    r = spheres[..., 3]
+    return spheres.at[..., 3].set(jnp.where(r > 0, r + clearance, r))
+
+
 def sphere_world_distance(world: World, spheres) -> jax.Array:
     """spheres (..., S, 4) -> (..., S): signed distance of each sphere's surface to the nearest
     valid obstacle (centre distance minus radius; negative = penetration). Disabled spheres

@@ -145,9 +145,9 @@ def _pair_hits(meshes, Rp, tp, group, round_shape, margin, n, p, m):
     return hit | inside
 
 
-def _narrow(meshes, Rp, tp, group, round_shape, cand, margin, chunk, stop_at_first):
+def _narrow(meshes, Rp, tp, group, round_shape, cand, margin, chunk, stop_at_first, per_part=False):
     """Every candidate pair of `cand` (N, P, M) through the narrow phase: ((N,) bool hits per
-    configuration, (P,) bool hits per part)."""
+    configuration, (P,) bool hits per part; (0,) unless `per_part`, static)."""
     N, P, M = cand.shape
     flat = cand.reshape(-1)
     rank = jnp.cumsum(flat) - 1
@@ -162,14 +162,14 @@ def _narrow(meshes, Rp, tp, group, round_shape, cand, margin, chunk, stop_at_fir
         n, rest = jnp.divmod(idx, P * M)
         p, m = jnp.divmod(rest, M)
         h = _pair_hits(meshes, Rp, tp, group, round_shape, margin, n, p, m) & valid
-        return i + 1, hits.at[n].max(h), parts.at[p].max(h)
+        return i + 1, hits.at[n].max(h), parts.at[p].max(h) if per_part else parts
 
     def cond(c):
         i, hits, _ = c
         go = i * K < total
         return go & ~jnp.any(hits) if stop_at_first else go
 
-    init = (jnp.zeros((), rank.dtype), jnp.zeros((N,), bool), jnp.zeros((P,), bool))
+    init = (jnp.zeros((), rank.dtype), jnp.zeros((N,), bool), jnp.zeros((P if per_part else 0,), bool))
     return jax.lax.while_loop(cond, body, init)[1:]
 
 
@@ -195,14 +195,14 @@ def mesh_world_collision(meshes: CollisionMeshes, robot: Robot, world: World, q,
     _check_world(world)
     q = jnp.asarray(q)
     Rp, tp = _part_poses(robot, meshes, q)
-    hits, parts = jnp.zeros(q.shape[:1], bool), jnp.zeros((meshes.n_parts,), bool)
+    hits, parts = jnp.zeros(q.shape[:1], bool), jnp.zeros((meshes.n_parts if per_part else 0,), bool)
     for group, round_shape in obstacle_groups(world):
         if group[4].shape[0] == 0:
             continue
         cand = _candidates(meshes, Rp, tp, group, margin)
         if valid is not None:
             cand = cand & valid[:, None, None]
-        h, ph = _narrow(meshes, Rp, tp, group, round_shape, cand, margin, chunk, stop_at_first)
+        h, ph = _narrow(meshes, Rp, tp, group, round_shape, cand, margin, chunk, stop_at_first, per_part)
         hits, parts = hits | h, parts | ph
     return (hits, parts) if per_part else hits
 
@@ -243,11 +243,12 @@ def trajectory_mesh_collision(meshes: CollisionMeshes, robot: Robot, world: Worl
         b, _ = c
         xb = jax.lax.dynamic_slice_in_dim(x, b * block, block)
         vb = jax.lax.dynamic_slice_in_dim(valid, b * block, block)
-        return b + 1, mesh_world_collision(meshes, robot, world, xb, margin, chunk, True, vb, per_part=True)[1]
+        out = mesh_world_collision(meshes, robot, world, xb, margin, chunk, True, vb, per_part=per_part)
+        return b + 1, out[1] if per_part else jnp.any(out)
 
     def cond(c):
-        b, parts = c
-        return ~jnp.any(parts) & (b * block < n_valid)
+        b, hit = c
+        return ~jnp.any(hit) & (b * block < n_valid)
 
-    parts = jax.lax.while_loop(cond, body, (jnp.zeros((), jnp.int32), jnp.zeros((meshes.n_parts,), bool)))[1]
-    return parts if per_part else jnp.any(parts)
+    init = jnp.zeros((meshes.n_parts,) if per_part else (), bool)
+    return jax.lax.while_loop(cond, body, (jnp.zeros((), jnp.int32), init))[1]

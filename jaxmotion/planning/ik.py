@@ -26,7 +26,7 @@ from jaxmotion import status as st
 from jaxmotion._host import is_traced
 from jaxmotion._pytree import pytree_dataclass
 from jaxmotion.costs.backend import check_impl, self_cost, world_cost
-from jaxmotion.costs.collision import self_collision_distance, sphere_world_distance
+from jaxmotion.costs.collision import grow_spheres, self_collision_distance, sphere_world_distance
 from jaxmotion.costs.pose import bound_cost, cspace_distance, pose_cost_rt, pose_errors_rt, relative_rotation
 from jaxmotion.geometry.rotation import quat_normalize, quat_to_matrix
 from jaxmotion.optim import LBFGSConfig, ParticleConfig, lbfgs_minimize, particle_minimize
@@ -167,10 +167,8 @@ def _ik_cost(q, robot: Robot, world: Optional[World], goals, retract, cfg: IKCon
     if cfg.retract_weight:
         cost = cost + cfg.retract_weight * cspace_distance(q, retract)
     if world is not None:
-        grown = spheres if isinstance(clearance, float) and clearance == 0.0 else spheres.at[..., 3].add(
-            jnp.where(spheres[..., 3] > 0, clearance, 0.0))
         cost = cost + cfg.world_collision_weight * jnp.sum(
-            world_cost(world, grown, cfg.activation_distance, cfg.collision_impl))
+            world_cost(world, grow_spheres(spheres, clearance), cfg.activation_distance, cfg.collision_impl))
         cost = cost + cfg.self_collision_weight * self_cost(
             spheres, robot.self_collision_pairs, robot.self_collision_buffer, cfg.collision_impl)
     return cost

@@ -202,8 +202,7 @@ def _ik_targets(robot, world, start, goal_pose, goal_q, k_ik, cfg: PlanConfig, j
     the spheres under-cover panda_link5; on the CPU 2 of those 3 then succeeded). mesh_blocked: IK had
     sphere-model solutions, all touching; parts hit: the mesh parts that touched in the solutions
     rejected so (P = 0 without meshes). `clearance`: of IK's world cost (`_sphere_clearance`)."""
-    no_block = jnp.zeros((), bool)
-    parts = jnp.zeros((meshes.n_parts if meshes is not None and world is not None else 0,), bool)
+    no_block, parts = jnp.zeros((), bool), _no_parts(meshes, world)
     if joint_goal:
         ik_ok = _config_status(robot, world, goal_q, 1e-6) == st.SUCCESS
         return goal_q[None], ik_ok[None], ik_ok, no_block, parts
@@ -259,18 +258,25 @@ def _attempt_keys(key):
     return k_ik, k_traj, jax.random.fold_in(k_traj, 7)
 
 
-def _mesh_check(robot, world, meshes: Optional[CollisionMeshes], res: TrajOptResult, cfg: PlanConfig):
+def _no_parts(meshes: Optional[CollisionMeshes], world) -> jax.Array:
+    """No mesh part touched yet: (P,) False, P = 0 where there is no mesh check."""
+    return jnp.zeros((meshes.n_parts if meshes is not None and world is not None else 0,), bool)
+
+
+def _mesh_check(robot, world, meshes: Optional[CollisionMeshes], res: TrajOptResult, cfg: PlanConfig,
+                ik_blocked=False):
     """(result with success cleared where the meshes touch the world, mesh hit (), parts hit (P,);
     P = 0 without meshes). Only a successful result is checked (for a failed one, `active=False`, the
-    check's loop does not run)."""
+    check's loop does not run). `ik_blocked` (`_ik_targets`' mesh_blocked): a failed result counts as a
+    mesh hit too (the meshes blocked every IK solution)."""
     if meshes is None or world is None:
-        return res, jnp.zeros((), bool), jnp.zeros((0,), bool)
+        return res, jnp.zeros((), bool), _no_parts(meshes, world)
     tc = cfg.trajopt
     parts = trajectory_mesh_collision(meshes, robot, world, res.q, res.qd, res.qdd, tc.output_dt, res.length,
                                       cfg.mesh_fine_dt, cfg.mesh_margin, cfg.mesh_chunk, active=res.success,
                                       per_part=True)
-    hit = jnp.any(parts)
-    return res.replace(success=res.success & ~hit), hit, parts
+    res = res.replace(success=res.success & ~jnp.any(parts))
+    return res, jnp.any(parts) | (ik_blocked & ~res.success), parts
 
 
 def _sphere_clearance(robot: Robot, meshes: Optional[CollisionMeshes], parts_hit, cfg: PlanConfig):
@@ -294,9 +300,9 @@ def _attempt(robot, world, start, goal_pose, goal_q, key, attempt, cfg: PlanConf
     seeds, graph_ok = _seeds(robot, world, start, targets, target_ok, attempt, k_graph, cfg)
     res = optimize_trajectory(robot, world, start, seeds, goal_pose, targets[0], k_traj, cfg.trajopt, joint_goal,
                               clearance)
-    res, mesh_hit, parts = _mesh_check(robot, world, meshes, res, cfg)
+    res, mesh_hit, parts = _mesh_check(robot, world, meshes, res, cfg, blocked)
     source = jnp.asarray(_seed_layout(cfg), jnp.int32)[res.seed_index]
-    return (res, ik_ok, targets[0], source, graph_ok, mesh_hit | (blocked & ~res.success)), parts | ik_parts
+    return (res, ik_ok, targets[0], source, graph_ok, mesh_hit), parts | ik_parts
 
 
 def _attempt_zeros(dof: int, cfg: PlanConfig, dtype):
@@ -333,7 +339,7 @@ def _plan_one(robot: Robot, world: Optional[World], start, goal_pose, goal_q, ke
     attempt = lambda i, parts: _attempt(robot, world, start_c, goal_pose, goal_q, jax.random.fold_in(key, i),  # noqa
                                         i, cfg, joint_goal, meshes, _sphere_clearance(robot, meshes, parts, cfg))
     init = _attempt_zeros(robot.dof, cfg, start_c.dtype)
-    parts0 = jnp.zeros((meshes.n_parts if meshes is not None and world is not None else 0,), bool)
+    parts0 = _no_parts(meshes, world)
     runnable = (start_code == st.SUCCESS) & goal_ok
     first, last = (0, cfg.max_attempts) if attempts is None else attempts
     last = jnp.minimum(last, cfg.max_attempts)
@@ -555,7 +561,7 @@ def _plan_staged(robot, world, start, goal_pose, goal_q, key, cfg: PlanConfig, j
     tc = cfg.trajopt
     check_horizon(tc)
     out, n = None, 0
-    parts = jnp.zeros((meshes.n_parts if meshes is not None and world is not None else 0,), bool)
+    parts = _no_parts(meshes, world)
     if bool(start_code == st.SUCCESS) and bool(goal_ok):
         for i in range(cfg.max_attempts):
             k_ik, k_traj, k_graph = _t_keys(key, jnp.int32(i))
@@ -584,11 +590,12 @@ def _plan_staged(robot, world, start, goal_pose, goal_q, key, cfg: PlanConfig, j
             add("finish", dt)
             mesh_hit = jnp.zeros((), bool)
             if meshes is not None and world is not None:
-                (res, mesh_hit, hit_parts), dt = _timed(_t_mesh, robot, world, meshes, res, cfg=cfg, layout=lay)
+                (res, mesh_hit, hit_parts), dt = _timed(_t_mesh, robot, world, meshes, res, cfg=cfg,
+                                                        ik_blocked=blocked, layout=lay)
                 parts = parts | hit_parts
                 add("mesh_check", dt)
             source = jnp.asarray(_seed_layout(cfg), jnp.int32)[res.seed_index]
-            out, n = (res, ik_ok, targets[0], source, graph_ok, mesh_hit | (blocked & ~res.success)), i + 1
+            out, n = (res, ik_ok, targets[0], source, graph_ok, mesh_hit), i + 1
             if bool(res.success):
                 break
     if out is None:

@@ -27,7 +27,7 @@ import jax.numpy as jnp
 
 from jaxmotion._pytree import pytree_dataclass
 from jaxmotion.costs.backend import check_impl, self_cost, swept_cost, world_cost
-from jaxmotion.costs.collision import self_collision_distance, sphere_world_distance
+from jaxmotion.costs.collision import grow_spheres, self_collision_distance, sphere_world_distance
 from jaxmotion.costs.pose import bound_cost, pose_cost_rt, pose_errors_rt
 from jaxmotion.optim import LBFGSConfig, ParticleConfig, lbfgs_minimize, particle_minimize
 from jaxmotion.planning.trajectory import (HOLD, SEED_TIMINGS, held, hold_ends, interpolate, interpolated_limit_ratio,
@@ -220,10 +220,8 @@ def trajectory_cost(x, dt, robot: Robot, world: Optional[World], start, goal_pos
                                                          robot.self_collision_buffer, cfg.collision_impl))
     if world is not None:
         if qs is None:
-            grown = jnp.concatenate([spheres[..., :3], jnp.where(spheres[..., 3:] > 0, spheres[..., 3:] + jnp.asarray(
-                clearance)[..., None], spheres[..., 3:])], axis=-1)
             cost += cfg.world_collision_weight * jnp.sum(swept_cost(
-                world, grown, dt, cfg.activation_distance, cfg.sweep_steps, True, cfg.collision_impl))
+                world, grow_spheres(spheres, clearance), dt, cfg.activation_distance, cfg.sweep_steps, True, cfg.collision_impl))
         else:
             cost += cfg.world_collision_weight * interpolated_world_cost(samples, dt, world, cfg, clearance)
     return cost
@@ -245,7 +243,7 @@ def interpolated_world_cost(samples, dt, world: World, cfg: TrajOptConfig, clear
     step = jnp.sqrt(jnp.sum((c[1:] - c[:-1]) ** 2, axis=-1) + 1e-12)  # (n-1, S), per dt / m
     step = jnp.maximum(jnp.pad(step, ((1, 0), (0, 0))), jnp.pad(step, ((0, 1), (0, 0))))
     margin = jax.lax.stop_gradient(cfg.interp_margin * step * (cfg.output_dt * m / dt))
-    inflated = jnp.concatenate([c, jnp.where(r > 0, r + margin + clearance, r)[..., None]], axis=-1)
+    inflated = grow_spheres(samples, margin + clearance)
     return jnp.sum(world_cost(world, inflated, cfg.activation_distance, cfg.collision_impl)) / m
 
 
