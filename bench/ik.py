@@ -36,6 +36,8 @@ def main(argv=None):
     ap.add_argument("--overhead", action="store_true",
                     help="also a tiny query (4 seeds, 2 LM steps, no world) as called and inside the caller's jit: "
                          "the host's share of a call")
+    ap.add_argument("--lm-seeds", type=int, default=None, metavar="K",
+                    help="--mbm: also a row with IKConfig(lm_seeds=K) (K LM seeds, the num_seeds nearest the goal go on)")
     ap.add_argument("--lm", type=int, default=None, metavar="K",
                     help="also rows with IKConfig(lm_iterations=K, lm_impl='auto') (K LM steps in the pose phase, "
                          "the kernel on a GPU; 0: the particle + L-BFGS pose phase); with --mbm in place of the "
@@ -141,7 +143,8 @@ def _pinocchio_rows(robot, n, rows):
 
 
 MBM_HEADER = ["config", "problems", "ms/batch", "success %", "bookshelf_small", "bookshelf_tall", "bookshelf_thin",
-              "box", "cage", "table_pick", "table_under_pick", "pos err p98 mm", "rot err p98 rad"]
+              "box", "cage", "table_pick", "table_under_pick", "pos err p98 mm", "rot err p98 rad",
+              "ok seeds median", "ok seeds p10", "ok seeds min"]
 
 
 def _mbm(robot, args):
@@ -170,16 +173,22 @@ def _mbm(robot, args):
              "`jax.vmap` of `solve_ik` over (world, goal, key), one call for all problems, the median of "
              f"{args.repeat} warm calls on {device_name()}. Success: 5 mm / 0.05 rad, within limits, self- and "
              "world-collision-free under the sphere model (the goal joints are a solution of every problem "
-             "valid under it). Scene columns: success % per scene. Errors over successes.")
+             "valid under it). Scene columns: success % per scene. Errors over successes. ok seeds: per problem, "
+             "how many of the num_seeds returned seeds succeed (what motion generation picks its trajopt targets "
+             "from): median, 10th percentile and minimum over the problems.")
     rows = LiveRows(name, title, MBM_HEADER, notes)
-    base = jm.IKConfig()
-    variants = [(f"default (pose_first_fraction={base.pose_first_fraction}, lm_iterations={base.lm_iterations})", base)]
+    base = jm.IKConfig(return_seeds=True)
+    variants = [(f"default (pose_first_fraction={base.pose_first_fraction}, lm_iterations={base.lm_iterations}, "
+                 f"lm_seeds={getattr(base, 'lm_seeds', 0)})", base)]
+    if args.lm_seeds is not None:
+        variants.append((f"lm_seeds={args.lm_seeds} (the {base.num_seeds} nearest the goal go on)",
+                         dataclasses.replace(base, lm_seeds=args.lm_seeds)))
     if args.lm is not None:
         variants.append((f"lm_iterations={args.lm}, lm_impl auto (" + (
             "LM pose phase" if args.lm else "particle + L-BFGS pose phase") + f", then "
             f"{base.lbfgs.max_iterations - base.pose_first_iterations()} collision L-BFGS iterations)",
             dataclasses.replace(base, lm_iterations=args.lm, lm_impl="auto")))
-    else:
+    elif args.lm_seeds is None:
         variants.append(("pose_first_fraction=0 (collision costs from the start)",
                          dataclasses.replace(base, pose_first_fraction=0.0, lm_iterations=0)))
     for label, cfg in variants:
@@ -190,9 +199,11 @@ def _mbm(robot, args):
         per = [100 * ok[m].mean() if m.any() else "-" for m in (np.array(scenes) == sc for sc in MBM_HEADER[4:11])]
         pe = np.asarray(res.position_error)[ok] * 1e3
         re = np.asarray(res.rotation_error)[ok]
+        n_ok = np.asarray(res.seed_success).sum(-1)
         rows.append([label, len(problems), t * 1e3, 100 * ok.mean()] + per +
                     [float(np.percentile(pe, 98)) if pe.size else float("nan"),
-                     float(np.percentile(re, 98)) if re.size else float("nan")])
+                     float(np.percentile(re, 98)) if re.size else float("nan"),
+                     float(np.median(n_ok)), float(np.percentile(n_ok, 10)), int(n_ok.min())])
     write_table(name, title, MBM_HEADER, rows, notes=notes)
     return 0
 

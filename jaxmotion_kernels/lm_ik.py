@@ -5,7 +5,8 @@ The function (per seed q0 (dof,) and goal frames, one per tool) is `jaxmotion.pl
 
     dq = -(J^T J + (damping |r|^2 + floor) I)^-1 J^T r,   per joint at most `step_clamp`,
 
-each iterate clipped to the joint limits, returning the iterate with the smallest |r|.
+each iterate clipped to the joint limits (a joint at a limit that descent would push out of range is
+held there: its row and column leave the system), returning the iterate with the smallest |r|.
 `pose_lm_reference` is that jnp function, vmapped.
 
 Kernel. One program runs `block` seeds, every quantity a `(block,)` vector in registers; a
@@ -220,8 +221,14 @@ def _lm_kernel(*refs, spec: _LMSpec, batch: int):
         best = [jnp.where(better, a, b) for a, b in zip(x, best)]
         best_e = jnp.where(better, e, best_e)
         lam = A(M(spec.damping, e), spec.floor)
-        Amat = [[A(JtJ[i][j], lam) if i == j else JtJ[i][j] for j in range(dof)] for i in range(dof)]
-        dq = _cholesky_solve(Amat, Jtr, dof, lanes)
+        # the reference's active set: a joint at a limit that descent (-J^T r) pushes outwards leaves
+        # the system (its row and column out, its step 0)
+        g = [lanes.vec(Jtr[d]) for d in range(dof)]
+        free = [~(((x[d] >= hi[d] - 1e-6) & (g[d] < 0)) | ((x[d] <= lo[d] + 1e-6) & (g[d] > 0))) for d in range(dof)]
+        Amat = [[jnp.where(free[i], lanes.vec(A(JtJ[i][j], lam)), lam) if i == j else
+                 (jnp.where(free[i] & free[j], lanes.vec(JtJ[i][j]), 0.0) if j < i else JtJ[i][j])
+                 for j in range(dof)] for i in range(dof)]
+        dq = _cholesky_solve(Amat, [jnp.where(free[d], g[d], 0.0) for d in range(dof)], dof, lanes)
         new = []
         for d in range(dof):
             step = -dq[d]

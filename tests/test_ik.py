@@ -81,6 +81,23 @@ def test_refine_pose_converges_against_fk(franka):
     assert np.all(np.asarray(out) >= lo - 1e-6) and np.all(np.asarray(out) <= up + 1e-6)
 
 
+def test_wider_lm_phase_keeps_the_seeds_nearest_the_goal(franka, round_trip):
+    """IKConfig.lm_seeds: the LM phase runs 4x the seeds (a Halton superset of num_seeds' draw with the
+    same key) and keeps the num_seeds nearest the goal, so at least as many reach it. From uniform seeds
+    about a third reach a Franka pose (9 of 4 x 8 here), so the best 8 of 32 reach it at least twice as often."""
+    goals = jnp.asarray(round_trip[0][:4])
+    counts = []
+    for cfg in (jm.IKConfig(num_seeds=8, return_seeds=True), jm.IKConfig(num_seeds=8, lm_seeds=32, return_seeds=True)):
+        res = jm.solve_ik(franka, goals, config=cfg, key=jax.random.PRNGKey(1))
+        assert res.seeds.shape == (4, 8, 7)
+        counts.append(np.asarray(res.seed_success).sum(-1))
+    assert np.all(counts[1] >= counts[0]) and counts[1].sum() >= 2 * counts[0].sum() > 0, counts
+    with pytest.raises(ValueError, match="lm_seeds"):
+        jm.IKConfig(num_seeds=8, lm_seeds=4)
+    with pytest.raises(ValueError, match="lm_seeds"):
+        jm.IKConfig(num_seeds=8, lm_seeds=16, lm_iterations=0)
+
+
 def test_unreachable_pose_reports_status_without_nan(round_trip):
     _, res = round_trip
     assert not np.any(np.asarray(res.success)[-2:])

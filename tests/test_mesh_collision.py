@@ -253,3 +253,14 @@ def test_meshes_of_another_robot_are_an_error(franka):
         jm.plan(franka, None, franka.retract, jnp.asarray([0.4, 0.0, 0.4, 0.0, 1.0, 0.0, 0.0]), CFG, meshes=object())
     with pytest.raises(ValueError, match="not a URDF robot"):
         load_collision_meshes(jm.load_robot("kuka_iiwa_14"))
+
+
+def test_plan_timed_with_meshes(franka, meshes, mesh_plans):
+    """`plan_timed(..., meshes=)` runs the same mesh rules stage by stage: with the x3 hand every IK
+    solution touches the table, so it ends MESH_COLLISION after every attempt, as `plan_batch` did."""
+    table, p, _, bad, _, _ = mesh_plans
+    res, times = jm.plan_timed(franka, table.world, jnp.asarray(p["start"], jnp.float32),
+                               jnp.asarray(_pose(p), jnp.float32), CFG, meshes=_grown(meshes, 3), warmup=False)
+    assert int(res.status) == st.MESH_COLLISION == int(bad.status[0]), st.name(res.status)
+    assert not bool(res.success) and not bool(res.ik_success)
+    assert times["attempts"] == CFG.max_attempts and times["mesh_check"] > 0.0

@@ -58,6 +58,52 @@ def _fns(robot, iterations: int):
     return _FNS[key]
 
 
+def _reduced_step(robot, x, goals, damping=1.0, floor=1e-6):
+    """One LM step by hand (numpy float64 on jax's float32 Jacobian): joints at a limit whose descent
+    direction points out of range leave the system; the others take the reduced Gauss-Newton step."""
+    res = lambda y: _pose_residual(robot, y, goals)  # noqa: E731
+    r = np.asarray(res(x), np.float64)
+    J = np.asarray(jax.jacfwd(res)(x), np.float64)
+    g = J.T @ r
+    lo, hi, xn = np.asarray(robot.lower), np.asarray(robot.upper), np.asarray(x)
+    free = ~(((xn >= hi - 1e-6) & (g < 0)) | ((xn <= lo + 1e-6) & (g > 0)))
+    Jf = J * free
+    A = Jf.T @ Jf + (damping * (r @ r) + floor) * np.eye(len(xn))
+    dq = -np.linalg.solve(A, g * free)
+    return np.clip(xn + np.clip(dq, -0.2, 0.2), lo, hi), free
+
+
+def test_joints_at_a_limit_leave_the_system(franka):
+    """Seeds with joint 2 at its upper limit and a goal beyond it (FK of joint 2 pushed past the limit):
+    one step of the kernel and of the reference holds joint 2 and moves the rest by the reduced system's
+    Gauss-Newton step, the same as numpy's; a seed whose descent points back into range keeps all joints."""
+    rng = np.random.default_rng(3)
+    lo, hi = np.asarray(franka.lower), np.asarray(franka.upper)
+    qg = rng.uniform(lo + 0.3, hi - 0.3, (8, 7)).astype(np.float32)
+    qg[:, 1] = hi[1]
+    x0 = qg + rng.normal(0, 0.05, qg.shape).astype(np.float32)
+    x0[:, 1] = hi[1]
+    beyond = qg.copy()
+    beyond[:, 1] = hi[1] + 0.2  # FK beyond the limit: descent pushes joint 2 up, out of range
+    inside = qg.copy()
+    inside[:, 1] = hi[1] - 0.3  # inside: descent pulls joint 2 back into range
+    kernel = jax.jit(lambda q, g: LM.pose_lm(franka, q, g, 1, step_clamp=0.2, impl="kernel"))
+    ref = jax.jit(lambda q, g: LM.pose_lm_reference(franka, q, g, 1, step_clamp=0.2))
+    for target, held in ((beyond, True), (inside, False)):
+        goals = jax.vmap(lambda q: jm.forward_kinematics(franka, q).tool_poses)(jnp.asarray(target))
+        want, free = zip(*(_reduced_step(franka, jnp.asarray(x), g) for x, g in zip(x0, goals)))
+        want, free = np.stack(want), np.stack(free)
+        assert np.all(free[:, 1] == (not held)) and np.all(free[:, [0, 2, 3, 4, 5, 6]])
+        for fn in (kernel, ref):
+            # one step returns the better of seed and step: the residual check keeps this honest
+            got = np.asarray(fn(jnp.asarray(x0), goals))
+            moved = _residual_norm(franka, want, goals) < _residual_norm(franka, x0, goals)
+            assert moved.all()
+            np.testing.assert_allclose(got, want, atol=5e-4)
+            if held:
+                assert np.all(got[:, 1] == np.float32(hi[1]))
+
+
 @pytest.mark.parametrize("name,iterations", [("franka_panda", 3), ("dual_ur10e", 4), ("mimic", 4)])
 def test_kernel_matches_reference(name, iterations, franka, mimic):
     robot = {"franka_panda": franka, "mimic": mimic}.get(name) or jm.load_robot(name)

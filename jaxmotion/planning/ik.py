@@ -97,6 +97,11 @@ class IKConfig:
     # either way (ik_mbm_cpu_lm.md). With 16 seeds it solved fewer of 1000 random poses (99.3%)
     lm_iterations: int = 60
     lm_step_clamp: float = 0.3  # rad (or m) per joint per LM step of the pose phase
+    # > num_seeds: the LM pose phase runs this many seeds and the num_seeds nearest the goal go on
+    # (to the collision phase, or as the solution). From uniform seeds about a third reach a Franka
+    # pose (the rest end at joint-limit minima), so a goal whose few solutions touch the world gets
+    # more candidates for the price of one wider LM launch (0: num_seeds)
+    lm_seeds: int = 0
     # the LM steps (pose phase and polish): "auto" (the kernel on a GPU, the reference elsewhere),
     # "kernel" or "reference". On an H100 without a world, 60 steps: batch 1 in 6.0 ms against
     # 12.7 ms, batch 1000 in 6.1 ms against 31.3 ms, 100% either way (bench/results/ik_lm.md)
@@ -110,6 +115,9 @@ class IKConfig:
         check_config_layout(self.fk_layout, "IKConfig")
         check_impl(self.collision_impl)
         check_impl(self.lm_impl)
+        if self.lm_seeds and (self.lm_seeds < self.num_seeds or not self.lm_iterations):
+            raise ValueError(f"IKConfig: lm_seeds ({self.lm_seeds}) must be 0 or >= num_seeds ({self.num_seeds}), "
+                             f"with lm_iterations > 0 ({self.lm_iterations})")
         if self.lm_iterations < 0 or not self.lm_step_clamp > 0:
             raise ValueError(f"IKConfig: lm_iterations must be >= 0 and lm_step_clamp > 0, got "
                              f"{self.lm_iterations}, {self.lm_step_clamp}")
@@ -212,7 +220,8 @@ def refine_pose(robot: Robot, q, goals, iterations: int, damping: float = 1.0, s
                 floor: float = 1e-6):
     """Levenberg-Marquardt on the pose residual of q (dof,) to goals (n_tools, 7): `iterations` damped
     Gauss-Newton steps dq = -(J^T J + damping |r|^2 I)^-1 J^T r (per joint at most `step_clamp` rad, the
-    result kept within the joint limits), returning the iterate with the smallest |r|. J comes from
+    result kept within the joint limits; a joint at a limit that descent would push out of range
+    is held there, its column out of J), returning the iterate with the smallest |r|. J comes from
     forward mode (dof JVPs), or reverse mode (12 n_tools VJPs) with the FK kernel's layout, whose
     custom VJP has no JVP."""
     res = lambda x: _pose_residual(robot, x, goals)  # noqa: E731
@@ -234,8 +243,15 @@ def refine_pose(robot: Robot, q, goals, iterations: int, damping: float = 1.0, s
         best, best_e = jnp.where(better, x, best), jnp.where(better, e, best_e)
         # lambda = damping |r|^2 (Yamashita-Fukushima): steps stay tame far off and grow to full
         # Gauss-Newton as r -> 0, so convergence stays fast near singular configurations too
-        A = jnp.einsum("id,ie->de", J, J, precision=jax.lax.Precision.HIGHEST) + (damping * e + floor) * eye_q
-        dq = -jnp.linalg.solve(A, jnp.einsum("id,i->d", J, r, precision=jax.lax.Precision.HIGHEST))
+        Jtr = jnp.einsum("id,i->d", J, r, precision=jax.lax.Precision.HIGHEST)
+        # active set: a joint at a limit whose descent direction (-J^T r) points out of its range
+        # stays there and leaves the system, so the other joints take the Gauss-Newton step of the
+        # reduced problem instead of one that assumed it moves (which the clip then breaks); seeds
+        # stalled at a limit otherwise end short of the pose (bench/results/ik_active_set_cpu.md)
+        free = ~(((x >= robot.upper - 1e-6) & (Jtr < 0)) | ((x <= robot.lower + 1e-6) & (Jtr > 0)))
+        Jf = J * free
+        A = jnp.einsum("id,ie->de", Jf, Jf, precision=jax.lax.Precision.HIGHEST) + (damping * e + floor) * eye_q
+        dq = -jnp.linalg.solve(A, Jtr * free)
         dq = jnp.clip(jnp.where(jnp.isfinite(dq), dq, 0.0), -step_clamp, step_clamp)
         return jnp.clip(x + dq, robot.lower, robot.upper), best, best_e
 
@@ -248,7 +264,8 @@ def _solve_one(robot: Robot, world: Optional[World], goals, key, seed_q, retract
     """One problem: goals (G, n_tools, 7), seed_q (n_given, dof) user seeds (may be empty);
     `clearance`: of the world-collision cost (`_ik_cost`; motion generation's retries)."""
     k_seed, k_particle = jax.random.split(key)
-    seeds = sample_configurations(k_seed, cfg.num_seeds, robot.lower, robot.upper)
+    n_lm = max(cfg.lm_seeds, cfg.num_seeds) if cfg.lm_iterations else cfg.num_seeds
+    seeds = sample_configurations(k_seed, n_lm, robot.lower, robot.upper)
     if seed_q.shape[0]:
         n = min(seed_q.shape[0], cfg.num_seeds)
         seeds = seeds.at[:n].set(jnp.clip(seed_q[:n], robot.lower, robot.upper))
@@ -265,7 +282,11 @@ def _solve_one(robot: Robot, world: Optional[World], goals, key, seed_q, retract
     polish = lambda q, gi: lm(q, gi, cfg.refine_iterations, 0.2)  # noqa: E731
     if cfg.lm_iterations:
         # LM pose phase (IKConfig.lm_iterations); non-finite steps are dropped, so seeds stay finite
-        seeds = lm(seeds, jnp.arange(cfg.num_seeds) % goals.shape[0], cfg.lm_iterations, cfg.lm_step_clamp)
+        seeds = lm(seeds, jnp.arange(n_lm) % goals.shape[0], cfg.lm_iterations, cfg.lm_step_clamp)
+        if n_lm > cfg.num_seeds:  # IKConfig.lm_seeds: the num_seeds nearest their goal go on
+            _, pe1, re1, _ = jax.vmap(lambda q: _goal_terms(robot, q, goals, cfg))(seeds)
+            err = jnp.min(scaled_pose_error(pe1, re1, cfg), -1)
+            seeds = seeds[jax.lax.top_k(-jnp.where(jnp.isfinite(err), err, jnp.inf), cfg.num_seeds)[1]]
         n_first = n_first if world is not None else cfg.lbfgs.max_iterations
     else:
         if cfg.particle is not None and cfg.particle.iterations > 0:
