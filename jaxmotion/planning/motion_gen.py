@@ -68,9 +68,10 @@ class PlanConfig:
     it after its start / goal checks. With k = -1 none of it is compiled.
     """
 
-    # 128 LM seeds, the 32 nearest the goal on to the collision phase (IKConfig.lm_seeds): on 17
-    # MotionBenchMaker goals with their worlds, collision-free seeds of 32 rose from a median of 11 to
-    # 32 (bench/results/ik_active_set_cpu.md)
+    # 128 LM seeds, the 32 nearest the goal on to the collision phase (IKConfig.lm_seeds): on 50
+    # MotionBenchMaker goals with their worlds the collision-free seeds of 32 per goal rose from a
+    # median of 11 to 32, the minimum from 1 to 4 (bench/results/ik_active_set_cpu.md): more distinct
+    # trajopt targets per attempt
     ik: IKConfig = IKConfig(num_seeds=32, lm_seeds=128)
     # the trajectory's collision cost starts no farther from obstacles than IK's (1 cm): with
     # TrajOptConfig's 2.5 cm the held terminal state was pushed off IK goals in tight spots (the
