@@ -1,6 +1,6 @@
 """The LM IK kernel (jaxmotion_kernels/lm_ik.py, Pallas interpret mode on the CPU) against its
 reference `ik.refine_pose`: iterates on random seeds and goals (Franka, the dual UR10e's two tools, a
-chain with a prismatic and a mimic joint), the untweaked Triton code path, batch shapes under jit and
+chain with a prismatic and a mimic joint), the active set at a joint limit against numpy, the untweaked Triton code path, batch shapes under jit and
 vmap, the implicit-differentiation VJP against finite differences of converged solves, bad input,
 and IK with the LM pose phase.
 
