@@ -47,6 +47,7 @@ from jax import lax
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as pltriton
 
+from jaxmotion._pytree import StaticArray
 from jaxmotion.costs import collision as _costs
 from jaxmotion.world.world import FAR_DISTANCE
 from jaxmotion_kernels import config as _config
@@ -221,37 +222,13 @@ def _fwd(spheres, buffer, pairs_key, cfg, interpret):
 
 def _bwd(pairs_key, cfg, interpret, res, g):
     pair, u = res
-    s = jnp.arange(pairs_key.n_spheres, dtype=jnp.int32)
-    oi = (s[None, :] == pair[0][:, None]).astype(g.dtype)  # (B, S); all-zero rows when inactive
-    oj = (s[None, :] == pair[1][:, None]).astype(g.dtype)
-    gc = (g[:, None, None] * (oj - oi)[:, :, None]) * jnp.swapaxes(u, 0, 1)[:, None, :]
-    gr = g[:, None] * (oi + oj)
-    d_spheres = jnp.concatenate([gc, gr[..., None]], axis=-1)
-    return d_spheres, jnp.sum(gr, axis=0)
+    return _costs.pair_gradient(pair, jnp.swapaxes(u, 0, 1), g, pairs_key.n_spheres)
 
 
 _self_collision_kernel_fn.defvjp(_fwd, _bwd)
 
 
 # ----------------------------------------------------------------------------------- public API
-
-
-class _PairsKey:
-    """Hashable (pair table, sphere count): a `custom_vjp` non-differentiable argument."""
-
-    __slots__ = ("array", "n_spheres", "_hash")
-
-    def __init__(self, array: np.ndarray, n_spheres: int):
-        self.array = array
-        self.n_spheres = int(n_spheres)
-        self._hash = hash((array.shape, array.tobytes(), self.n_spheres))
-
-    def __hash__(self):
-        return self._hash
-
-    def __eq__(self, other):
-        return (isinstance(other, _PairsKey) and self._hash == other._hash
-                and self.n_spheres == other.n_spheres and np.array_equal(self.array, other.array))
 
 
 def _check_pairs(pairs, n_spheres: int) -> np.ndarray:
@@ -310,6 +287,6 @@ def self_collision(spheres: jax.Array, pairs, buffer: jax.Array, *, impl: str = 
     if not jnp.issubdtype(spheres.dtype, jnp.floating):
         spheres = spheres.astype(jnp.float32)
     flat = spheres.reshape((-1, S, 4))
-    cost = _self_collision_kernel_fn(flat, buffer.astype(spheres.dtype), _PairsKey(pairs_np, S), cfg,
+    cost = _self_collision_kernel_fn(flat, buffer.astype(spheres.dtype), _costs.PairTable(StaticArray(pairs_np), S), cfg,
                                      _config.resolve_interpret(interpret))
     return cost.reshape(batch)

@@ -417,6 +417,38 @@ def test_self_collision_matches_brute_force_and_grads_hit_the_worst_pair(x64):
         C.self_collision_cost(jnp.asarray(spheres), np.array([[0, S]]))
 
 
+def test_self_collision_custom_jvp_matches_autodiff(x64):
+    """The factored derivative (one-hot weights on the maximising pair) against autodiff of the plain
+    formula: reverse mode w.r.t. spheres and buffer under jit and vmap, forward mode, and central
+    differences; 200 random configurations, about half of them in self-collision."""
+    rng = np.random.default_rng(11)
+    S, B = 10, 200
+    spheres = np.concatenate([rng.uniform(-0.25, 0.25, (B, S, 3)), rng.uniform(0.02, 0.08, (B, S, 1))], -1)
+    spheres[:7, 4, 3] = -1.0  # disabled spheres: no gradient
+    pairs = np.array([(i, j) for i in range(S) for j in range(i + 2, S)])
+    buffer = jnp.asarray(rng.uniform(0, 0.02, S))
+    sph = jnp.asarray(spheres)
+
+    def grads(fn):
+        f = lambda s, b: fn(s, pairs, b)  # noqa: E731
+        return jax.jit(jax.vmap(jax.value_and_grad(f, argnums=(0, 1)), in_axes=(0, None)))(sph, buffer)
+
+    (v, (gs, gb)), (v0, (gs0, gb0)) = grads(C.self_collision_cost), grads(C.self_collision_cost_autodiff)
+    hit = np.asarray(v0) > 0
+    assert 0.3 < hit.mean() < 0.9, "inputs should mix hits and misses"
+    np.testing.assert_allclose(v, v0, atol=1e-12)
+    np.testing.assert_allclose(gs, gs0, atol=1e-12)
+    np.testing.assert_allclose(gb, gb0, atol=1e-12)
+    assert np.all(np.asarray(gs)[:7, 4] == 0)
+    tangent = jnp.asarray(rng.normal(size=(B, S, 4)))
+    jv = lambda fn: jax.jvp(lambda s: fn(s, pairs, buffer), (sph,), (tangent,))[1]  # noqa: E731
+    np.testing.assert_allclose(jv(C.self_collision_cost), jv(C.self_collision_cost_autodiff), atol=1e-12)
+    eps = 1e-6
+    f = lambda s: C.self_collision_cost(s, pairs, buffer)  # noqa: E731
+    fd = (f(sph + eps * tangent) - f(sph - eps * tangent)) / (2 * eps)
+    np.testing.assert_allclose(jnp.sum(gs * tangent, axis=(-2, -1)), fd, atol=1e-6)
+
+
 # ---- in_collision ----
 
 def test_in_collision_with_the_franka(robot):

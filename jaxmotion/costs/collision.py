@@ -12,11 +12,15 @@ slots read `FAR_DISTANCE`, so they never contribute.
 
 from __future__ import annotations
 
+import dataclasses
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.custom_derivatives import SymbolicZero
 
+from jaxmotion._pytree import StaticArray
 from jaxmotion.geometry import sdf as _sdf
 from jaxmotion.geometry import voxel as _voxel
 from jaxmotion.world.world import FAR_DISTANCE, OBSTACLE_TYPES, World
@@ -435,14 +439,92 @@ def self_collision_distance(spheres, pairs, buffer=None) -> jax.Array:
     return jnp.min(d, axis=-1)
 
 
+@dataclasses.dataclass(frozen=True)
+class PairTable:
+    """A static (P, 2) int32 sphere-pair table and the sphere count, hashable: the non-differentiable
+    argument of the custom derivatives here and in the self-collision kernel."""
+
+    pairs: StaticArray
+    n_spheres: int
+
+    @property
+    def array(self) -> np.ndarray:
+        return self.pairs.array
+
+
+def pair_gradient(pair, u, g, n_spheres: int):
+    """The self-collision cost's VJP from its factored Jacobian (with g = 1: the Jacobian): pair (2, B) int (the maximising
+    pair (i, j), -1 where the cost is 0), u (B, 3) unit vector from c_j to c_i, g (B,) cotangent
+    -> (d spheres (B, S, 4), d buffer (S,)). d cost / d c_i = -u, d c_j = +u, d r_i = d r_j = 1:
+    one-hot rows instead of the scatter-add that autodiff of the gathered pairs makes."""
+    s = jnp.arange(n_spheres, dtype=jnp.int32)
+    oi = (s[None, :] == pair[0][:, None]).astype(g.dtype)  # (B, S); all-zero rows when inactive
+    oj = (s[None, :] == pair[1][:, None]).astype(g.dtype)
+    gc = (g[:, None, None] * (oj - oi)[:, :, None]) * u[:, None, :]
+    gr = g[:, None] * (oi + oj)
+    return jnp.concatenate([gc, gr[..., None]], axis=-1), jnp.sum(gr, axis=0)
+
+
+def _self_penetrations(spheres, rb, table: PairTable):
+    """spheres (B, S, 4), rb (B, S) radii + buffer -> per pair penetration (B, P), centre
+    differences c_i - c_j (B, P, 3) and distances (B, P); disabled pairs at -FAR_DISTANCE."""
+    i, j = table.array[:, 0], table.array[:, 1]
+    diff = spheres[:, i, :3] - spheres[:, j, :3]
+    dist = _sdf.safe_norm(diff)
+    pen = rb[:, i] + rb[:, j] - dist
+    enabled = (spheres[:, i, 3] > 0) & (spheres[:, j, 3] > 0)
+    return jnp.where(enabled, pen, -FAR_DISTANCE), diff, dist
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(2,))
+def _self_cost_flat(spheres, buffer, table: PairTable):
+    """spheres (B, S, 4), buffer (S,) -> (B,) cost."""
+    rb = spheres[..., 3] + buffer
+    return jnp.maximum(jnp.max(_self_penetrations(spheres, rb, table)[0], axis=-1), 0.0)
+
+
+@_self_cost_flat.defjvp
+def _self_cost_jvp(table, primals, tangents):
+    # the derivative is nonzero on the maximising pair's two spheres only; as one-hot weights the
+    # tangent map is elementwise, so its transpose (reverse mode) is too
+    spheres, buffer = primals
+    t_spheres, t_buffer = tangents
+    pen, diff, dist = _self_penetrations(spheres, spheres[..., 3] + buffer, table)
+    k = jnp.argmax(pen, axis=-1)  # the first maximising pair, as the kernel's strict comparison
+    best = jnp.take_along_axis(pen, k[:, None], axis=-1)[:, 0]
+    idx = jnp.asarray(table.array, jnp.int32)[k]  # (B, 2)
+    pair = jnp.where((best > 0)[None, :], idx.T, -1)
+    d = jnp.take_along_axis(diff, k[:, None, None], axis=1)[:, 0]
+    u = d / jnp.maximum(jnp.take_along_axis(dist, k[:, None], axis=-1), 1e-12)  # coincident: u = 0
+    w, _ = pair_gradient(pair, jax.lax.stop_gradient(u), jnp.ones_like(best), table.n_spheres)  # (B, S, 4)
+    w = jax.lax.stop_gradient(w)
+    return jnp.maximum(best, 0.0), jnp.sum(w * t_spheres, axis=(-2, -1)) + jnp.sum(w[..., 3] * t_buffer, axis=-1)
+
+
 def self_collision_cost(spheres, pairs, buffer=None) -> jax.Array:
     """cuRobo's self-collision cost: the largest penetration over the sphere pairs, >= 0.
 
     `max(0, max_{(i,j)} (r_i + b_i + r_j + b_j - |c_i - c_j|))` (NVlabs/curobo
     `self_collision_kernel.cu`, `self_collision_distance_kernel`); the gradient flows to the two
-    spheres of the maximising pair, along the line between their centres. Shapes as in
+    spheres of the maximising pair, along the line between their centres (a custom JVP with that
+    factored Jacobian: autodiff's scatter-add over all P gathered pairs made value+grad ~10x the
+    value on a GPU, bench/results/collision.md). Ties pick the first maximising pair. Shapes as in
     `self_collision_distance`; returns (...).
     """
+    spheres = _check_spheres(spheres)
+    S = spheres.shape[-2]
+    p = _pairs_array(pairs, S)
+    batch = spheres.shape[:-2]
+    if p.shape[0] == 0:
+        return jnp.zeros(batch, spheres.dtype)
+    buf = jnp.zeros((S,), spheres.dtype) if buffer is None else jnp.asarray(buffer, spheres.dtype)
+    flat = spheres.reshape((-1, S, 4))
+    return _self_cost_flat(flat, buf, PairTable(StaticArray(p.astype(np.int32)), S)).reshape(batch)
+
+
+def self_collision_cost_autodiff(spheres, pairs, buffer=None) -> jax.Array:
+    """`self_collision_cost` differentiated by autodiff through `self_collision_distance` (the
+    plain formula; tests check the custom JVP against it)."""
     return jnp.maximum(-self_collision_distance(spheres, pairs, buffer), 0.0)
 
 
