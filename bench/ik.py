@@ -38,6 +38,9 @@ def main(argv=None):
                          "the host's share of a call")
     ap.add_argument("--lm-seeds", type=int, default=None, metavar="K",
                     help="--mbm: also a row with IKConfig(lm_seeds=K) (K LM seeds, the num_seeds nearest the goal go on)")
+    ap.add_argument("--collision-seeds", default=None, metavar="K[,K...]",
+                    help="also rows with IKConfig(collision_seeds=K) (the collision phase on K of the num_seeds "
+                         "seeds): bookshelf rows, or with --mbm rows of their own")
     ap.add_argument("--lm", type=int, default=None, metavar="K",
                     help="also rows with IKConfig(lm_iterations=K, lm_impl='auto') (K LM steps in the pose phase, "
                          "the kernel on a GPU; 0: the particle + L-BFGS pose phase); with --mbm in place of the "
@@ -63,6 +66,9 @@ def main(argv=None):
     elif not (args.quick or args.cpu):  # the Pallas collision kernels inside IK, same problems
         runs.append(("bookshelf_small, Pallas kernels", shelf, dataclasses.replace(cfg, collision_impl="kernel"),
                      [n for n in sizes if n == 1000]))
+    for k in _ks(args.collision_seeds):
+        runs += [(f"{w}, collision_seeds={k}", wd, dataclasses.replace(c, collision_seeds=k), sz)
+                 for w, wd, c, sz in runs[:] if wd is not None and c.collision_seeds == cfg.collision_seeds]
     if args.lm is not None:
         lm_cfg = dataclasses.replace(cfg, lm_iterations=args.lm, lm_impl="auto")  # the kernel on a GPU
         what = f"LM pose phase ({args.lm} steps, lm_impl auto)" if args.lm else "particle + L-BFGS pose phase"
@@ -109,7 +115,7 @@ def _notes(cfg):
             "no world: the whole solve)" if cfg.lm_iterations else "particle warm start and L-BFGS")
     return (f"FK layout: {fk_layout()}. IKConfig: {cfg.num_seeds} seeds; pose phase: {pose}; with a world then "
             f"{cfg.lbfgs.max_iterations - cfg.pose_first_iterations()} L-BFGS iterations on the full cost and "
-            f"{cfg.refine_iterations} LM polish steps; rows naming a pose phase: IKConfig(lm_iterations=K, lm_impl='auto') "
+            f"{cfg.refine_iterations} LM polish steps for {cfg.collision_seeds or 'all'} of the seeds (collision_seeds); rows naming a pose phase: IKConfig(lm_iterations=K, lm_impl='auto') "
             "(jaxmotion_kernels.pose_lm, the kernel on a GPU; K = 0: the particle + L-BFGS pose phase); "
             "bookshelf rows: collision-free IK in mbm_bookshelf_small_0 (world capacity = its obstacle counts; "
             "targets from collision-free random configurations), success includes collision-free; 'Pallas kernels': the same with IKConfig(collision_impl='kernel').\n"
@@ -140,6 +146,11 @@ def _pinocchio_rows(robot, n, rows):
     pct = lambda a, p: float(np.percentile(a, p)) if a.size else float("nan")  # noqa: E731
     rows.append([f"pinocchio DLS IK, CPU, 1 problem/call (none, {n} problems)", 1, t * 1e3, 1 / t, 100 * ok.mean(),
                  pct(pe, 50), pct(pe, 98), pct(re, 50), pct(re, 98)])
+
+
+def _ks(text):
+    """'8,16' -> [8, 16]; None -> []."""
+    return [int(v) for v in text.split(",")] if text else []
 
 
 MBM_HEADER = ["config", "problems", "ms/batch", "success %", "bookshelf_small", "bookshelf_tall", "bookshelf_thin",
@@ -179,16 +190,19 @@ def _mbm(robot, args):
     rows = LiveRows(name, title, MBM_HEADER, notes)
     base = jm.IKConfig(return_seeds=True)
     variants = [(f"default (pose_first_fraction={base.pose_first_fraction}, lm_iterations={base.lm_iterations}, "
-                 f"lm_seeds={getattr(base, 'lm_seeds', 0)})", base)]
+                 f"lm_seeds={base.lm_seeds}, collision_seeds={base.collision_seeds})", base)]
     if args.lm_seeds is not None:
         variants.append((f"lm_seeds={args.lm_seeds} (the {base.num_seeds} nearest the goal go on)",
                          dataclasses.replace(base, lm_seeds=args.lm_seeds)))
+    for k in _ks(args.collision_seeds):
+        variants += [(f"{label}, collision_seeds={k} (the collision phase on {k or 'all'} of the {c.num_seeds} seeds)",
+                      dataclasses.replace(c, collision_seeds=k)) for label, c in variants[:]]
     if args.lm is not None:
         variants.append((f"lm_iterations={args.lm}, lm_impl auto (" + (
             "LM pose phase" if args.lm else "particle + L-BFGS pose phase") + f", then "
             f"{base.lbfgs.max_iterations - base.pose_first_iterations()} collision L-BFGS iterations)",
             dataclasses.replace(base, lm_iterations=args.lm, lm_impl="auto")))
-    elif args.lm_seeds is None:
+    elif args.lm_seeds is None and not args.collision_seeds:
         variants.append(("pose_first_fraction=0 (collision costs from the start)",
                          dataclasses.replace(base, pose_first_fraction=0.0, lm_iterations=0)))
     for label, cfg in variants:

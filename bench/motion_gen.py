@@ -569,6 +569,9 @@ def build_parser():
                     help="trajopt's L-BFGS with freeze_finished=False (no per-iteration selects of finished seeds)")
     ap.add_argument("--lm-impl", default=None, choices=["reference", "auto", "kernel"],
                     help="override the config's IKConfig.lm_impl (the LM steps: jnp, or the kernel on a GPU)")
+    ap.add_argument("--ik-collision-seeds", type=int, default=None, metavar="K",
+                    help="override the config's IKConfig.collision_seeds (the IK collision phase on K of its seeds; "
+                         "0: all)")
     ap.add_argument("--no-mesh-check", action="store_true",
                     help="plan without the planner's mesh check (plan(..., meshes=)): spheres only")
     ap.add_argument("--no-ompl", action="store_true")
@@ -650,6 +653,9 @@ def main(argv=None) -> int:
     if args.lm_impl is not None:
         cfg = dataclasses.replace(cfg, ik=dataclasses.replace(cfg.ik, lm_impl=args.lm_impl))
         cfg_label += f"; IK lm_impl={args.lm_impl!r}"
+    if args.ik_collision_seeds is not None:
+        cfg = dataclasses.replace(cfg, ik=dataclasses.replace(cfg.ik, collision_seeds=args.ik_collision_seeds))
+        cfg_label += f"; IK collision_seeds={args.ik_collision_seeds}"
     from jaxmotion.robot.kinematics import layout_for_batch
     env_layout = os.environ.get("JAXMOTION_FK_LAYOUT")
     cfg_label += (f"; FK layout {env_layout!r} (JAXMOTION_FK_LAYOUT)" if env_layout else

@@ -147,6 +147,42 @@ def test_collision_free_ik_never_collides_and_goal_sets(franka, shelf, shelf_ik)
     assert np.all(np.asarray(res.status)[bad] != st.SUCCESS)
 
 
+def _eqns(jaxpr):
+    """Every equation of a jaxpr and of the jaxprs nested in its equations' parameters."""
+    for e in jaxpr.eqns:
+        yield e
+        for p in e.params.values():
+            for sub in (p if isinstance(p, (tuple, list)) else (p,)):
+                inner = getattr(sub, "jaxpr", sub)
+                if hasattr(inner, "eqns"):
+                    yield from _eqns(inner)
+
+
+def test_collision_phase_on_some_of_the_seeds(franka, shelf, shelf_ik):
+    """IKConfig.collision_seeds: the collision phase's L-BFGS runs on 4 of the 16 seeds (its loop
+    carries (B, 4, dof) iterates, not (B, 16, dof)), the rest keep their pose-phase result; the solutions stay collision-free and
+    the goal sets' answers right."""
+    import dataclasses
+
+    sets, flip, _ = shelf_ik
+    cfg = dataclasses.replace(CFG, collision_seeds=4, return_seeds=True)
+    with pytest.raises(ValueError, match="collision_seeds"):
+        dataclasses.replace(CFG, collision_seeds=-1)
+    jaxpr = jax.make_jaxpr(lambda g: jm.solve_ik(franka, g, shelf, cfg, goal_set=True).q)(jnp.asarray(sets))
+    n_rest = CFG.lbfgs.max_iterations - CFG.pose_first_iterations()
+    carries = {tuple(v.aval.shape) for e in _eqns(jaxpr.jaxpr)
+               if e.primitive.name == "scan" and e.params["length"] == n_rest for v in e.outvars}
+    B = len(sets)
+    assert (B, 4, 7) in carries and (B, 16, 7) not in carries, sorted(carries)
+    res = jm.solve_ik(franka, jnp.asarray(sets), shelf, config=cfg, goal_set=True, key=jax.random.PRNGKey(5))
+    ok = np.asarray(res.success)
+    assert ok.mean() >= 0.8 and res.seeds.shape == (B, 16, 7)
+    assert not np.any(np.asarray(_IN_COLLISION(franka, shelf, res.q)) & ok)
+    np.testing.assert_array_equal(np.asarray(res.goal_index)[ok], flip[ok].astype(int))
+    seed_hit = np.asarray(_IN_COLLISION(franka, shelf, res.seeds))
+    assert not np.any(seed_hit & np.asarray(res.seed_success))
+
+
 def test_clearance_grows_the_spheres_of_the_world_cost(franka, shelf):
     """IK's cost with `clearance` (motion generation's per-link retry clearance, () or per sphere) is the
     world term of a robot whose spheres are that much larger, value and gradient; without

@@ -102,6 +102,15 @@ class IKConfig:
     # pose (the rest end at joint-limit minima), so a goal whose few solutions touch the world gets
     # more candidates for the price of one wider LM launch (0: num_seeds)
     lm_seeds: int = 0
+    # with a world, > 0: the collision phase (L-BFGS on the full cost, then the LM polish) runs on this
+    # many of the num_seeds seeds per problem (at most num_seeds), those that failed the pose phase's
+    # evaluation first (reached but colliding, then the nearest the goal); the rest keep their pose-phase
+    # result. The phase is most of a collision-free solve's cost and scales with its seeds (0: all).
+    # 8 by default: on 50 MotionBenchMaker goals with their worlds (CPU) 100% either way, the median
+    # collision-free seeds of 32 per goal 10.5 against 11 (lm_seeds=128: 32 either way, minimum 4), in
+    # 2.0 s against 7.1 s (bench/results/ik_collision_seeds_cpu.md): most seeds the LM phase brings to the
+    # pose are clear already or stay stuck
+    collision_seeds: int = 8
     # the LM steps (pose phase and polish): "auto" (the kernel on a GPU, the reference elsewhere),
     # "kernel" or "reference". On an H100 without a world, 60 steps: batch 1 in 6.0 ms against
     # 12.7 ms, batch 1000 in 6.1 ms against 31.3 ms, 100% either way (bench/results/ik_lm.md)
@@ -118,6 +127,8 @@ class IKConfig:
         if self.lm_seeds and (self.lm_seeds < self.num_seeds or not self.lm_iterations):
             raise ValueError(f"IKConfig: lm_seeds ({self.lm_seeds}) must be 0 or >= num_seeds ({self.num_seeds}), "
                              f"with lm_iterations > 0 ({self.lm_iterations})")
+        if self.collision_seeds < 0:
+            raise ValueError(f"IKConfig: collision_seeds must be >= 0 (0: all seeds), got {self.collision_seeds}")
         if self.lm_iterations < 0 or not self.lm_step_clamp > 0:
             raise ValueError(f"IKConfig: lm_iterations must be >= 0 and lm_step_clamp > 0, got "
                              f"{self.lm_iterations}, {self.lm_step_clamp}")
@@ -301,9 +312,19 @@ def _solve_one(robot: Robot, world: Optional[World], goals, key, seed_q, retract
                 _, pe1, re1, _ = jax.vmap(lambda q: _goal_terms(robot, q, goals, cfg))(seeds)
                 seeds = polish(seeds, jnp.argmin(scaled_pose_error(pe1, re1, cfg), -1))
     n_rest = cfg.lbfgs.max_iterations - n_first
-    x = jax.vmap(lambda s: lbfgs(fun, s, n_rest))(seeds) if n_rest else seeds
-    q_all = jnp.where(jnp.isfinite(x), x, seeds)
     evaluate = jax.vmap(lambda q: _evaluate(robot, world, q, goals, cfg))
+    n_col = min(cfg.collision_seeds, cfg.num_seeds) if world is not None and n_rest else 0
+    if 0 < n_col < cfg.num_seeds:  # IKConfig.collision_seeds: the failed seeds nearest success get the phase
+        ok0, pe0, re0, _, st0 = evaluate(seeds)
+        err0 = scaled_pose_error(pe0, re0, cfg)
+        rank = jnp.where(ok0, 2e6, jnp.where(st0 == st.IN_COLLISION, 0.0, 1e6) + jnp.where(
+            jnp.isfinite(err0), jnp.minimum(err0, 1e5), 1e5))
+        sel = jax.lax.top_k(-rank, n_col)[1]
+        x = jax.vmap(lambda s: lbfgs(fun, s, n_rest))(seeds[sel])
+        x = seeds.at[sel].set(jnp.where(jnp.isfinite(x), x, seeds[sel]))
+    else:
+        x = jax.vmap(lambda s: lbfgs(fun, s, n_rest))(seeds) if n_rest else seeds
+    q_all = jnp.where(jnp.isfinite(x), x, seeds)
     ok, pe, re, g, status = evaluate(q_all)
     if cfg.refine_iterations and n_rest:  # (an LM-only solve ends polished)
         # polish each seed towards the goal it is nearest; keep the polish unless it loses a

@@ -71,8 +71,10 @@ class PlanConfig:
     # 128 LM seeds, the 32 nearest the goal on to the collision phase (IKConfig.lm_seeds): on 50
     # MotionBenchMaker goals with their worlds the collision-free seeds of 32 per goal rose from a
     # median of 11 to 32, the minimum from 1 to 4 (bench/results/ik_active_set_cpu.md): more distinct
-    # trajopt targets per attempt
-    ik: IKConfig = IKConfig(num_seeds=32, lm_seeds=128)
+    # trajopt targets per attempt. The IK collision phase runs on all 32 (collision_seeds=0, not
+    # IKConfig's 8): on the 7 hard problems of bench/results/motion_gen_cpu_ikcs{0,8}.md (CPU) 8 needed
+    # a second attempt on one of them and no less plan time (trajopt, not IK, is most of a plan)
+    ik: IKConfig = IKConfig(num_seeds=32, lm_seeds=128, collision_seeds=0)
     # the trajectory's collision cost starts no farther from obstacles than IK's (1 cm): with
     # TrajOptConfig's 2.5 cm the held terminal state was pushed off IK goals in tight spots (the
     # MotionBenchMaker bookshelf goal has 1.03 cm clearance: TRAJOPT_FAIL at 3.4 cm, now reached)
