@@ -161,11 +161,13 @@ def plan_config(name: str):
     import jaxmotion as jm
 
     if name == "default":
-        return jm.PlanConfig(), "default PlanConfig() (geometric-planner seeds from attempt 2)"
+        return jm.PlanConfig(), "default PlanConfig() (geometric-planner seeds in every attempt)"
     if name == "nograph":  # the default before geometric-planner seeds were on (commit 612f54b and earlier)
         return jm.PlanConfig(graph_seeds_after=-1), "PlanConfig(graph_seeds_after=-1): no geometric-planner seeds"
     if name == "graph0":
         return jm.PlanConfig(graph_seeds_after=0), "PlanConfig(graph_seeds_after=0): geometric-planner seeds in every attempt"
+    if name == "graph1":  # the default before 2026-12-23
+        return jm.PlanConfig(graph_seeds_after=1), "PlanConfig(graph_seeds_after=1): geometric-planner seeds from attempt 2"
     if name == "trialgrad":  # the line searches before values-first (every trial's gradient)
         import dataclasses
         d = jm.PlanConfig()
@@ -192,7 +194,7 @@ def plan_config(name: str):
         cfg = jm.PlanConfig(num_goal_seeds=8, num_via_seeds=2, graph_seeds_after=1)
         return cfg, ("wide PlanConfig(num_goal_seeds=8, num_via_seeds=2, graph_seeds_after=1): 10 trajopt seeds, "
                      "plus a geometric-planner seed from attempt 2 on")
-    raise SystemExit(f"unknown --config {name!r} (default, trialgrad, nograph, graph0, cpu, wide)")
+    raise SystemExit(f"unknown --config {name!r} (default, trialgrad, nograph, graph0, graph1, cpu, wide)")
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -553,7 +555,7 @@ def build_parser():
     ap.add_argument("--devices", type=int, default=1,
                     help="batched: split each plan_batch call over this many local devices "
                          "(jaxmotion.plan_batch_sharded; 1: plain plan_batch)")
-    ap.add_argument("--config", default=None, choices=["default", "trialgrad", "nograph", "graph0", "cpu", "wide"],
+    ap.add_argument("--config", default=None, choices=["default", "trialgrad", "nograph", "graph0", "graph1", "cpu", "wide"],
                     help="PlanConfig: default (GPU), trialgrad (default with every line-search trial's gradient), "
                          "the small CPU one (default with --quick) or wide (more seeds)")
     ap.add_argument("--max-attempts", type=int, default=None, help="override the config's PlanConfig.max_attempts")
@@ -572,6 +574,9 @@ def build_parser():
     ap.add_argument("--ik-collision-seeds", type=int, default=None, metavar="K",
                     help="override the config's IKConfig.collision_seeds (the IK collision phase on K of its seeds; "
                          "0: all)")
+    ap.add_argument("--ik-collision-iterations", type=int, default=None, metavar="N",
+                    help="the IK collision phase's L-BFGS iterations (IKConfig.pose_first_fraction set to "
+                         "1 - N / lbfgs.max_iterations)")
     ap.add_argument("--no-mesh-check", action="store_true",
                     help="plan without the planner's mesh check (plan(..., meshes=)): spheres only")
     ap.add_argument("--no-ompl", action="store_true")
@@ -656,6 +661,14 @@ def main(argv=None) -> int:
     if args.ik_collision_seeds is not None:
         cfg = dataclasses.replace(cfg, ik=dataclasses.replace(cfg.ik, collision_seeds=args.ik_collision_seeds))
         cfg_label += f"; IK collision_seeds={args.ik_collision_seeds}"
+    if args.ik_collision_iterations is not None:
+        total = cfg.ik.lbfgs.max_iterations
+        if not 1 <= args.ik_collision_iterations <= total:
+            raise SystemExit(f"--ik-collision-iterations must be in [1, {total}], got {args.ik_collision_iterations}")
+        cfg = dataclasses.replace(cfg, ik=dataclasses.replace(
+            cfg.ik, pose_first_fraction=1.0 - args.ik_collision_iterations / total))
+        assert total - cfg.ik.pose_first_iterations() == args.ik_collision_iterations
+        cfg_label += f"; IK collision phase {args.ik_collision_iterations} L-BFGS iterations"
     from jaxmotion.robot.kinematics import layout_for_batch
     env_layout = os.environ.get("JAXMOTION_FK_LAYOUT")
     cfg_label += (f"; FK layout {env_layout!r} (JAXMOTION_FK_LAYOUT)" if env_layout else

@@ -84,10 +84,14 @@ class PlanConfig:
     max_attempts: int = 3
     start_limit_tolerance: float = 1e-4  # rad a start may sit outside its limits (then clipped)
     # from this attempt on (0-based), one seed comes from the geometric planner (-1: never). From the
-    # second attempt by default: straight and retract seeds that start through an obstacle (a goal
-    # under a table) stay stuck in it, while the planner's path goes around (MotionBenchMaker
-    # table_under_pick on the CPU: 4 of 4 first-attempt TRAJOPT_FAILs feasible with its seed)
-    graph_seeds_after: int = 1
+    # first attempt by default: straight and retract seeds that start through an obstacle (a goal
+    # under a table, a reach into a shelf) stay stuck in it, while the planner's path goes around.
+    # With the planner from the second attempt (1, the default until 2026-12-23), on 11
+    # MotionBenchMaker problems that needed a retry the first attempt solved 1 and 8 with it from the
+    # first (the 3 left: MESH_COLLISION); the 7 hard problems took 1.14 attempts in mean against
+    # 1.57, all validated either way (CPU, bench/results/motion_gen_cpu_graph0.md). (With 1 the first
+    # attempt's planner slot holds a straight line to the first IK target, a copy of the first seed.)
+    graph_seeds_after: int = 0
     # the planner is the way out where trajopt from straight seeds is stuck (a reach through the
     # MotionBenchMaker cage's slots), so it gets six more rounds than plan_path's default, at the
     # 10th round's shapes: on 119 cage and table_under_pick joint goals (CPU) 116 solved against
