@@ -57,15 +57,8 @@ def main(argv=None) -> int:
     @jax.jit
     def seed_checks(traj2, dt1, goal_pose, goal_q, world):
         """(2N, 6) bool: each seed passes each of CHECKS (as finish_trajectories evaluates them)."""
-        n_out = tc.max_output_steps
-        ratio = jax.vmap(lambda x, dt: to.interpolated_limit_ratio(
-            x, dt, tc.output_dt, n_out, robot.velocity_limit, robot.acceleration_limit, robot.jerk_limit))(traj2, dt1)
-        dt2 = jnp.maximum(dt1 * ratio * tc.retime_margin, tc.min_dt)
-        reached, free, within, *_ = jax.vmap(
-            lambda x, dt: to.evaluate_trajectory(x, dt, robot, world, goal_pose, goal_q, tc, False))(traj2, dt2)
-        path_free, path_within = jax.vmap(lambda x, dt: to.interpolated_feasible(x, dt, robot, world, tc))(traj2, dt2)
-        fits = jax.vmap(to.moving_duration)(traj2, dt2) <= (n_out - 1) * tc.output_dt
-        return jnp.stack([reached, free, path_free, within, path_within, fits], -1)
+        c = to.final_checks(robot, world, traj2, dt1, goal_pose, goal_q, tc, False)
+        return jnp.stack([c[k] for k in ("reached", "free", "path_free", "within", "path_within", "fits")], -1)
 
     rows, first_fail = [], np.zeros((2, len(CHECKS)), int)
     by_source: dict = {}
@@ -79,23 +72,11 @@ def main(argv=None) -> int:
             rows.append([pr["position"], pr["scene"], "invalid start or goal"] + ["-"] * 5)
             continue
         key = jax.random.fold_in(jax.random.PRNGKey(args.seed), 0)  # as plan's problem 0
-        k_ik, k_traj, k_graph = mg._t_keys(key, jnp.int32(0))
-        clearance = mg._sphere_clearance(robot, meshes, mg._no_parts(meshes, world), cfg)
-        targets, target_ok, ik_ok, blocked, _ = mg._t_ik(robot, world, start_c, goal_pose, goal_q, k_ik, cfg=cfg,
-                                                         joint_goal=False, meshes=meshes, clearance=clearance,
-                                                         layout=layout)
-        traj = mg._t_seeds(robot, world, start_c, targets, target_ok, jnp.int32(0), k_graph, cfg=cfg, layout=layout)
-        dts = jnp.full((traj.shape[0],), tc.initial_dt, traj.dtype)
-        last, last_dt = traj, dts
-        for s in range(tc.stages):
-            prev, prev_dt, last_dt = last, last_dt, dts
-            traj, dts, last = mg._t_stage(robot, world, start_c, traj, dts, goal_pose, targets[0], k_traj,
-                                          jnp.int32(s), clearance=clearance, cfg=tc, joint_goal=False, layout=layout)
-        res = mg._t_finish(robot, world, last, last_dt, prev, prev_dt, goal_pose, targets[0], cfg=tc,
-                           joint_goal=False, layout=layout)
-        res, mesh_hit, _ = mg._t_mesh(robot, world, meshes, res, cfg=cfg, ik_blocked=blocked, layout=layout)
+        (res, _, aimed, _, _, mesh_hit), _, (last, last_dt, prev, prev_dt, target_ok) = mg._staged_attempt(
+            robot, world, start_c, goal_pose, goal_q, key, 0, mg._no_parts(meshes, world), cfg, False, meshes, layout,
+            lambda name, dt: None)
         checks = np.asarray(seed_checks(jnp.concatenate([last, prev]), jnp.concatenate([last_dt, prev_dt]),
-                                        goal_pose, targets[0], world))
+                                        goal_pose, aimed, world))
         n = last.shape[0]
         cells = []
         for h in range(2):
@@ -118,10 +99,11 @@ def main(argv=None) -> int:
         summary.append(f"| {name} | " + " | ".join(str(v) for v in first_fail[h]) + " |")
     summary += ["", "## Last-stage seeds feasible, by seed kind", "", "| seed kind | seeds | feasible |", "|---|---|---|"]
     summary += [f"| {k} | {v[0]} | {v[1]} |" for k, v in by_source.items()]
+    graph_note = ("" if cfg.graph_seeds_after <= 0 else " (the first attempt's graph slot holds a straight line to "
+                                                         "the first IK target, as the first seed)")
     on_cpu = jax.default_backend() == "cpu"
     name = args.name or ("attempt_failures_cpu" if on_cpu else "attempt_failures")
-    notes = (f"Measured on {device_name()}. Config: {cfg_label}; seeds per attempt: {', '.join(sources)} (the "
-             f"first attempt's graph slot holds a straight line to the first IK target). MotionBenchMaker pose goals "
+    notes = (f"Measured on {device_name()}. Config: {cfg_label}; seeds per attempt: {', '.join(sources)}{graph_note}. MotionBenchMaker pose goals "
              f"(--problems {args.problems}), attempt 1 of `plan` with key {args.seed} run stage by stage as "
              "`plan_timed` does, mesh check on. Status: of the attempt (SUCCESS, the mesh check failed the chosen "
              "plan, or no seed passed the sphere-model checks). Per seed: the first of the final checks it fails "

@@ -555,6 +555,44 @@ def _timed(fn, *args, **kwargs):
     return out, time.perf_counter() - t0
 
 
+def _staged_attempt(robot, world, start_c, goal_pose, goal_q, key, i: int, parts, cfg: PlanConfig, joint_goal: bool,
+                    meshes, lay, add):
+    """Attempt i of `plan` as the separately jitted stage programs (blocking after each, wall times
+    summed into `add(name, s)`): -> (attempt output as `_attempt`'s, mesh parts hit so far, (the last
+    stage's and the one before's trajectories and dts: last, last_dt, prev, prev_dt; target_ok))."""
+    tc = cfg.trajopt
+    k_ik, k_traj, k_graph = _t_keys(key, jnp.int32(i))
+    clearance = _sphere_clearance(robot, meshes, parts, cfg)
+    (targets, target_ok, ik_ok, blocked, ik_parts), dt = _timed(
+        _t_ik, robot, world, start_c, goal_pose, goal_q, k_ik, cfg=cfg, joint_goal=joint_goal, meshes=meshes,
+        clearance=clearance, layout=lay)
+    parts = parts | ik_parts
+    add("ik", dt)
+    attempt = jnp.int32(i)
+    traj, dt = _timed(_t_seeds, robot, world, start_c, targets, target_ok, attempt, k_graph, cfg=cfg, layout=lay)
+    add("seeding", dt)
+    graph_ok = (_t_graph_ok(robot, world, start_c, targets, target_ok, attempt, k_graph, cfg=cfg, layout=lay)
+                if cfg.graph_seeds_after >= 0 else jnp.asarray(False))
+    dts = jnp.full((traj.shape[0],), tc.initial_dt, traj.dtype)
+    last, last_dt = traj, dts
+    for s in range(tc.stages):
+        prev, prev_dt, last_dt = last, last_dt, dts
+        (traj, dts, last), dt = _timed(_t_stage, robot, world, start_c, traj, dts, goal_pose, targets[0], k_traj,
+                                       jnp.int32(s), clearance=clearance, cfg=tc, joint_goal=joint_goal, layout=lay)
+        add(f"trajopt_stage{s + 1}", dt)
+    res, dt = _timed(_t_finish, robot, world, last, last_dt, prev, prev_dt, goal_pose, targets[0], cfg=tc,
+                     joint_goal=joint_goal, layout=lay)
+    add("finish", dt)
+    mesh_hit = jnp.zeros((), bool)
+    if meshes is not None and world is not None:
+        (res, mesh_hit, hit_parts), dt = _timed(_t_mesh, robot, world, meshes, res, cfg=cfg, ik_blocked=blocked,
+                                                layout=lay)
+        parts = parts | hit_parts
+        add("mesh_check", dt)
+    source = jnp.asarray(_seed_layout(cfg), jnp.int32)[res.seed_index]
+    return (res, ik_ok, targets[0], source, graph_ok, mesh_hit), parts, (last, last_dt, prev, prev_dt, target_ok)
+
+
 def _plan_staged(robot, world, start, goal_pose, goal_q, key, cfg: PlanConfig, joint_goal: bool, meshes=None):
     import time
 
@@ -568,45 +606,15 @@ def _plan_staged(robot, world, start, goal_pose, goal_q, key, cfg: PlanConfig, j
     (start_code, start_c, goal_ok, goal_pose, goal_q), dt = _timed(
         _t_prepare, robot, world, start, goal_pose, goal_q, cfg=cfg, joint_goal=joint_goal, meshes=meshes, layout=lay)
     add("start_validation", dt)
-    tc = cfg.trajopt
-    check_horizon(tc)
+    check_horizon(cfg.trajopt)
     out, n = None, 0
     parts = _no_parts(meshes, world)
     if bool(start_code == st.SUCCESS) and bool(goal_ok):
         for i in range(cfg.max_attempts):
-            k_ik, k_traj, k_graph = _t_keys(key, jnp.int32(i))
-            clearance = _sphere_clearance(robot, meshes, parts, cfg)
-            (targets, target_ok, ik_ok, blocked, ik_parts), dt = _timed(
-                _t_ik, robot, world, start_c, goal_pose, goal_q, k_ik, cfg=cfg, joint_goal=joint_goal, meshes=meshes,
-                clearance=clearance, layout=lay)
-            parts = parts | ik_parts
-            add("ik", dt)
-            attempt = jnp.int32(i)
-            traj, dt = _timed(_t_seeds, robot, world, start_c, targets, target_ok, attempt, k_graph, cfg=cfg,
-                              layout=lay)
-            add("seeding", dt)
-            graph_ok = (_t_graph_ok(robot, world, start_c, targets, target_ok, attempt, k_graph, cfg=cfg, layout=lay)
-                        if cfg.graph_seeds_after >= 0 else jnp.asarray(False))
-            dts = jnp.full((traj.shape[0],), tc.initial_dt, traj.dtype)
-            last, last_dt = traj, dts
-            for s in range(tc.stages):
-                prev, prev_dt, last_dt = last, last_dt, dts
-                (traj, dts, last), dt = _timed(_t_stage, robot, world, start_c, traj, dts, goal_pose, targets[0],
-                                               k_traj, jnp.int32(s), clearance=clearance, cfg=tc,
-                                               joint_goal=joint_goal, layout=lay)
-                add(f"trajopt_stage{s + 1}", dt)
-            res, dt = _timed(_t_finish, robot, world, last, last_dt, prev, prev_dt, goal_pose, targets[0], cfg=tc,
-                             joint_goal=joint_goal, layout=lay)
-            add("finish", dt)
-            mesh_hit = jnp.zeros((), bool)
-            if meshes is not None and world is not None:
-                (res, mesh_hit, hit_parts), dt = _timed(_t_mesh, robot, world, meshes, res, cfg=cfg,
-                                                        ik_blocked=blocked, layout=lay)
-                parts = parts | hit_parts
-                add("mesh_check", dt)
-            source = jnp.asarray(_seed_layout(cfg), jnp.int32)[res.seed_index]
-            out, n = (res, ik_ok, targets[0], source, graph_ok, mesh_hit), i + 1
-            if bool(res.success):
+            out, parts, _ = _staged_attempt(robot, world, start_c, goal_pose, goal_q, key, i, parts, cfg, joint_goal,
+                                            meshes, lay, add)
+            n = i + 1
+            if bool(out[0].success):
                 break
     if out is None:
         out = _attempt_zeros(robot.dof, cfg, start_c.dtype)

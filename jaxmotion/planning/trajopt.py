@@ -354,10 +354,12 @@ def finish_stages(robot: Robot, world: Optional[World], last, last_dt, prev, pre
     return res.replace(seed_index=res.seed_index % last.shape[0])
 
 
-def finish_trajectories(robot: Robot, world: Optional[World], traj2, dt1, goal_pose, goal_q,
-                        cfg: TrajOptConfig, joint_goal: bool) -> TrajOptResult:
-    """Final retime of each optimised seed on its interpolated trajectory (exact up to the margin),
-    feasibility, best-seed selection and interpolation to the output dt."""
+def final_checks(robot: Robot, world: Optional[World], traj2, dt1, goal_pose, goal_q, cfg: TrajOptConfig,
+                 joint_goal: bool) -> dict:
+    """Final retime of each optimised seed (N, T, dof) at its dt (N,) on its interpolated trajectory
+    (exact up to the margin) and the checks at the new dt, each (N,): dt2, reached, free (waypoints),
+    path_free (interpolant), within, path_within, motion_time (the held ends' standstill trimmed),
+    fits (the output capacity), position_error, rotation_error, joint_error."""
     vmax, amax, jmax = robot.velocity_limit, robot.acceleration_limit, robot.jerk_limit
     n_out = cfg.max_output_steps
     ratio2 = jax.vmap(lambda x, dt: interpolated_limit_ratio(x, dt, cfg.output_dt, n_out, vmax, amax, jmax))(
@@ -367,9 +369,21 @@ def finish_trajectories(robot: Robot, world: Optional[World], traj2, dt1, goal_p
         lambda x, dt: evaluate_trajectory(x, dt, robot, world, goal_pose, goal_q, cfg, joint_goal))(traj2, dt2)
     # every seed's interpolant is checked; only the chosen seed is interpolated to the output dt
     path_free, path_within = jax.vmap(lambda x, dt: interpolated_feasible(x, dt, robot, world, cfg))(traj2, dt2)
-    free, within = free & path_free, within & path_within
-    motion_time = jax.vmap(moving_duration)(traj2, dt2)  # the held ends' standstill trimmed
-    fits = motion_time <= (n_out - 1) * cfg.output_dt
+    motion_time = jax.vmap(moving_duration)(traj2, dt2)
+    return dict(dt2=dt2, reached=reached, free=free, path_free=path_free, within=within, path_within=path_within,
+                motion_time=motion_time, fits=motion_time <= (n_out - 1) * cfg.output_dt, position_error=pe,
+                rotation_error=re, joint_error=je)
+
+
+def finish_trajectories(robot: Robot, world: Optional[World], traj2, dt1, goal_pose, goal_q,
+                        cfg: TrajOptConfig, joint_goal: bool) -> TrajOptResult:
+    """Final retime of each optimised seed on its interpolated trajectory (exact up to the margin),
+    feasibility, best-seed selection and interpolation to the output dt."""
+    jmax, n_out = robot.jerk_limit, cfg.max_output_steps
+    c = final_checks(robot, world, traj2, dt1, goal_pose, goal_q, cfg, joint_goal)
+    dt2, reached, motion_time, fits = c["dt2"], c["reached"], c["motion_time"], c["fits"]
+    pe, re, je = c["position_error"], c["rotation_error"], c["joint_error"]
+    free, within = c["free"] & c["path_free"], c["within"] & c["path_within"]
     ok = reached & free & within & fits & jnp.isfinite(dt2)
     # the seed's blend of pose error, jerk and motion time, feasible seeds first
     jerk = jax.vmap(lambda x, dt: jnp.max(jnp.abs(stencil_derivatives(x, dt)[2]) / jmax))(traj2, dt2)
