@@ -472,3 +472,76 @@ def test_respace_keeps_the_path_and_follows_the_timing():
     np.testing.assert_allclose(steps, want, atol=2e-4 * pos[0, 2])
     with pytest.raises(ValueError, match="respace_timing"):
         jm.TrajOptConfig(respace_timing="cubic")
+
+
+@pytest.mark.parametrize("steps", [0, 1, 3])
+def test_held_derivatives_match_the_stencils_and_the_interpolant(steps):
+    """`held_derivatives` (trajopt's one matrix product) gives, for held trajectories at several dt,
+    the stencils' velocity / acceleration / jerk, `sample_segments`' positions, accelerations and
+    jerks and `segment_end_jerks` as computed directly (with steps = 0: the knots, no samples)."""
+    from jaxmotion.planning.trajectory import (HELD_BLOCKS, held_derivatives, held_operator, sample_segments,
+                                               segment_end_jerks)
+
+    T = 12
+    f = jax.jit(lambda q, dt: held_derivatives(q, dt, steps)[0])
+    rows = held_operator(T, steps)[2]
+    for seed, dt in ((0, 0.2), (1, 0.05), (2, 0.011)):
+        q = held(jnp.asarray(np.random.default_rng(seed).normal(size=(T, 4)), jnp.float32),
+                 jnp.full(4, 0.3), jnp.full(4, -0.7))
+        y = f(q, dt)
+        assert tuple(rows) == HELD_BLOCKS and y.shape[0] == rows["end_jerks"].stop
+        v, a, j = stencil_derivatives(q, dt)
+        if steps:
+            p, _, sa, sj = sample_segments(q, dt, steps, derivatives=True)
+            ref = (v, a, j, p, sa, sj, segment_end_jerks(q, dt))
+        else:
+            ref = (v, a, j, q, q[:0], q[:0], q[:0])
+        for name, r in zip(HELD_BLOCKS, ref):
+            got = np.asarray(y[rows[name]])
+            assert got.shape == r.shape, name
+            scale = float(np.max(np.abs(np.asarray(r)), initial=1.0))
+            np.testing.assert_allclose(got, np.asarray(r), rtol=0, atol=2e-5 * scale, err_msg=name)
+        if steps:  # the knots are every steps-th sample, exactly
+            np.testing.assert_array_equal(np.asarray(y[rows["positions"]][::steps]), np.asarray(q))
+
+
+def test_limit_and_smoothness_cost_is_the_sum_of_its_terms():
+    """trajopt's fused bound + smoothness term (`_limit_and_smoothness_cost`, one weighted sum over the
+    rows of `held_derivatives`) equals the terms written out one by one with `bound_cost` on the
+    stencil derivatives, the interpolant's samples and the segments' end jerks, value and gradient."""
+    import jaxmotion as jm
+    from jaxmotion.costs.pose import bound_cost
+    from jaxmotion.planning.trajectory import held_derivatives, sample_segments, segment_end_jerks
+    from jaxmotion.planning.trajopt import _limit_and_smoothness_cost
+
+    robot = jm.load_robot("franka_panda")
+    T = 16
+    rng = np.random.default_rng(3)
+    for m in (0, 3):
+        cfg = jm.TrajOptConfig(horizon=T, interp_steps=m)
+
+        def direct(x, dt, ib, eb):
+            vel, acc, jerk = stencil_derivatives(x, dt)
+            a = 1.0 - cfg.bound_activation
+            vm, am, jm_ = robot.velocity_limit * a, robot.acceleration_limit * a, robot.jerk_limit * a
+            lo, up = robot.lower + cfg.position_margin, robot.upper - cfg.position_margin
+            c = cfg.acceleration_weight * jnp.sum(acc * acc) + cfg.jerk_weight * jnp.sum(jerk * jerk)
+            lim = bound_cost(vel / vm, -1.0, 1.0) + bound_cost(acc / am, -1.0, 1.0) + bound_cost(jerk / jm_, -1.0, 1.0)
+            c += cfg.bound_weight * jnp.sum(lim + 100.0 * bound_cost(x, lo, up))
+            if m:
+                qs, _, sa, sj = sample_segments(x, dt, m, derivatives=True)
+                c += cfg.bound_weight * 100.0 / m * jnp.sum(bound_cost(qs, lo, up))
+                ls = jnp.sum(bound_cost(sa / am, -1.0, 1.0) + bound_cost(sj / jm_, -1.0, 1.0))
+                ls += eb * jnp.sum(bound_cost(segment_end_jerks(x, dt) / jm_, -1.0, 1.0))
+                c += ib * cfg.bound_weight / m * ls
+            return c
+
+        fused = lambda x, dt, ib, eb: _limit_and_smoothness_cost(*held_derivatives(x, dt, m), robot, cfg, ib, eb)  # noqa
+        f, g = jax.jit(jax.value_and_grad(fused)), jax.jit(jax.value_and_grad(direct))
+        for dt, ib, eb in ((0.15, 1.0, 0.0), (0.03, 1.0, 1.0), (0.05, 0.0, 1.0)):
+            mid = robot.lower + (robot.upper - robot.lower) * jnp.asarray(rng.uniform(-0.1, 1.1, size=(T, 7)), jnp.float32)
+            x = held(mid, mid[0], mid[-1])  # some knots past the limits, every bound term active
+            (v1, g1), (v2, g2) = f(x, dt, ib, eb), g(x, dt, ib, eb)
+            assert float(v2) > 0
+            np.testing.assert_allclose(float(v1), float(v2), rtol=2e-5)
+            np.testing.assert_allclose(np.asarray(g1), np.asarray(g2), rtol=2e-4, atol=2e-4 * float(jnp.max(jnp.abs(g2))))

@@ -17,7 +17,11 @@ when the goal (or start) sits on it.
 
 from __future__ import annotations
 
+import functools
+
+import jax
 import jax.numpy as jnp
+import numpy as np
 
 _PAD = 3
 HOLD = 2  # waypoints after the start (and before the end) held equal to it: the stencil's rest
@@ -146,21 +150,29 @@ def _quintic_eval(c, tau):
     return pos, vel, acc, jerk
 
 
-def _knot_derivatives(q, dt):
+def _knot_derivatives(q, dt, rest=None):
     """The interpolant's knot velocities and accelerations (T, dof): the stencil's, zero at both ends
-    and at held knots (within HOLD of an end and equal to it, per joint)."""
+    and at held knots (within HOLD of an end and equal to it, per joint). `rest`: that mask given
+    (broadcasting to q), e.g. `held_rest(T)` for a trajectory known to be `held`."""
     T = q.shape[0]
     v, a, _ = stencil_derivatives(q, dt)
-    i = jnp.arange(T)[:, None]
-    rest = ((i <= HOLD) & (q == q[0])) | ((i >= T - 1 - HOLD) & (q == q[-1]))
-    rest = rest.at[0].set(True).at[-1].set(True)
+    if rest is None:
+        i = jnp.arange(T)[:, None]
+        rest = ((i <= HOLD) & (q == q[0])) | ((i >= T - 1 - HOLD) & (q == q[-1]))
+        rest = rest.at[0].set(True).at[-1].set(True)
     return jnp.where(rest, 0.0, v), jnp.where(rest, 0.0, a)
 
 
-def _segment_coeffs(q, dt):
+def held_rest(T: int, hold: int = HOLD):
+    """(T, 1) bool: the knots at rest in a `held` trajectory (the first and last hold + 1)."""
+    i = np.arange(T)[:, None]
+    return (i <= hold) | (i >= T - 1 - hold)
+
+
+def _segment_coeffs(q, dt, rest=None):
     """The interpolant's knot derivatives (`_knot_derivatives`) and the quintic coefficients of its
     T - 1 segments, each (T-1, dof): (kv, ka, coeffs)."""
-    kv, ka = _knot_derivatives(q, dt)
+    kv, ka = _knot_derivatives(q, dt, rest)
     return kv, ka, _quintic_coeffs(q[:-1], kv[:-1], ka[:-1], q[1:], kv[1:], ka[1:], dt)
 
 
@@ -195,16 +207,16 @@ def interpolate(q, dt, out_dt, n_out: int, trim_rest: bool = False):
     return _sample_quintic(q, *_knot_derivatives(q, dt), dt, out_dt, n_out, span)
 
 
-def sample_segments(q, dt, steps: int, derivatives: bool = False):
+def sample_segments(q, dt, steps: int, derivatives: bool = False, rest=None):
     """The interpolant of `interpolate` (same knot derivatives, same quintics) at `steps` evenly spaced
     times per segment, t = (k + j / steps) dt, and at the last knot: ((T - 1) * steps + 1, dof).
 
     A fixed number of samples whatever dt is (output samples per segment are dt / out_dt), so trajopt's
     cost can evaluate, and differentiate through, what the returned trajectory does between waypoints.
     With `derivatives`, returns (positions, velocities, accelerations, jerks) at those samples (zero
-    at the last knot, where the interpolant rests)."""
+    at the last knot, where the interpolant rests). `rest`: as in `_knot_derivatives`."""
     T, dof = q.shape
-    c = _segment_coeffs(q, dt)[2]
+    c = _segment_coeffs(q, dt, rest)[2]
     tau = (jnp.arange(steps, dtype=q.dtype) * (dt / steps))[None, :, None]  # (1, steps, 1)
     pos, vel, acc, jerk = _quintic_eval([x[:, None, :] for x in c], tau)  # each (T-1, steps, dof)
     flat = lambda x, last: jnp.concatenate([x.reshape((T - 1) * steps, dof), last], axis=0)  # noqa: E731
@@ -215,12 +227,61 @@ def sample_segments(q, dt, steps: int, derivatives: bool = False):
     return pos, flat(vel, zero), flat(acc, zero), flat(jerk, zero)
 
 
-def segment_end_jerks(q, dt):
+def segment_end_jerks(q, dt, rest=None):
     """Jerk of each segment of the interpolant of `interpolate` at its end, the left limit at knots
     1..T-1: (T-1, dof). The jerk is discontinuous at knots, and `sample_segments`' samples (t = (k + j /
     steps) dt, j < steps) see only the right limits, so a cost on them misses where a moving segment
     brakes into a held knot: that spike set the final retime of most optimised MotionBenchMaker plans."""
-    return _quintic_eval(_segment_coeffs(q, dt)[2], dt)[3]
+    return _quintic_eval(_segment_coeffs(q, dt, rest)[2], dt)[3]
+
+
+# blocks of `held_derivatives`, in row order of its operator
+HELD_BLOCKS = ("velocity", "acceleration", "jerk", "positions", "sample_accelerations", "sample_jerks", "end_jerks")
+_BLOCK_POWERS = (1, 2, 3, 0, 2, 3, 3)  # each block scales with dt ** -power
+
+
+@functools.lru_cache(maxsize=None)
+def held_operator(T: int, steps: int):
+    """The linear map behind `held_derivatives` for T knots and `steps` samples per segment: (M (R, T)
+    float32, powers (R,) int, {block: slice of the R rows}). Every block is linear in the knots of a
+    `held` trajectory (whose rest knots are fixed) and homogeneous in dt, so M is their value at dt = 1
+    on the identity (each column one knot) and a row scales with dt ** -power. With steps = 0 the
+    sample blocks are empty and "positions" is the knots themselves."""
+    with jax.ensure_compile_time_eval():
+        eye = jnp.eye(T, dtype=jnp.float32)
+        rest = held_rest(T)
+        vel, acc, jerk = stencil_derivatives(eye, 1.0)
+        if steps > 0:
+            pos, _, s_acc, s_jerk = sample_segments(eye, 1.0, steps, derivatives=True, rest=rest)
+            end = segment_end_jerks(eye, 1.0, rest=rest)
+        else:
+            pos, s_acc, s_jerk, end = eye, eye[:0], eye[:0], eye[:0]
+        blocks = [np.asarray(b, np.float32) for b in (vel, acc, jerk, pos, s_acc, s_jerk, end)]
+    rows, start = {}, 0
+    for name, b in zip(HELD_BLOCKS, blocks):
+        rows[name] = slice(start, start + b.shape[0])
+        start += b.shape[0]
+    powers = np.concatenate([np.full(b.shape[0], p, np.int32) for b, p in zip(blocks, _BLOCK_POWERS)])
+    M = np.concatenate(blocks)
+    M.setflags(write=False)
+    return M, powers, rows
+
+
+def held_derivatives(q, dt, steps: int):
+    """Derivatives and interpolant samples of a `held` trajectory q (T, dof) at dt (its first and last
+    HOLD + 1 knots equal, so its rest knots are those of `held_rest`), as one matrix product: (R, dof)
+    rows in the blocks of `HELD_BLOCKS` (`held_operator`'s slices): the stencil velocity,
+    acceleration and jerk (T each); `sample_segments`' positions, accelerations and jerks ((T-1) steps
+    + 1 each; with steps = 0 the knots and two empty blocks); `segment_end_jerks` (T-1; empty with
+    steps = 0). Trajopt's cost needs all of them at every evaluation: one product (and its transpose in
+    the gradient) in place of the stencils' and quintics' chains of shifted slices.
+
+    Returns (y (R, dof), rows {block: slice})."""
+    M, powers, rows = held_operator(q.shape[0], steps)
+    y = jnp.matmul(jnp.asarray(M, q.dtype), q, precision=jax.lax.Precision.HIGHEST)
+    inv = 1.0 / jnp.asarray(dt, q.dtype)
+    scale = jnp.where(powers == 0, 1.0, jnp.where(powers == 1, inv, jnp.where(powers == 2, inv * inv, inv * inv * inv)))
+    return y * scale[:, None].astype(q.dtype), rows
 
 
 def _sample_quintic(q, v, a, dt, out_dt, n_out: int, span=(0, 0)):

@@ -24,14 +24,15 @@ from typing import Optional
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxmotion._pytree import pytree_dataclass
 from jaxmotion.costs.backend import check_impl, self_cost, swept_cost, world_cost
 from jaxmotion.costs.collision import grow_spheres, self_collision_distance, sphere_world_distance
 from jaxmotion.costs.pose import bound_cost, pose_cost_rt, pose_errors_rt
 from jaxmotion.optim import LBFGSConfig, ParticleConfig, lbfgs_minimize, particle_minimize
-from jaxmotion.planning.trajectory import (HOLD, SEED_TIMINGS, held, hold_ends, interpolate, interpolated_limit_ratio,
-                                          moving_duration, respace, sample_segments, segment_end_jerks,
+from jaxmotion.planning.trajectory import (HOLD, SEED_TIMINGS, held, held_derivatives, hold_ends, interpolate,
+                                          interpolated_limit_ratio, moving_duration, respace, sample_segments,
                                           stencil_derivatives)
 from jaxmotion.planning.ik import goal_frames, scaled_pose_error
 from jaxmotion.robot.kinematics import tool_frames_and_spheres
@@ -178,11 +179,13 @@ def trajectory_cost(x, dt, robot: Robot, world: Optional[World], start, goal_pos
     one forward kinematics call serves both, and the world term is `interpolated_world_cost` in place
     of the swept cost. With m = 0 the world term is the swept cost on the waypoints."""
     traj = _assemble(x, start, goal_q, joint_goal)
-    vel, acc, jerk = stencil_derivatives(traj, dt)
     m = cfg.interp_steps
-    # ((T-1) m + 1, dof) samples of the returned interpolant and its derivatives; qs[::m] == traj
-    qs, vs, accs, jerks = sample_segments(traj, dt, m, derivatives=True) if m > 0 else (None,) * 4
-    if qs is not None and world is not None:
+    # every derivative and interpolant sample the cost uses, as rows of one product (`held_derivatives`):
+    # stencil velocity / acceleration / jerk, the interpolant's ((T-1) m + 1, dof) samples (the knots
+    # with m = 0; qs[::m] == traj) with their accelerations and jerks, and the segments' end jerks
+    y, rows = held_derivatives(traj, dt, m)
+    qs = y[rows["positions"]]
+    if m > 0 and world is not None:
         R, t, samples = tool_frames_and_spheres(robot, qs)
         R, t, spheres = R[::m], t[::m], samples[::m]
     else:
@@ -195,36 +198,65 @@ def trajectory_cost(x, dt, robot: Robot, world: Optional[World], start, goal_pos
         gR, gt = goal_frames(goal_pose)
         cost += jnp.min(jnp.sum(pose_cost_rt(R[-1][None], t[-1][None], gR, gt, cfg.terminal_position_weight,
                                              cfg.terminal_rotation_weight), axis=-1))
-    cost += cfg.acceleration_weight * jnp.sum(acc * acc) + cfg.jerk_weight * jnp.sum(jerk * jerk)
-    a = 1.0 - cfg.bound_activation
-    vm, am, jm = robot.velocity_limit * a, robot.acceleration_limit * a, robot.jerk_limit * a
-    lo, up = robot.lower + cfg.position_margin, robot.upper - cfg.position_margin
-    lim = (bound_cost(vel / vm, -1.0, 1.0) + bound_cost(acc / am, -1.0, 1.0) + bound_cost(jerk / jm, -1.0, 1.0))
-    lim += bound_cost(traj, lo, up) * 100.0
-    cost += cfg.bound_weight * jnp.sum(lim)
-    if qs is not None:  # the interpolant can pass a limit between waypoints that keep to it
-        cost += cfg.bound_weight * 100.0 / m * jnp.sum(bound_cost(qs, lo, up))
-        # and its acceleration and jerk can exceed the stencil's: where a moving knot meets a held end
-        # (zero velocity there, not the stencil's), the last segment brakes hard; that spike set the
-        # final retime of MotionBenchMaker plans at 3x the stencil's acceleration. Weighted by
-        # `interp_bounds` (trajopt_stage: 1 from stage `interp_bounds_from_stage` on, else 0)
-        lim_s = jnp.sum(bound_cost(accs / am, -1.0, 1.0) + bound_cost(jerks / jm, -1.0, 1.0))
-        # the samples hold each segment's jerk from the right; its left limit at the segment's end is
-        # bounded too, weighted by `end_jerk_bounds` (trajopt_stage: from the second stage on, where dt
-        # is near the limits; in the first, at an arbitrary dt, the spike into the held end only says
-        # how long the motion must be, which the retime sets). Unseen, that braking set the final
-        # retime of 12 of 14 CPU-config MotionBenchMaker plans, at about twice the largest sampled jerk
-        lim_s += end_jerk_bounds * jnp.sum(bound_cost(segment_end_jerks(traj, dt) / jm, -1.0, 1.0))
-        cost += interp_bounds * cfg.bound_weight / m * lim_s
+    cost += _limit_and_smoothness_cost(y, rows, robot, cfg, interp_bounds, end_jerk_bounds)
     cost += cfg.self_collision_weight * jnp.sum(self_cost(spheres, robot.self_collision_pairs,
                                                          robot.self_collision_buffer, cfg.collision_impl))
     if world is not None:
-        if qs is None:
+        if m == 0:
             cost += cfg.world_collision_weight * jnp.sum(swept_cost(
                 world, grow_spheres(spheres, clearance), dt, cfg.activation_distance, cfg.sweep_steps, True, cfg.collision_impl))
         else:
             cost += cfg.world_collision_weight * interpolated_world_cost(samples, dt, world, cfg, clearance)
     return cost
+
+
+def _limit_and_smoothness_cost(y, rows, robot: Robot, cfg: TrajOptConfig, interp_bounds, end_jerk_bounds):
+    """The acceleration and jerk l2 terms and every bound cost of `trajectory_cost`, on the rows y (R,
+    dof) of `held_derivatives`, as one weighted sum over them: sum_r w_r max(|y_r - c_r| - h_r, 0)^2 /
+    s_r^2 + l_r y_r^2. Rows and weights:
+    - stencil velocity, acceleration, jerk: bound_weight, limits (1 - bound_activation) x the robot's
+      (c = 0, h = s = limit); acceleration_weight and jerk_weight l2 on the last two;
+    - positions (the interpolant's samples, or the knots with interp_steps m = 0): the limits less
+      position_margin (c, h: centre and half width, s = 1), 100 bound_weight at the knots plus
+      100 bound_weight / m at every sample: the interpolant can pass a limit between knots that keep to it;
+    - the samples' acceleration and jerk, interp_bounds x bound_weight / m: where a moving knot meets
+      a held end (zero velocity there, not the stencil's) the last segment brakes hard; that spike set
+      the final retime of MotionBenchMaker plans at 3x the stencil's acceleration. `interp_bounds`
+      (trajopt_stage: 1 from stage `interp_bounds_from_stage` on, else 0);
+    - the segments' end jerks (the left limits at the knots, which the samples, holding each segment's
+      jerk from the right, miss), end_jerk_bounds x interp_bounds x bound_weight / m (trajopt_stage:
+      from the second stage on, where dt is near the limits; in the first, at an arbitrary dt, the spike
+      into the held end only says how long the motion must be, which the retime sets). Unseen, that
+      braking set the final retime of 12 of 14 CPU-config MotionBenchMaker plans, at about twice the
+      largest sampled jerk."""
+    m = cfg.interp_steps
+    a = 1.0 - cfg.bound_activation
+    vm, am, jm = robot.velocity_limit * a, robot.acceleration_limit * a, robot.jerk_limit * a
+    lo, up = robot.lower + cfg.position_margin, robot.upper - cfg.position_margin
+    n = lambda name: rows[name].stop - rows[name].start  # noqa: E731
+    bw = cfg.bound_weight
+    knot = (np.arange(n("positions")) % max(m, 1)) == 0
+    pos_w = bw * 100.0 * knot + (bw * 100.0 / m if m > 0 else 0.0)
+    sample_w = interp_bounds * bw / max(m, 1)
+    parts = [  # (rows, weight (rows,), centre, half width, scale, l2 weight)
+        ("velocity", bw, 0.0, vm, vm, 0.0),
+        ("acceleration", bw, 0.0, am, am, cfg.acceleration_weight),
+        ("jerk", bw, 0.0, jm, jm, cfg.jerk_weight),
+        ("positions", jnp.asarray(pos_w, y.dtype), 0.5 * (lo + up), 0.5 * (up - lo), 1.0, 0.0),
+        ("sample_accelerations", sample_w, 0.0, am, am, 0.0),
+        ("sample_jerks", sample_w, 0.0, jm, jm, 0.0),
+        ("end_jerks", end_jerk_bounds * sample_w, 0.0, jm, jm, 0.0)]
+    dof = y.shape[-1]
+
+    def stack(values, per_row=False):  # one (R, dof) array from each block's scalar, (dof,) or (rows,) value
+        out = []
+        for (name, *_), v in zip(parts, values):
+            v = jnp.asarray(v, y.dtype)
+            out.append(jnp.broadcast_to(v.reshape(-1, 1) if per_row and v.ndim == 1 else v, (n(name), dof)))
+        return jnp.concatenate(out)
+    w, c, h, s, l2 = (stack([p[i] for p in parts], per_row=(i == 1)) for i in range(1, 6))
+    over = jnp.maximum(jnp.abs(y - c) - h, 0.0) / s
+    return jnp.sum(w * over * over + l2 * y * y)
 
 
 def interpolated_world_cost(samples, dt, world: World, cfg: TrajOptConfig, clearance=0.0):
