@@ -168,13 +168,16 @@ def plan_config(name: str):
         return jm.PlanConfig(graph_seeds_after=0), "PlanConfig(graph_seeds_after=0): geometric-planner seeds in every attempt"
     if name == "graph1":  # the default before 2026-12-23
         return jm.PlanConfig(graph_seeds_after=1), "PlanConfig(graph_seeds_after=1): geometric-planner seeds from attempt 2"
-    if name == "trialgrad":  # the line searches before values-first (every trial's gradient)
+    if name in ("trialgrad", "valuesfirst"):  # the line searches with every trial's gradient, or values first
         import dataclasses
+        on = name == "trialgrad"
         d = jm.PlanConfig()
-        tg = lambda c: dataclasses.replace(c, lbfgs=dataclasses.replace(c.lbfgs, trial_gradients=True))  # noqa: E731
+        tg = lambda c: dataclasses.replace(c, lbfgs=dataclasses.replace(c.lbfgs, trial_gradients=on))  # noqa: E731
+        what = ("gradients at every line-search trial, the default on a GPU since 2026-12-23" if on else
+                "values at the trials, value and gradient at the chosen one: the default on the CPU, on a GPU too before "
+                "2026-12-23")
         return (dataclasses.replace(d, ik=tg(d.ik), trajopt=tg(d.trajopt)),
-                "default PlanConfig with LBFGSConfig(trial_gradients=True) in IK and trajopt (gradients at every "
-                "line-search trial, the default before values-first)")
+                f"default PlanConfig with LBFGSConfig(trial_gradients={on}) in IK and trajopt ({what})")
     if name == "cpu":  # tests/test_motion_gen.py's small configuration, but the default trajopt stages
         lb = jm.LBFGSConfig
         cfg = jm.PlanConfig(
@@ -194,7 +197,7 @@ def plan_config(name: str):
         cfg = jm.PlanConfig(num_goal_seeds=8, num_via_seeds=2, graph_seeds_after=1)
         return cfg, ("wide PlanConfig(num_goal_seeds=8, num_via_seeds=2, graph_seeds_after=1): 10 trajopt seeds, "
                      "plus a geometric-planner seed from attempt 2 on")
-    raise SystemExit(f"unknown --config {name!r} (default, trialgrad, nograph, graph0, graph1, cpu, wide)")
+    raise SystemExit(f"unknown --config {name!r} (default, trialgrad, valuesfirst, nograph, graph0, graph1, cpu, wide)")
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -555,7 +558,7 @@ def build_parser():
     ap.add_argument("--devices", type=int, default=1,
                     help="batched: split each plan_batch call over this many local devices "
                          "(jaxmotion.plan_batch_sharded; 1: plain plan_batch)")
-    ap.add_argument("--config", default=None, choices=["default", "trialgrad", "nograph", "graph0", "graph1", "cpu", "wide"],
+    ap.add_argument("--config", default=None, choices=["default", "trialgrad", "valuesfirst", "nograph", "graph0", "graph1", "cpu", "wide"],
                     help="PlanConfig: default (GPU), trialgrad (default with every line-search trial's gradient), "
                          "the small CPU one (default with --quick) or wide (more seeds)")
     ap.add_argument("--max-attempts", type=int, default=None, help="override the config's PlanConfig.max_attempts")

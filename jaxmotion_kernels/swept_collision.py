@@ -89,12 +89,9 @@ def obstacle_table(world: World, dtype) -> tuple[jax.Array, tuple[tuple[str, int
     Columns: world-frame centre (3), bounding radius (1; -1 for masked slots), world->local R (9,
     row-major) and t (3), SDF size parameters (3, zero padded)."""
     frames = world.local_transforms()
-    rows, layout, start = [], [], 0
-    for kind in PRIMITIVE_TYPES:
+    rows = []
+    for kind, _, n in table_layout(world):
         R, t = frames[kind]
-        n = int(R.shape[0])
-        if n == 0:
-            continue
         R, t = R.astype(dtype), t.astype(dtype)
         params = [jnp.asarray(p, dtype) for p in _costs.sdf_params(world, kind)]
         if kind == "cuboid":
@@ -110,11 +107,29 @@ def obstacle_table(world: World, dtype) -> tuple[jax.Array, tuple[tuple[str, int
         params = params + [jnp.zeros((n,), dtype)] * (3 - len(params))
         rows.append(jnp.concatenate([centre, bound[:, None], R.reshape(n, 9), t,
                                      jnp.stack(params, axis=-1)], axis=-1))
-        layout.append((kind, start, n))
-        start += n
     if not rows:
         return jnp.zeros((0, _TABLE_COLS), dtype), ()
-    return jnp.concatenate(rows, axis=0), tuple(layout)
+    return jnp.concatenate(rows, axis=0), table_layout(world)
+
+
+def table_layout(world: World) -> tuple[tuple[str, int, int], ...]:
+    """`obstacle_table`'s static (kind, start, count) layout, from the world's shapes alone."""
+    layout, start = [], 0
+    for kind in PRIMITIVE_TYPES:
+        n = int(world.mask(kind).shape[-1])
+        if n:
+            layout.append((kind, start, n))
+            start += n
+    return tuple(layout)
+
+
+def prepare_table(world: World, dtype=jnp.float32) -> jax.Array:
+    """The (N, 19) obstacle table of the world's primitives (`obstacle_table`), for the `table`
+    argument of `world_collision` / `swept_world_collision`: a solver computes it once outside its
+    loop, where XLA left the table's build (quaternions to matrices, packing) in every iteration's
+    body, about five launches each on a GPU."""
+    _check_world(world)
+    return obstacle_table(world.only(PRIMITIVE_TYPES), dtype)[0]
 
 
 # -------------------------------------------------------------------------------------- kernel
@@ -298,21 +313,29 @@ def _unwrap(x):
 
 def _make_kernel_fn(T: int, S: int, sweep_steps: int, speed_metric: bool,
                     cfg: _config.KernelConfig, interpret: bool, reference):
-    """custom_vjp function (world, spheres (N, 4), eta (), dt_b (B,)) -> cost (N,)."""
+    """custom_vjp function (world, spheres (N, 4), eta (), dt_b (B,), table) -> cost (N,); table: the
+    world's `prepare_table`, or None to build it here. A given table is the world's, so its cotangent
+    is zero (None): gradients w.r.t. the obstacles reach the world leaves (from the reference's VJP)."""
     static = dict(T=T, sweep_steps=sweep_steps, speed_metric=speed_metric, cfg=cfg,
                   interpret=interpret)
 
+    def _table(world, table, dtype):
+        if table is None:
+            return obstacle_table(world, dtype)
+        return table.astype(dtype), table_layout(world)
+
     @jax.custom_vjp
-    def fn(world, spheres, eta, dt_b):
-        table, layout = obstacle_table(world, spheres.dtype)
+    def fn(world, spheres, eta, dt_b, table):
+        table, layout = _table(world, table, spheres.dtype)
         return _launch(spheres, table, eta, dt_b, layout=layout, with_grad=False, **static)
 
-    def fwd(world, spheres, eta, dt_b):
+    def fwd(world, spheres, eta, dt_b, table):
         world_perturbed = any(getattr(leaf, "perturbed", False) for leaf in jax.tree_util.tree_leaves(
             world, is_leaf=lambda v: hasattr(v, "perturbed")))
         world = custom_vjp_primal_tree_values(world)
         spheres, eta, dt_b = _unwrap(spheres), _unwrap(eta), _unwrap(dt_b)
-        table, layout = obstacle_table(world, spheres.dtype)
+        table = custom_vjp_primal_tree_values(table)
+        table, layout = _table(world, table, spheres.dtype)
         cost, grads = _launch(spheres, table, eta, dt_b, layout=layout, with_grad=True, **static)
         world_vjp = None
         if world_perturbed:  # rare: gradients w.r.t. obstacles come from the reference
@@ -338,7 +361,9 @@ def _make_kernel_fn(T: int, S: int, sweep_steps: int, speed_metric: bool,
         d_spheres = jnp.concatenate([d_c, gg[3:4]], axis=0).T
         d_eta = jnp.sum(gg[4]).astype(grads.dtype)
         d_world = world_vjp(g)[0] if world_vjp is not None else None
-        return d_world, d_spheres, d_eta, d_dt
+        # None: a symbolic zero for the table (a dense zero would meet the infinite derivative of the
+        # bounding radius' sqrt at an empty slot in the table's own VJP: 0 * inf = NaN)
+        return d_world, d_spheres, d_eta, d_dt, None
 
     fn.defvjp(fwd, bwd, symbolic_zeros=True)
     return fn
@@ -358,7 +383,7 @@ def swept_world_collision(world: World, spheres_traj: jax.Array, dt,
                           activation_distance=DEFAULT_ACTIVATION_DISTANCE,
                           sweep_steps: int = DEFAULT_SWEEP_STEPS, speed_metric: bool = True, *,
                           impl: str = "auto", interpret: bool | None = None,
-                          config: _config.KernelConfig | None = None) -> jax.Array:
+                          config: _config.KernelConfig | None = None, table=None) -> jax.Array:
     """Swept sphere-vs-world collision cost of sphere trajectories.
 
     The function of `jaxmotion.costs.collision.swept_world_collision_cost` (same arguments),
@@ -374,6 +399,7 @@ def swept_world_collision(world: World, spheres_traj: jax.Array, dt,
         impl: "auto" | "kernel" | "reference" (see `jaxmotion_kernels.config`).
         interpret: Pallas interpret mode; None = only when not on a GPU.
         config: block sizes (`KernelConfig`).
+        table: optional `prepare_table(world)`, built once outside a solver loop (kernel path only).
 
     Returns:
         (..., T, S) cost; differentiable in every input (on the kernel path a custom VJP).
@@ -389,7 +415,7 @@ def swept_world_collision(world: World, spheres_traj: jax.Array, dt,
     dtype = spheres_traj.dtype if jnp.issubdtype(spheres_traj.dtype, jnp.floating) else jnp.float32
     cost = _kernel_path(world.only(PRIMITIVE_TYPES), spheres_traj.astype(dtype), tuple(batch), T, S, dt,
                         activation_distance, int(sweep_steps), bool(speed_metric), interpret,
-                        config)
+                        config, table)
     if world.capacity.voxels:
         cost = cost + swept_world_collision_reference(world.only(("voxel",)), spheres_traj.astype(dtype), dt,
                                                       activation_distance, sweep_steps, speed_metric)
@@ -399,7 +425,7 @@ def swept_world_collision(world: World, spheres_traj: jax.Array, dt,
 def world_collision(world: World, spheres: jax.Array,
                     activation_distance=DEFAULT_ACTIVATION_DISTANCE, *, impl: str = "auto",
                     interpret: bool | None = None,
-                    config: _config.KernelConfig | None = None) -> jax.Array:
+                    config: _config.KernelConfig | None = None, table=None) -> jax.Array:
     """Discrete sphere-vs-world collision cost per sphere.
 
     The function of `jaxmotion.costs.collision.world_collision_cost`: per sphere, the sum over
@@ -410,7 +436,7 @@ def world_collision(world: World, spheres: jax.Array,
         world: unbatched World.
         spheres: (..., S, 4) sphere centres xyz and radii, world frame.
         activation_distance: eta (m).
-        impl, interpret, config: as in `swept_world_collision`.
+        impl, interpret, config, table: as in `swept_world_collision`.
 
     Returns:
         (..., S) cost; differentiable in every input.
@@ -424,14 +450,14 @@ def world_collision(world: World, spheres: jax.Array,
     *batch, S, _ = spheres.shape
     dtype = spheres.dtype if jnp.issubdtype(spheres.dtype, jnp.floating) else jnp.float32
     cost = _kernel_path(world.only(PRIMITIVE_TYPES), spheres.astype(dtype)[..., None, :, :], tuple(batch), 1, S,
-                        1.0, activation_distance, 0, False, interpret, config)[..., 0, :]
+                        1.0, activation_distance, 0, False, interpret, config, table)[..., 0, :]
     if world.capacity.voxels:
         cost = cost + world_collision_reference(world.only(("voxel",)), spheres.astype(dtype), activation_distance)
     return cost
 
 
 def _kernel_path(world, spheres_traj, batch, T, S, dt, activation_distance, sweep_steps,
-                 speed_metric, interpret, config):
+                 speed_metric, interpret, config, table=None):
     dtype = spheres_traj.dtype
     B = int(np.prod(batch)) if batch else 1
     if B * T * S == 0:
@@ -449,5 +475,5 @@ def _kernel_path(world, spheres_traj, batch, T, S, dt, activation_distance, swee
     fn = _make_kernel_fn(T, S, sweep_steps, speed_metric, cfg, interp, reference)
     dt_b = jnp.broadcast_to(jnp.asarray(dt, dtype), batch).reshape(B)
     eta = jnp.asarray(activation_distance, dtype)
-    cost = fn(world, spheres_traj.reshape(B * T * S, 4), eta, dt_b)
+    cost = fn(world, spheres_traj.reshape(B * T * S, 4), eta, dt_b, table)
     return cost.reshape(batch + (T, S))

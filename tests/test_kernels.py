@@ -14,10 +14,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from jaxmotion.costs.backend import world_table
 from jaxmotion.world import World, WorldCapacity
 from jaxmotion_kernels import config as kcfg
 from jaxmotion_kernels.self_collision import self_collision
-from jaxmotion_kernels.swept_collision import obstacle_table, swept_world_collision, world_collision
+from jaxmotion_kernels.swept_collision import (obstacle_table, prepare_table, swept_world_collision, table_layout,
+                                               world_collision)
 
 # small blocks so that a few lanes already span several programs and a partial last block
 SMALL = kcfg.KernelConfig(self_block_b=16, self_num_warps=1, self_tile_max_spheres=128,
@@ -222,23 +224,30 @@ def test_world_gradient_fallback(world):
     names = ("cuboid_pose", "cuboid_dims", "sphere_center", "sphere_radius")
     leaves = {n: getattr(small, n) for n in names}
 
-    def f(impl):
+    def f(impl, prepared=False):
         def cost(leaves, s):
-            return jnp.sum(world_collision(small.replace(**leaves), s, 0.02, impl=impl, config=SMALL))
+            w = small.replace(**leaves)
+            # prepared: the table built from the same world, as solvers do outside their loops
+            table = prepare_table(w) if prepared else None
+            return jnp.sum(world_collision(w, s, 0.02, impl=impl, config=SMALL, table=table))
 
         return jax.jit(jax.grad(cost, argnums=(0, 1)))(leaves, sph)
 
-    (gk, sk), (gr, sr) = f("kernel"), f("reference")
+    (gr, sr) = f("reference")
     for name in ("cuboid_pose", "sphere_radius"):
         assert float(jnp.max(jnp.abs(gr[name]))) > 0, f"test needs a nonzero d/d {name}"
-    for name in names:
-        _close(gk[name], gr[name], 1e-5, f"d/d world.{name}")
-    _close(sk, sr, 1e-5, "d/d spheres alongside world gradients")
+    for prepared in (False, True):  # a given table adds nothing: its cotangent is zero
+        gk, sk = f("kernel", prepared)
+        for name in names:
+            _close(gk[name], gr[name], 1e-5, f"d/d world.{name} (table given: {prepared})")
+        _close(sk, sr, 1e-5, "d/d spheres alongside world gradients")
 
 
 def test_obstacle_table_masks_and_bounds(world):
     table, layout = obstacle_table(world, jnp.float32)
     assert [k for k, _, _ in layout] == ["cuboid", "cylinder", "capsule", "sphere"]
+    assert layout == table_layout(world)
+    np.testing.assert_array_equal(np.asarray(prepare_table(world)), np.asarray(table))
     assert table.shape == (6 + 3 + 3 + 3, 19)
     bound = np.asarray(table[:, 3])
     valid = np.concatenate([np.asarray(world.mask(k)) for k, _, _ in layout])
@@ -335,13 +344,15 @@ def test_library_ik_cost_with_kernels_matches_reference():
     assert int(jnp.sum(hit)) >= 3
     goals = jm.forward_kinematics(robot, robot.retract).tool_poses[None]
     out = {}
-    for impl in ("reference", "kernel"):
+    for impl, prepared in (("reference", False), ("kernel", False), ("kernel", True)):
         cfg = IKConfig(collision_impl=impl)
-        fn = jax.vmap(jax.value_and_grad(lambda x, r, w: _ik_cost(x, r, w, goals, r.retract, cfg)), (0, None, None))
-        out[impl] = jax.jit(fn)(q, robot, shelf)
-    np.testing.assert_allclose(out["kernel"][0], out["reference"][0], rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(out["kernel"][1], out["reference"][1], rtol=1e-4, atol=1e-4)
-    assert np.all(np.asarray(out["reference"][0])[:3] > 1.0)  # the collision terms dominate there
+        fn = jax.vmap(jax.value_and_grad(lambda x, r, w: _ik_cost(  # noqa: E731
+            x, r, w, goals, r.retract, cfg, table=world_table(w, impl) if prepared else None)), (0, None, None))
+        out[impl, prepared] = jax.jit(fn)(q, robot, shelf)
+    for prepared in (False, True):  # the table built in the cost, or given (as solve_ik passes it)
+        np.testing.assert_allclose(out["kernel", prepared][0], out["reference", False][0], rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(out["kernel", prepared][1], out["reference", False][1], rtol=1e-4, atol=1e-4)
+    assert np.all(np.asarray(out["reference", False][0])[:3] > 1.0)  # the collision terms dominate there
     with pytest.raises(ValueError, match="collision_impl"):
         IKConfig(collision_impl="fast")
 
@@ -368,12 +379,18 @@ def test_library_trajopt_cost_with_kernels_matches_reference():
     assert float(jnp.sum(swept_world_collision_cost(shelf, sph, 0.1, 0.025))) > 0.1
     assert float(jnp.sum(self_collision_cost(sph, robot.self_collision_pairs, robot.self_collision_buffer))) > 0.1
     out = {}
-    for impl in ("reference", "kernel"):
-        cfg = to.TrajOptConfig(horizon=T, collision_impl=impl)
-        fn = jax.vmap(jax.value_and_grad(lambda x, r, w: to.trajectory_cost(x, 0.1, r, w, start, goal_pose, goal_q,
-                                                                          cfg, False)), (0, None, None))
-        out[impl] = jax.jit(fn)(x, robot, shelf)
-    np.testing.assert_allclose(out["kernel"][0], out["reference"][0], rtol=1e-4)
-    np.testing.assert_allclose(out["kernel"][1], out["reference"][1], rtol=1e-3, atol=1e-2)
+    # the swept world term (interp_steps=0) and the discrete one on the interpolant (the default); the
+    # kernels with the table built in the cost or given (as trajopt's solver loop passes it)
+    for impl, m, prepared in (("reference", 0, False), ("kernel", 0, False), ("kernel", 0, True),
+                              ("reference", 3, False), ("kernel", 3, True)):
+        cfg = to.TrajOptConfig(horizon=T, collision_impl=impl, interp_steps=m)
+        fn = jax.vmap(jax.value_and_grad(lambda x, r, w: to.trajectory_cost(  # noqa: E731
+            x, 0.1, r, w, start, goal_pose, goal_q, cfg, False, table=world_table(w, impl) if prepared else None)),
+            (0, None, None))
+        out[impl, m, prepared] = jax.jit(fn)(x, robot, shelf)
+    for impl, m, prepared in out:
+        ref = out["reference", m, False]
+        np.testing.assert_allclose(out[impl, m, prepared][0], ref[0], rtol=1e-4)
+        np.testing.assert_allclose(out[impl, m, prepared][1], ref[1], rtol=1e-3, atol=1e-2)
     with pytest.raises(ValueError, match="collision_impl"):
         to.TrajOptConfig(collision_impl="fast")

@@ -211,6 +211,18 @@ def test_wolfe_modes_match_scipy(batch, reference, mode):
     assert_matches_reference(r, reference, batch, vtol=1e-9, xtol=1e-4, gtol=1e-5)
 
 
+def test_trial_gradients_default_follows_the_backend(monkeypatch):
+    """trial_gradients=None: values first for Armijo on the CPU (flop-bound), every trial's gradient
+    on a GPU (launch-bound) and for the Wolfe modes anywhere; an explicit bool always wins."""
+    from jaxmotion.optim import descent
+
+    assert jax.default_backend() == "cpu"
+    assert not descent.trial_gradients(LBFGSConfig()) and descent.trial_gradients(LBFGSConfig(line_search="wolfe"))
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    assert descent.trial_gradients(LBFGSConfig()) and descent.trial_gradients(GradientDescentConfig())
+    assert not descent.trial_gradients(LBFGSConfig(trial_gradients=False))
+
+
 def test_values_first_line_search_takes_the_same_steps(batch, reference, armijo_batch):
     """The Armijo default evaluates values at the trials and the gradient at the chosen one only
     (trial_gradients=None -> False); with every trial's gradient (True) the solver takes the same

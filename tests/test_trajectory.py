@@ -474,14 +474,16 @@ def test_respace_keeps_the_path_and_follows_the_timing():
         jm.TrajOptConfig(respace_timing="cubic")
 
 
-@pytest.mark.parametrize("steps", [0, 1, 3])
-def test_held_derivatives_match_the_stencils_and_the_interpolant(steps):
+@pytest.mark.parametrize("steps,product", [(0, "auto"), (1, "auto"), (3, "dot"), (3, "reduce")])
+def test_held_derivatives_match_the_stencils_and_the_interpolant(steps, product, monkeypatch):
     """`held_derivatives` (trajopt's one matrix product) gives, for held trajectories at several dt,
     the stencils' velocity / acceleration / jerk, `sample_segments`' positions, accelerations and
-    jerks and `segment_end_jerks` as computed directly (with steps = 0: the knots, no samples)."""
+    jerks and `segment_end_jerks` as computed directly (with steps = 0: the knots, no samples), with
+    either form of the product (`held_product`); a bad JAXMOTION_HELD_PRODUCT is an error."""
     from jaxmotion.planning.trajectory import (HELD_BLOCKS, held_derivatives, held_operator, sample_segments,
                                                segment_end_jerks)
 
+    monkeypatch.setenv("JAXMOTION_HELD_PRODUCT", product)  # both products (auto: the dot on the CPU)
     T = 12
     f = jax.jit(lambda q, dt: held_derivatives(q, dt, steps)[0])
     rows = held_operator(T, steps)[2]
@@ -503,6 +505,9 @@ def test_held_derivatives_match_the_stencils_and_the_interpolant(steps):
             np.testing.assert_allclose(got, np.asarray(r), rtol=0, atol=2e-5 * scale, err_msg=name)
         if steps:  # the knots are every steps-th sample, exactly
             np.testing.assert_array_equal(np.asarray(y[rows["positions"]][::steps]), np.asarray(q))
+    monkeypatch.setenv("JAXMOTION_HELD_PRODUCT", "gemm")
+    with pytest.raises(ValueError, match="JAXMOTION_HELD_PRODUCT"):
+        held_derivatives(q, 0.1, steps)
 
 
 def test_limit_and_smoothness_cost_is_the_sum_of_its_terms():

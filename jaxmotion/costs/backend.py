@@ -21,25 +21,37 @@ def check_impl(impl: str) -> str:
     return impl
 
 
-def world_cost(world, spheres, activation_distance, impl: str = "reference"):
-    """Discrete world-collision cost (..., S) of spheres (..., S, 4)."""
+def world_table(world, impl: str = "reference"):
+    """What a solver builds once outside its loop for `world_cost` / `swept_cost` (their `table`):
+    the kernels' obstacle table where `impl` resolves to the kernel (`prepare_table`), else None."""
+    if world is None or check_impl(impl) == "reference":
+        return None
+    from jaxmotion_kernels import config as kconfig
+    from jaxmotion_kernels.swept_collision import prepare_table
+
+    return None if kconfig.resolve_impl(impl) == "reference" else prepare_table(world)
+
+
+def world_cost(world, spheres, activation_distance, impl: str = "reference", table=None):
+    """Discrete world-collision cost (..., S) of spheres (..., S, 4); `table`: `world_table(world, impl)`."""
     if check_impl(impl) == "reference":
         return _ref.world_collision_cost(world, spheres, activation_distance)
     from jaxmotion_kernels.swept_collision import world_collision
 
-    return world_collision(world, spheres, activation_distance, impl=impl)
+    return world_collision(world, spheres, activation_distance, impl=impl, table=table)
 
 
 def swept_cost(world, spheres_traj, dt, activation_distance, sweep_steps: int, speed_metric: bool = True,
-               impl: str = "reference"):
-    """Swept world-collision cost (..., T, S) of sphere trajectories (..., T, S, 4)."""
+               impl: str = "reference", table=None):
+    """Swept world-collision cost (..., T, S) of sphere trajectories (..., T, S, 4); `table`: as in
+    `world_cost`."""
     if check_impl(impl) == "reference":
         return _ref.swept_world_collision_cost(world, spheres_traj, dt, activation_distance,
                                                sweep_steps=sweep_steps, speed_metric=speed_metric)
     from jaxmotion_kernels.swept_collision import swept_world_collision
 
     return swept_world_collision(world, spheres_traj, dt, activation_distance, sweep_steps, speed_metric,
-                                 impl=impl)
+                                 impl=impl, table=table)
 
 
 def self_cost(spheres, pairs, buffer, impl: str = "reference"):

@@ -43,8 +43,16 @@ def validate_descent_config(config) -> None:
 
 def trial_gradients(config) -> bool:
     """Whether the line search evaluates every trial's gradient: `config.trial_gradients`, or with
-    None only where the test needs them (the Wolfe modes)."""
-    return config.line_search != "armijo" if config.trial_gradients is None else config.trial_gradients
+    None where the test needs them (the Wolfe modes) and, for Armijo, off the CPU (decided at trace
+    time by `jax.default_backend()`). On a CPU flops count: values at the trials and one gradient
+    (the default Armijo search) made a trajopt stage 2.8x faster. On a GPU at motion generation's
+    sizes launches count: one batched value-and-grad of every trial replaces the trials' forward
+    pass plus the chosen one's value-and-grad, a plan's program went from 16.2k to 13.5k launches and
+    its median from 53.6 to 49.7 ms on 56 MotionBenchMaker problems (H100,
+    bench/results/motion_gen_latency_trialgrad8.md)."""
+    if config.trial_gradients is not None:
+        return config.trial_gradients
+    return config.line_search != "armijo" or jax.default_backend() != "cpu"
 
 
 def as_scale_tuple(scales) -> tuple:

@@ -68,7 +68,8 @@ class LBFGSConfig:
             Wolfe modes need them); False (armijo only): values at the trials, value and gradient at
             the chosen one (K forward passes + 1 backward instead of K backward, the same steps; a
             2.8x faster trajopt stage on a CPU, bench/results/plan_profile_cpu.md); None (default):
-            False for armijo, True otherwise.
+            False for armijo on the CPU, True otherwise (a GPU is launch-bound at these sizes:
+            `descent.trial_gradients`).
         freeze_finished: (static) True: a finished (converged / non-finite) problem's state is held
             (one select per state leaf each iteration). False, with `fixed_iterations` only: it steps
             on; the result, the best point seen, can still only improve, but the status is that of

@@ -25,7 +25,7 @@ import numpy as np
 from jaxmotion import status as st
 from jaxmotion._host import is_traced
 from jaxmotion._pytree import pytree_dataclass
-from jaxmotion.costs.backend import check_impl, self_cost, world_cost
+from jaxmotion.costs.backend import check_impl, self_cost, world_cost, world_table
 from jaxmotion.costs.collision import grow_spheres, self_collision_distance, sphere_world_distance
 from jaxmotion.costs.pose import bound_cost, cspace_distance, pose_cost_rt, pose_errors_rt, relative_rotation
 from jaxmotion.geometry.rotation import quat_normalize, quat_to_matrix
@@ -168,26 +168,31 @@ def goal_frames(goals):
     return quat_to_matrix(quat_normalize(goals[..., 3:7])), goals[..., :3]
 
 
-def _goal_terms(robot: Robot, q, goals, cfg: IKConfig):
-    """q (dof,), goals (G, n_tools, 7) -> pose cost per goal (G,), pos/rot errors per goal (G,), spheres."""
+def _goal_terms(robot: Robot, q, goals, cfg: IKConfig, frames=None):
+    """q (dof,), goals (G, n_tools, 7) -> pose cost per goal (G,), pos/rot errors per goal (G,), spheres.
+    `frames`: `goal_frames(goals)` where the caller has them (computed once outside a solver loop:
+    XLA left their quaternion normalisation in the loop body, three launches per iteration on a GPU)."""
     R, t, spheres = tool_frames_and_spheres(robot, q)  # (n_tools, 3, 3), (n_tools, 3)
-    gR, gt = goal_frames(goals)
+    gR, gt = goal_frames(goals) if frames is None else frames
     c = pose_cost_rt(R[None], t[None], gR, gt, cfg.position_weight, cfg.rotation_weight,
                      cfg.position_scale).sum(-1)
     pe, re = pose_errors_rt(R[None], t[None], gR, gt)
     return c, pe.max(-1), re.max(-1), spheres
 
 
-def _ik_cost(q, robot: Robot, world: Optional[World], goals, retract, cfg: IKConfig, clearance=0.0):
-    """`clearance` (m; () or per sphere (S,), may be traced): spheres grown by it in the world term."""
-    c, _, _, spheres = _goal_terms(robot, q, goals, cfg)
+def _ik_cost(q, robot: Robot, world: Optional[World], goals, retract, cfg: IKConfig, clearance=0.0, frames=None,
+             table=None):
+    """`clearance` (m; () or per sphere (S,), may be traced): spheres grown by it in the world term;
+    `frames`: as in `_goal_terms`; `table`: `backend.world_table(world, cfg.collision_impl)`, built once
+    outside the solver loop like `frames`."""
+    c, _, _, spheres = _goal_terms(robot, q, goals, cfg, frames)
     cost = jnp.min(c)  # a goal set pulls each seed to its nearest goal
     cost = cost + cfg.limit_weight * bound_cost(q, robot.lower, robot.upper)
     if cfg.retract_weight:
         cost = cost + cfg.retract_weight * cspace_distance(q, retract)
     if world is not None:
         cost = cost + cfg.world_collision_weight * jnp.sum(
-            world_cost(world, grow_spheres(spheres, clearance), cfg.activation_distance, cfg.collision_impl))
+            world_cost(world, grow_spheres(spheres, clearance), cfg.activation_distance, cfg.collision_impl, table))
         cost = cost + cfg.self_collision_weight * self_cost(
             spheres, robot.self_collision_pairs, robot.self_collision_buffer, cfg.collision_impl)
     return cost
@@ -280,10 +285,11 @@ def _solve_one(robot: Robot, world: Optional[World], goals, key, seed_q, retract
     if seed_q.shape[0]:
         n = min(seed_q.shape[0], cfg.num_seeds)
         seeds = seeds.at[:n].set(jnp.clip(seed_q[:n], robot.lower, robot.upper))
-    fun = lambda q: _ik_cost(q, robot, world, goals, retract, cfg, clearance)  # noqa: E731
+    frames, table = goal_frames(goals), world_table(world, cfg.collision_impl)  # once, outside the solver loops
+    fun = lambda q: _ik_cost(q, robot, world, goals, retract, cfg, clearance, frames, table)  # noqa: E731
     n_first = cfg.pose_first_iterations() if world is not None else 0
     # phase 1 (with a world): pose and limits only, see IKConfig.pose_first_fraction
-    fun1 = (lambda q: _ik_cost(q, robot, None, goals, retract, cfg)) if n_first else fun  # noqa: E731
+    fun1 = (lambda q: _ik_cost(q, robot, None, goals, retract, cfg, frames=frames)) if n_first else fun  # noqa: E731
     lbfgs = lambda f, s, n: lbfgs_minimize(f, s, config=dataclasses.replace(cfg.lbfgs, max_iterations=n),  # noqa: E731
                                            lower=robot.lower, upper=robot.upper).x
     from jaxmotion_kernels.lm_ik import pose_lm  # (jaxmotion_kernels imports jaxmotion)

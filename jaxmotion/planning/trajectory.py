@@ -18,6 +18,7 @@ when the goal (or start) sits on it.
 from __future__ import annotations
 
 import functools
+import os
 
 import jax
 import jax.numpy as jnp
@@ -235,6 +236,24 @@ def segment_end_jerks(q, dt, rest=None):
     return _quintic_eval(_segment_coeffs(q, dt, rest)[2], dt)[3]
 
 
+HELD_PRODUCTS = ("auto", "dot", "reduce")
+
+
+def held_product() -> str:
+    """How `held_derivatives` forms its product: "dot" (a matmul) or "reduce" (a broadcast
+    multiply-add, R x T x dof = 409 x 32 x 7 per trajectory), from `JAXMOTION_HELD_PRODUCT` ("auto",
+    the default: the dot on the CPU, where it is a fast GEMM (the reduce's gradient took 7x as long),
+    the reduce elsewhere: on a GPU under vmap the dot is a cuBLAS call between two transposes each
+    way, the reduce one fusion whose transpose in the gradient can fuse with the cost's derivative).
+    Read at trace time."""
+    v = os.environ.get("JAXMOTION_HELD_PRODUCT", "auto")
+    if v not in HELD_PRODUCTS:
+        raise ValueError(f"JAXMOTION_HELD_PRODUCT must be one of {HELD_PRODUCTS}, got {v!r}")
+    if v == "auto":
+        return "dot" if jax.default_backend() == "cpu" else "reduce"
+    return v
+
+
 # blocks of `held_derivatives`, in row order of its operator
 HELD_BLOCKS = ("velocity", "acceleration", "jerk", "positions", "sample_accelerations", "sample_jerks", "end_jerks")
 _BLOCK_POWERS = (1, 2, 3, 0, 2, 3, 3)  # each block scales with dt ** -power
@@ -274,11 +293,16 @@ def held_derivatives(q, dt, steps: int):
     acceleration and jerk (T each); `sample_segments`' positions, accelerations and jerks ((T-1) steps
     + 1 each; with steps = 0 the knots and two empty blocks); `segment_end_jerks` (T-1; empty with
     steps = 0). Trajopt's cost needs all of them at every evaluation: one product (and its transpose in
-    the gradient) in place of the stencils' and quintics' chains of shifted slices.
+    the gradient) in place of the stencils' and quintics' chains of shifted slices, which on an H100
+    took a plan's trajopt iteration from 86 to 66 launches (bench/results/motion_gen_latency_pose_graph0_launches_pose.md).
 
     Returns (y (R, dof), rows {block: slice})."""
     M, powers, rows = held_operator(q.shape[0], steps)
-    y = jnp.matmul(jnp.asarray(M, q.dtype), q, precision=jax.lax.Precision.HIGHEST)
+    M = jnp.asarray(M, q.dtype)
+    if held_product() == "dot":
+        y = jnp.matmul(M, q, precision=jax.lax.Precision.HIGHEST)  # full float32, not TF32
+    else:
+        y = jnp.sum(M[:, :, None] * q[None, :, :], axis=1)
     inv = 1.0 / jnp.asarray(dt, q.dtype)
     scale = jnp.where(powers == 0, 1.0, jnp.where(powers == 1, inv, jnp.where(powers == 2, inv * inv, inv * inv * inv)))
     return y * scale[:, None].astype(q.dtype), rows

@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxmotion._pytree import pytree_dataclass
-from jaxmotion.costs.backend import check_impl, self_cost, swept_cost, world_cost
+from jaxmotion.costs.backend import check_impl, self_cost, swept_cost, world_cost, world_table
 from jaxmotion.costs.collision import grow_spheres, self_collision_distance, sphere_world_distance
 from jaxmotion.costs.pose import bound_cost, pose_cost_rt, pose_errors_rt
 from jaxmotion.optim import LBFGSConfig, ParticleConfig, lbfgs_minimize, particle_minimize
@@ -167,8 +167,13 @@ def _assemble(x, start, goal_q, joint_goal: bool):
 
 
 def trajectory_cost(x, dt, robot: Robot, world: Optional[World], start, goal_pose, goal_q,
-                    cfg: TrajOptConfig, joint_goal: bool, interp_bounds=1.0, end_jerk_bounds=1.0, clearance=0.0):
+                    cfg: TrajOptConfig, joint_goal: bool, interp_bounds=1.0, end_jerk_bounds=1.0, clearance=0.0,
+                    goal_frames_=None, table=None):
     """Cost of one seed x (T, dof) at timestep dt.
+
+    `goal_frames_`, `table`: `goal_frames(goal_pose)` and `backend.world_table(world, impl)` where the
+    caller has them, computed once outside the solver loop (XLA left both in the loop body: about
+    five launches per iteration on a GPU).
 
     `clearance` (m, may be traced; () or per sphere (S,)): spheres grown by it in the world-collision
     term only (motion generation's retries after a mesh hit, `PlanConfig.retry_clearance`).
@@ -195,7 +200,7 @@ def trajectory_cost(x, dt, robot: Robot, world: Optional[World], start, goal_pos
         cost += cfg.joint_goal_weight * jnp.sum((traj[-1] - goal_q) ** 2)
     else:
         # goal_pose (G, n_tools, 7): a goal set pulls towards its nearest goal
-        gR, gt = goal_frames(goal_pose)
+        gR, gt = goal_frames(goal_pose) if goal_frames_ is None else goal_frames_
         cost += jnp.min(jnp.sum(pose_cost_rt(R[-1][None], t[-1][None], gR, gt, cfg.terminal_position_weight,
                                              cfg.terminal_rotation_weight), axis=-1))
     cost += _limit_and_smoothness_cost(y, rows, robot, cfg, interp_bounds, end_jerk_bounds)
@@ -204,9 +209,10 @@ def trajectory_cost(x, dt, robot: Robot, world: Optional[World], start, goal_pos
     if world is not None:
         if m == 0:
             cost += cfg.world_collision_weight * jnp.sum(swept_cost(
-                world, grow_spheres(spheres, clearance), dt, cfg.activation_distance, cfg.sweep_steps, True, cfg.collision_impl))
+                world, grow_spheres(spheres, clearance), dt, cfg.activation_distance, cfg.sweep_steps, True,
+                cfg.collision_impl, table))
         else:
-            cost += cfg.world_collision_weight * interpolated_world_cost(samples, dt, world, cfg, clearance)
+            cost += cfg.world_collision_weight * interpolated_world_cost(samples, dt, world, cfg, clearance, table)
     return cost
 
 
@@ -259,7 +265,7 @@ def _limit_and_smoothness_cost(y, rows, robot: Robot, cfg: TrajOptConfig, interp
     return jnp.sum(w * over * over + l2 * y * y)
 
 
-def interpolated_world_cost(samples, dt, world: World, cfg: TrajOptConfig, clearance=0.0):
+def interpolated_world_cost(samples, dt, world: World, cfg: TrajOptConfig, clearance=0.0, table=None):
     """World-collision cost of sphere samples (n, S, 4) of the interpolated trajectory, taken
     `cfg.interp_steps` = m per segment at a waypoint spacing dt (`sample_segments` + kinematics).
 
@@ -269,14 +275,14 @@ def interpolated_world_cost(samples, dt, world: World, cfg: TrajOptConfig, clear
     clearance a between-sample test on the output grid demands (clearances at both ends adding up
     to 1.05 x the travel), with some to spare for the final retime; `interpolated_feasible` samples
     finer (`check_steps`) and needs less. Summed and divided by m, so the term weighs like one
-    discrete cost per waypoint. `clearance`: grown by that much more (`trajectory_cost`)."""
+    discrete cost per waypoint. `clearance`: grown by that much more; `table`: as in `trajectory_cost`."""
     m = cfg.interp_steps
     c, r = samples[..., :3], samples[..., 3]
     step = jnp.sqrt(jnp.sum((c[1:] - c[:-1]) ** 2, axis=-1) + 1e-12)  # (n-1, S), per dt / m
     step = jnp.maximum(jnp.pad(step, ((1, 0), (0, 0))), jnp.pad(step, ((0, 1), (0, 0))))
     margin = jax.lax.stop_gradient(cfg.interp_margin * step * (cfg.output_dt * m / dt))
     inflated = grow_spheres(samples, margin + clearance)
-    return jnp.sum(world_cost(world, inflated, cfg.activation_distance, cfg.collision_impl)) / m
+    return jnp.sum(world_cost(world, inflated, cfg.activation_distance, cfg.collision_impl, table)) / m
 
 
 def evaluate_trajectory(traj, dt, robot: Robot, world: Optional[World], goal_pose, goal_q,
@@ -325,6 +331,10 @@ def interpolated_feasible(traj, dt, robot: Robot, world: Optional[World], cfg: T
 
 def _optimize_seeds(seeds, dts, robot, world, start, goal_pose, goal_q, cfg, joint_goal, lbfgs_cfg, key,
                     interp_bounds=1.0, end_jerk_bounds=1.0, clearance=0.0):
+    # loop invariants, built once outside the solver loop
+    frames = None if joint_goal else goal_frames(goal_pose)
+    table = world_table(world, cfg.collision_impl)
+
     def one(x0, dt, k):
         gq, jg = goal_q, joint_goal
         if cfg.hold_pose_goal_end and not joint_goal:
@@ -332,7 +342,7 @@ def _optimize_seeds(seeds, dts, robot, world, start, goal_pose, goal_q, cfg, joi
             # letting the collision term push it off a goal that sits within the activation distance
             gq, jg = x0[-1], True
         fun = lambda x: trajectory_cost(x, dt, robot, world, start, goal_pose, gq, cfg, jg, interp_bounds,  # noqa
-                                        end_jerk_bounds, clearance)
+                                        end_jerk_bounds, clearance, frames, table)
         if cfg.particle is not None and cfg.particle.iterations > 0:
             x0 = particle_minimize(fun, x0, k, config=cfg.particle, lower=robot.lower, upper=robot.upper).x
         res = lbfgs_minimize(fun, x0, config=lbfgs_cfg, lower=robot.lower, upper=robot.upper)
