@@ -111,9 +111,13 @@ class LBFGSState:
 
     Attributes:
         x: (...) current point; value: () its cost; grad: (...) its gradient.
-        s, y: (m, n) stored steps and gradient changes, row 0 newest; rows >= count are unused.
-        sy: (m, m) sy[i, j] = s_i . y_j;  yy: (m, m) yy[i, j] = y_i . y_j.
-        sg, yg: (m,) s_i . pg and y_i . pg for the projected gradient pg at x.
+        hist: (2m, n) the stored steps s (rows :m) and gradient changes y (rows m:), row 0 of each
+            newest; rows >= count are unused (properties `s`, `y`).
+        prods: (2m + 2, m) their inner products: sy (rows :m, sy[i, j] = s_i . y_j), yy (rows m:2m,
+            yy[i, j] = y_i . y_j), sg and yg (rows 2m, 2m + 1: s_i . pg and y_i . pg for the projected
+            gradient pg at x) (properties `sy`, `yy`, `sg`, `yg`). One array each, not six: on a GPU
+            every rewritten loop-carried array was a fusion plus a copy back into the carry per
+            iteration, and the line search took the history as one more concatenation.
         gg: () pg . pg.
         count: int32, valid pairs (<= m; 0 after a history reset).
         best_x, best_value: best finite point seen and its cost (inf if none).
@@ -123,12 +127,8 @@ class LBFGSState:
     x: jax.Array
     value: jax.Array
     grad: jax.Array
-    s: jax.Array
-    y: jax.Array
-    sy: jax.Array
-    yy: jax.Array
-    sg: jax.Array
-    yg: jax.Array
+    hist: jax.Array
+    prods: jax.Array
     gg: jax.Array
     count: jax.Array
     best_x: jax.Array
@@ -139,6 +139,34 @@ class LBFGSState:
     @property
     def converged(self) -> jax.Array:
         return self.status == CONVERGED
+
+    @property
+    def m(self) -> int:
+        return self.prods.shape[-1]
+
+    @property
+    def s(self) -> jax.Array:
+        return self.hist[..., :self.m, :]
+
+    @property
+    def y(self) -> jax.Array:
+        return self.hist[..., self.m:, :]
+
+    @property
+    def sy(self) -> jax.Array:
+        return self.prods[..., :self.m, :]
+
+    @property
+    def yy(self) -> jax.Array:
+        return self.prods[..., self.m:2 * self.m, :]
+
+    @property
+    def sg(self) -> jax.Array:
+        return self.prods[..., 2 * self.m, :]
+
+    @property
+    def yg(self) -> jax.Array:
+        return self.prods[..., 2 * self.m + 1, :]
 
 
 def lbfgs_init(x0, fun: Optional[Callable] = None, *args, config: LBFGSConfig = LBFGSConfig(),
@@ -162,9 +190,7 @@ def lbfgs_init(x0, fun: Optional[Callable] = None, *args, config: LBFGSConfig = 
     pg = projected_gradient(x, grad, lower, upper).reshape(-1)
     return LBFGSState(
         x=x, value=value, grad=grad,
-        s=jnp.zeros((m, n), dt), y=jnp.zeros((m, n), dt),
-        sy=jnp.zeros((m, m), dt), yy=jnp.zeros((m, m), dt),
-        sg=jnp.zeros((m,), dt), yg=jnp.zeros((m,), dt), gg=jnp.sum(pg * pg),
+        hist=jnp.zeros((2 * m, n), dt), prods=jnp.zeros((2 * m + 2, m), dt), gg=jnp.sum(pg * pg),
         count=jnp.int32(0),
         **descent.initial_fields(x, value, grad, config, lower, upper))
 
@@ -181,7 +207,7 @@ def two_loop_coefficients(state: LBFGSState) -> tuple[jax.Array, jax.Array, jax.
     products (no pass over the n-vectors; unrolled over the static m, so it is elementwise).
     With no valid pair everything is 0 and the caller uses steepest descent.
     """
-    m = state.s.shape[0]
+    m = state.m
     valid = jnp.arange(m) < state.count
     sy, yy, sg, yg = state.sy, state.yy, state.sg, state.yg
     rho = _safe_inverse(jnp.diagonal(sy), valid)
@@ -220,7 +246,7 @@ def lbfgs_direction(state: LBFGSState, lower=None, upper=None) -> tuple[jax.Arra
     use_lbfgs = (state.count > 0) & (slope < 0)
     steepest = -jnp.minimum(1.0, jax.lax.rsqrt(jnp.maximum(state.gg, jnp.finfo(x.dtype).tiny)))
     d = jnp.where(use_lbfgs, c_g, steepest) * pg
-    for j in range(state.s.shape[0]):  # unrolled: one elementwise pass over the buffers
+    for j in range(state.m):  # unrolled: one elementwise pass over the buffers
         d = d + jnp.where(use_lbfgs, coef_y[j], 0.0) * state.y[j] + jnp.where(use_lbfgs, coef_s[j], 0.0) * state.s[j]
     d = d.reshape(x.shape)
     if blocked is not None:
@@ -232,7 +258,7 @@ def _update_history(state: LBFGSState, ls, keep_history) -> dict:
     """Push the new pair (if it meets the curvature condition) and refresh the inner products,
     all from the chosen trial's products (`ls.products`, rows [s, y, pg], columns
     [s, y, pg, g, g0, S_0..S_{m-1}, Y_0..Y_{m-1}] of the pre-step buffers)."""
-    m = state.s.shape[0]
+    m = state.m
     dt = state.x.dtype
     p = ls.products
     ss, sy_, yy_ = p[ROW_S, COL_S], p[ROW_S, COL_Y], p[ROW_Y, COL_Y]
@@ -257,11 +283,13 @@ def _update_history(state: LBFGSState, ls, keep_history) -> dict:
     yy_pushed = jnp.concatenate([yy_row[None], jnp.concatenate([yy_row[1:, None], state.yy[:-1, :-1]], 1)], 0)
     count = jnp.where(keep_history, state.count, 0)
     moved = ls.any_finite  # no finite trial: x and pg did not change
+    hist = jnp.concatenate([push(s_new, state.s), push(y_new, state.y)], axis=0)
+    sg = jnp.where(moved, jnp.where(good, push(s_pg[None], pg_dot_s), pg_dot_s), state.sg)
+    yg = jnp.where(moved, jnp.where(good, push(y_pg[None], pg_dot_y), pg_dot_y), state.yg)
+    pairs = jnp.where(good, jnp.concatenate([sy_pushed, yy_pushed], axis=0), state.prods[:2 * m])
     return dict(
-        s=jnp.where(good, push(s_new, state.s), state.s), y=jnp.where(good, push(y_new, state.y), state.y),
-        sy=jnp.where(good, sy_pushed, state.sy), yy=jnp.where(good, yy_pushed, state.yy),
-        sg=jnp.where(moved, jnp.where(good, push(s_pg[None], pg_dot_s), pg_dot_s), state.sg),
-        yg=jnp.where(moved, jnp.where(good, push(y_pg[None], pg_dot_y), pg_dot_y), state.yg),
+        hist=jnp.where(good, hist, state.hist),
+        prods=jnp.concatenate([pairs, sg[None], yg[None]], axis=0),
         gg=jnp.where(moved, gg, state.gg),
         count=jnp.where(good, jnp.minimum(count + 1, m), count).astype(jnp.int32))
 
@@ -281,7 +309,7 @@ def lbfgs_step(state: LBFGSState, fun: Optional[Callable] = None, *args, config:
     ls = line_search(vg, x, state.value, state.grad, direction, args,
                      scales=config.line_search_scales, mode=config.line_search,
                      c1=jnp.asarray(config.c1, x.dtype), c2=jnp.asarray(config.c2, x.dtype),
-                     lower=lower, upper=upper, history=jnp.concatenate([state.s, state.y]),
+                     lower=lower, upper=upper, history=state.hist,
                      trial_gradients=descent.trial_gradients(config),
                      value_fn=fun)
     # no finite trial: clear the history (retry along steepest descent); give up if that was it
