@@ -358,8 +358,9 @@ def test_library_ik_cost_with_kernels_matches_reference():
 
 
 def test_library_trajopt_cost_with_kernels_matches_reference():
-    """Trajopt's self and swept world collision terms through `TrajOptConfig.collision_impl="kernel"`
-    (interpret mode here), value and gradient over a batch of seeds, equal the reference path."""
+    """Trajopt's self and world collision terms (swept on the waypoints, or discrete on the interpolant)
+    through `TrajOptConfig.collision_impl="kernel"` (interpret mode here) with the obstacle table
+    given, value and gradient over a batch of seeds, equal the reference path."""
     import jaxmotion as jm
     from jaxmotion.planning import trajopt as to
     from jaxmotion.costs.collision import self_collision_cost, swept_world_collision_cost
@@ -379,10 +380,10 @@ def test_library_trajopt_cost_with_kernels_matches_reference():
     assert float(jnp.sum(swept_world_collision_cost(shelf, sph, 0.1, 0.025))) > 0.1
     assert float(jnp.sum(self_collision_cost(sph, robot.self_collision_pairs, robot.self_collision_buffer))) > 0.1
     out = {}
-    # the swept world term (interp_steps=0) and the discrete one on the interpolant (the default); the
-    # kernels with the table built in the cost or given (as trajopt's solver loop passes it)
-    for impl, m, prepared in (("reference", 0, False), ("kernel", 0, False), ("kernel", 0, True),
-                              ("reference", 3, False), ("kernel", 3, True)):
+    # the swept world term (interp_steps=0) and the discrete one on the interpolant (the default), the
+    # kernels given the table as trajopt's solver loop passes it (the kernels' own tests build it inside)
+    for impl, m, prepared in (("reference", 0, False), ("kernel", 0, True), ("reference", 3, False),
+                              ("kernel", 3, True)):
         cfg = to.TrajOptConfig(horizon=T, collision_impl=impl, interp_steps=m)
         fn = jax.vmap(jax.value_and_grad(lambda x, r, w: to.trajectory_cost(  # noqa: E731
             x, 0.1, r, w, start, goal_pose, goal_q, cfg, False, table=world_table(w, impl) if prepared else None)),
