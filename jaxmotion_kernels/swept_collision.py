@@ -126,8 +126,8 @@ def table_layout(world: World) -> tuple[tuple[str, int, int], ...]:
 def prepare_table(world: World, dtype=jnp.float32) -> jax.Array:
     """The (N, 19) obstacle table of the world's primitives (`obstacle_table`), for the `table`
     argument of `world_collision` / `swept_world_collision`: a solver computes it once outside its
-    loop, where XLA left the table's build (quaternions to matrices, packing) in every iteration's
-    body, about five launches each on a GPU."""
+    loop, where XLA had left the table's build (quaternions to matrices, packing) in every iteration's
+    body: about five of a trajopt iteration's 52 launches in the H100's compiled plan."""
     _check_world(world)
     return obstacle_table(world.only(PRIMITIVE_TYPES), dtype)[0]
 

@@ -117,7 +117,8 @@ class LBFGSState:
             yy[i, j] = y_i . y_j), sg and yg (rows 2m, 2m + 1: s_i . pg and y_i . pg for the projected
             gradient pg at x) (properties `sy`, `yy`, `sg`, `yg`). One array each, not six: on a GPU
             every rewritten loop-carried array was a fusion plus a copy back into the carry per
-            iteration, and the line search took the history as one more concatenation.
+            iteration, and the line search took the history as one more concatenation (the H100's
+            compiled plan; the merged layout is not yet timed there).
         gg: () pg . pg.
         count: int32, valid pairs (<= m; 0 after a history reset).
         best_x, best_value: best finite point seen and its cost (inf if none).

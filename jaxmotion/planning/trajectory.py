@@ -243,9 +243,10 @@ def held_product() -> str:
     """How `held_derivatives` forms its product: "dot" (a matmul) or "reduce" (a broadcast
     multiply-add, R x T x dof = 409 x 32 x 7 per trajectory), from `JAXMOTION_HELD_PRODUCT` ("auto",
     the default: the dot on the CPU, where it is a fast GEMM (the reduce's gradient took 7x as long),
-    the reduce elsewhere: on a GPU under vmap the dot is a cuBLAS call between two transposes each
-    way, the reduce one fusion whose transpose in the gradient can fuse with the cost's derivative).
-    Read at trace time."""
+    the reduce elsewhere: in the H100's compiled plan the dot under vmap was a cuBLAS call between
+    transposes each way, where the reduce can be one fusion whose transpose in the gradient fuses with
+    the cost's derivative; not yet timed on a GPU, `JAXMOTION_HELD_PRODUCT=dot` is the A/B). Read at
+    trace time."""
     v = os.environ.get("JAXMOTION_HELD_PRODUCT", "auto")
     if v not in HELD_PRODUCTS:
         raise ValueError(f"JAXMOTION_HELD_PRODUCT must be one of {HELD_PRODUCTS}, got {v!r}")
@@ -294,7 +295,8 @@ def held_derivatives(q, dt, steps: int):
     + 1 each; with steps = 0 the knots and two empty blocks); `segment_end_jerks` (T-1; empty with
     steps = 0). Trajopt's cost needs all of them at every evaluation: one product (and its transpose in
     the gradient) in place of the stencils' and quintics' chains of shifted slices, which on an H100
-    took a plan's trajopt iteration from 86 to 66 launches (bench/results/motion_gen_latency_pose_graph0_launches_pose.md).
+    (as a dot) took a plan's trajopt iteration from 86 to 66 launches
+    (bench/results/motion_gen_latency_pose_graph0_launches_pose.md).
 
     Returns (y (R, dof), rows {block: slice})."""
     M, powers, rows = held_operator(q.shape[0], steps)
