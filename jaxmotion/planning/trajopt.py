@@ -218,13 +218,13 @@ def trajectory_cost(x, dt, robot: Robot, world: Optional[World], start, goal_pos
 
 def _limit_and_smoothness_cost(y, rows, robot: Robot, cfg: TrajOptConfig, interp_bounds, end_jerk_bounds):
     """The acceleration and jerk l2 terms and every bound cost of `trajectory_cost`, on the rows y (R,
-    dof) of `held_derivatives`, as one weighted sum over them: sum_r w_r max(|y_r - c_r| - h_r, 0)^2 /
-    s_r^2 + l_r y_r^2. Rows and weights:
-    - stencil velocity, acceleration, jerk: bound_weight, limits (1 - bound_activation) x the robot's
-      (c = 0, h = s = limit); acceleration_weight and jerk_weight l2 on the last two;
+    dof) of `held_derivatives`, as one weighted sum over them: sum_r w_r bound_cost(y_r / d_r, lo_r,
+    up_r) + l_r |y_r|^2. Rows and weights:
+    - stencil velocity, acceleration, jerk: bound_weight on y / limit in [-1, 1], the limits (1 -
+      bound_activation) x the robot's; acceleration_weight and jerk_weight l2 on the last two;
     - positions (the interpolant's samples, or the knots with interp_steps m = 0): the limits less
-      position_margin (c, h: centre and half width, s = 1), 100 bound_weight at the knots plus
-      100 bound_weight / m at every sample: the interpolant can pass a limit between knots that keep to it;
+      position_margin, 100 bound_weight at the knots plus 100 bound_weight / m at every sample: the
+      interpolant can pass a limit between knots that keep to it;
     - the samples' acceleration and jerk, interp_bounds x bound_weight / m: where a moving knot meets
       a held end (zero velocity there, not the stencil's) the last segment brakes hard; that spike set
       the final retime of MotionBenchMaker plans at 3x the stencil's acceleration. `interp_bounds`
@@ -244,25 +244,21 @@ def _limit_and_smoothness_cost(y, rows, robot: Robot, cfg: TrajOptConfig, interp
     knot = (np.arange(n("positions")) % max(m, 1)) == 0
     pos_w = bw * 100.0 * knot + (bw * 100.0 / m if m > 0 else 0.0)
     sample_w = interp_bounds * bw / max(m, 1)
-    parts = [  # (rows, weight (rows,), centre, half width, scale, l2 weight)
-        ("velocity", bw, 0.0, vm, vm, 0.0),
-        ("acceleration", bw, 0.0, am, am, cfg.acceleration_weight),
-        ("jerk", bw, 0.0, jm, jm, cfg.jerk_weight),
-        ("positions", jnp.asarray(pos_w, y.dtype), 0.5 * (lo + up), 0.5 * (up - lo), 1.0, 0.0),
-        ("sample_accelerations", sample_w, 0.0, am, am, 0.0),
-        ("sample_jerks", sample_w, 0.0, jm, jm, 0.0),
-        ("end_jerks", end_jerk_bounds * sample_w, 0.0, jm, jm, 0.0)]
-    dof = y.shape[-1]
+    parts = [  # (block, weight: scalar or per row, divisor, lower, upper, l2 weight)
+        ("velocity", bw, vm, -1.0, 1.0, 0.0),
+        ("acceleration", bw, am, -1.0, 1.0, cfg.acceleration_weight),
+        ("jerk", bw, jm, -1.0, 1.0, cfg.jerk_weight),
+        ("positions", pos_w, 1.0, lo, up, 0.0),
+        ("sample_accelerations", sample_w, am, -1.0, 1.0, 0.0),
+        ("sample_jerks", sample_w, jm, -1.0, 1.0, 0.0),
+        ("end_jerks", end_jerk_bounds * sample_w, jm, -1.0, 1.0, 0.0)]
 
-    def stack(values, per_row=False):  # one (R, dof) array from each block's scalar, (dof,) or (rows,) value
-        out = []
-        for (name, *_), v in zip(parts, values):
-            v = jnp.asarray(v, y.dtype)
-            out.append(jnp.broadcast_to(v.reshape(-1, 1) if per_row and v.ndim == 1 else v, (n(name), dof)))
-        return jnp.concatenate(out)
-    w, c, h, s, l2 = (stack([p[i] for p in parts], per_row=(i == 1)) for i in range(1, 6))
-    over = jnp.maximum(jnp.abs(y - c) - h, 0.0) / s
-    return jnp.sum(w * over * over + l2 * y * y)
+    def stack(i, *shape):  # field i of every block, broadcast to (rows, *shape) and stacked: (R, *shape)
+        return jnp.concatenate([jnp.broadcast_to(jnp.asarray(p[i], y.dtype), (n(p[0]),) + shape) for p in parts])
+    dof = y.shape[-1]
+    w, l2 = stack(1), stack(5)
+    d, lower, upper = stack(2, dof), stack(3, dof), stack(4, dof)
+    return jnp.sum(w * bound_cost(y / d, lower, upper) + l2 * jnp.sum(y * y, axis=-1))
 
 
 def interpolated_world_cost(samples, dt, world: World, cfg: TrajOptConfig, clearance=0.0, table=None):
@@ -332,7 +328,7 @@ def interpolated_feasible(traj, dt, robot: Robot, world: Optional[World], cfg: T
 def _optimize_seeds(seeds, dts, robot, world, start, goal_pose, goal_q, cfg, joint_goal, lbfgs_cfg, key,
                     interp_bounds=1.0, end_jerk_bounds=1.0, clearance=0.0):
     # loop invariants, built once outside the solver loop
-    frames = None if joint_goal else goal_frames(goal_pose)
+    frames = None if joint_goal or cfg.hold_pose_goal_end else goal_frames(goal_pose)  # (held ends: no pose term)
     table = world_table(world, cfg.collision_impl)
 
     def one(x0, dt, k):
