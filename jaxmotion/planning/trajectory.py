@@ -242,8 +242,8 @@ HELD_PRODUCTS = ("auto", "dot", "reduce")
 def held_product() -> str:
     """How `held_derivatives` forms its product: "dot" (a matmul) or "reduce" (a broadcast
     multiply-add, R x T x dof = 409 x 32 x 7 per trajectory), from `JAXMOTION_HELD_PRODUCT` ("auto",
-    the default: the dot on the CPU, where it is a fast GEMM (the reduce's gradient took 7x as long),
-    the reduce elsewhere: in the H100's compiled plan the dot under vmap was a cuBLAS call between
+    the default: the dot on the CPU, where it is a fast GEMM and the reduce's gradient was several
+    times slower in a quick timing here, the reduce elsewhere: in the H100's compiled plan the dot under vmap was a cuBLAS call between
     transposes each way, where the reduce can be one fusion whose transpose in the gradient fuses with
     the cost's derivative; not yet timed on a GPU, `JAXMOTION_HELD_PRODUCT=dot` is the A/B). Read at
     trace time."""
