@@ -243,10 +243,10 @@ def held_product() -> str:
     """How `held_derivatives` forms its product: "dot" (a matmul) or "reduce" (a broadcast
     multiply-add, R x T x dof = 409 x 32 x 7 per trajectory), from `JAXMOTION_HELD_PRODUCT` ("auto",
     the default: the dot on the CPU, where it is a fast GEMM and the reduce's gradient was several
-    times slower in a quick timing here, the reduce elsewhere: in the H100's compiled plan the dot under vmap was a cuBLAS call between
-    transposes each way, where the reduce can be one fusion whose transpose in the gradient fuses with
-    the cost's derivative; not yet timed on a GPU, `JAXMOTION_HELD_PRODUCT=dot` is the A/B). Read at
-    trace time."""
+    times slower in a quick timing here; the reduce elsewhere: in the H100's compiled plan the dot
+    under vmap was a cuBLAS call between transposes each way, where the reduce can be one fusion whose
+    transpose in the gradient fuses with the cost's derivative; not yet timed on a GPU,
+    `JAXMOTION_HELD_PRODUCT=dot` is the A/B). Read at trace time."""
     v = os.environ.get("JAXMOTION_HELD_PRODUCT", "auto")
     if v not in HELD_PRODUCTS:
         raise ValueError(f"JAXMOTION_HELD_PRODUCT must be one of {HELD_PRODUCTS}, got {v!r}")
