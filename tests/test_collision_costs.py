@@ -476,3 +476,24 @@ def test_in_collision_with_the_franka(robot):
     # self collision: huge per-link buffers make every configuration collide, unless not checked
     fat = robot.replace(self_collision_buffer=robot.self_collision_buffer + 0.5)
     assert np.all(hit(fat, empty)) and not np.any(hit(fat, empty, self_collision=False))
+
+
+def test_grow_spheres_grows_real_spheres_only_under_jit_and_grad():
+    from jaxmotion.costs.collision import grow_spheres
+
+    rng = np.random.default_rng(3)
+    s = rng.uniform(0.01, 0.2, (2, 6, 5, 4)).astype(np.float32)
+    s[0, 1, 2, 3] = 0.0  # padding keeps radius 0
+    per = rng.uniform(0.0, 0.05, 5).astype(np.float32)
+    field = rng.uniform(0.0, 0.05, (2, 6, 5)).astype(np.float32)
+    for c in (0.03, per, field):
+        g = np.asarray(jax.jit(grow_spheres)(jnp.asarray(s), jnp.asarray(c)))
+        want = s.copy()
+        want[..., 3] = np.where(s[..., 3] > 0, s[..., 3] + np.broadcast_to(c, s.shape[:-1]), s[..., 3])
+        np.testing.assert_allclose(g, want, rtol=1e-6)
+    assert grow_spheres(jnp.asarray(s), 0) is not None and float(np.asarray(grow_spheres(jnp.asarray(s), 0))[0, 1, 2, 3]) == 0.0
+    # d/dc sum(radii) = the number of real spheres; centres pass their cotangent through unchanged
+    dc = jax.grad(lambda c: jnp.sum(grow_spheres(jnp.asarray(s), c)[..., 3]))(0.01)
+    assert float(dc) == float(np.sum(s[..., 3] > 0))
+    ds = jax.grad(lambda x: jnp.sum(grow_spheres(x, 0.02) * jnp.arange(4.0)))(jnp.asarray(s))
+    np.testing.assert_array_equal(np.asarray(ds)[..., :3], np.broadcast_to(np.arange(3.0), s.shape[:-1] + (3,)))

@@ -217,8 +217,12 @@ def grow_spheres(spheres, clearance):
     `clearance` (m; () or per sphere (S,), may be traced). A Python 0 returns them unchanged."""
     if isinstance(clearance, (int, float)) and clearance == 0:
         return spheres
-    r = spheres[..., 3]
-    return spheres.at[..., 3].set(jnp.where(r > 0, r + clearance, r))
+    r = spheres[..., 3:]
+    c = jnp.asarray(clearance, spheres.dtype)
+    c = c[..., None] if c.ndim else c
+    # a concatenation, not `.at[..., 3].set`: on a GPU the scatter became an in-place update of a
+    # copy of the input (two launches per solver iteration), the concatenation one fused write
+    return jnp.concatenate([spheres[..., :3], jnp.where(r > 0, r + c, r)], axis=-1)
 
 
 def sphere_world_distance(world: World, spheres) -> jax.Array:
