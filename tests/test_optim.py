@@ -310,6 +310,24 @@ def test_unfrozen_fixed_iterations_keep_the_best_point(batch, armijo_batch):
         LBFGSConfig(freeze_finished=False)
 
 
+def test_unrolled_fixed_iterations_take_the_same_steps(batch, armijo_batch):
+    """LBFGSConfig.unroll: k steps per loop trip, including a remainder trip (an iteration count not
+    divisible by k), give the iterates of the plain loop; a bad unroll fails at construction."""
+    iters = int(np.asarray(armijo_batch[0].iterations).max()) + 3
+    tight = {k: v for k, v in TIGHT.items() if k != "max_iterations"}
+    plain, unrolled = (batch_solver(LBFGSConfig(max_iterations=iters, fixed_iterations=True, unroll=u, **tight))(*batch)
+                       for u in (1, 2 if iters % 2 else 3))
+    # float32: XLA fuses the unrolled body differently, so the iterates agree to rounding (and a
+    # problem near the tolerance may converge a few steps apart)
+    np.testing.assert_allclose(np.asarray(unrolled.x), np.asarray(plain.x), rtol=0, atol=1e-4)
+    np.testing.assert_allclose(np.asarray(unrolled.value), np.asarray(plain.value), rtol=1e-5, atol=1e-7)
+    it_u, it_p = np.asarray(unrolled.iterations), np.asarray(plain.iterations)
+    assert np.mean(it_u == it_p) >= 0.9 and np.array_equal(np.asarray(unrolled.status), np.asarray(plain.status))
+    for bad in (0, 1.5, True):
+        with pytest.raises(ValueError, match="unroll"):
+            LBFGSConfig(unroll=bad)
+
+
 def test_two_loop_direction_matches_textbook():
     """Directions from the stored inner products equal Nocedal & Wright Alg. 7.4 on the buffers,
     before and after the history fills, with the inner products consistent with the buffers."""

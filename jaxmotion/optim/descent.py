@@ -119,7 +119,10 @@ def run(state, step: Callable, config):
     frozen by `step`). Otherwise a `while_loop` that stops when no problem is RUNNING.
     """
     if config.fixed_iterations:
-        state = lax.fori_loop(0, config.max_iterations, lambda _, s: step(s), state)
+        # unroll k: one loop trip runs k steps, so the loop-carry copies XLA inserts at the trip
+        # boundary (buffers a step rewrites out of place, e.g. L-BFGS's history) happen once per k steps
+        unroll = getattr(config, "unroll", 1)
+        state = lax.fori_loop(0, config.max_iterations, lambda _, s: step(s), state, unroll=unroll)
     else:
         state = lax.while_loop(
             lambda s: (s.status == RUNNING) & (s.iteration < config.max_iterations), step, state)

@@ -74,6 +74,9 @@ class LBFGSConfig:
             (one select per state leaf each iteration). False, with `fixed_iterations` only: it steps
             on; the result, the best point seen, can still only improve, but the status is that of
             the last step. Saves those selects per iteration on a GPU, where each is a kernel launch.
+        unroll: (static) with `fixed_iterations`, steps per trip of the loop (`lax.fori_loop`'s
+            `unroll`): the same iterates, a k-times larger loop body to compile, and the loop-carry
+            copies of the state once per k steps instead of every step.
         c1, c2: Armijo and curvature constants, 0 < c1 < c2 < 1.
         gradient_tol: converged when ||projected gradient||_2 <= this.
         cost_delta_tol: converged when an Armijo-accepted step changes the cost by at most this,
@@ -89,6 +92,7 @@ class LBFGSConfig:
     fixed_iterations: bool = static_field(default=False)
     trial_gradients: Optional[bool] = static_field(default=None)
     freeze_finished: bool = static_field(default=True)
+    unroll: int = static_field(default=1)
     c1: float = 1e-4
     c2: float = 0.9
     gradient_tol: float = 1e-5
@@ -100,6 +104,8 @@ class LBFGSConfig:
         if not isinstance(self.history, int) or self.history < 1:
             raise ValueError(f"history must be a positive int, got {self.history!r}")
         descent.validate_descent_config(self)
+        if not isinstance(self.unroll, int) or isinstance(self.unroll, bool) or self.unroll < 1:
+            raise ValueError(f"unroll must be a positive int, got {self.unroll!r}")
         if not self.freeze_finished and not self.fixed_iterations:
             raise ValueError("freeze_finished=False needs fixed_iterations=True (a while loop stops only when "
                              "every problem has finished, so finished problems must stay finished)")
