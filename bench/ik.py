@@ -45,6 +45,10 @@ def main(argv=None):
                     help="also rows with IKConfig(lm_iterations=K, lm_impl='auto') (K LM steps in the pose phase, "
                          "the kernel on a GPU; 0: the particle + L-BFGS pose phase); with --mbm in place of the "
                          "pose_first_fraction=0 row")
+    ap.add_argument("--values-first", action="store_true",
+                    help="also bookshelf rows with the L-BFGS line search values-first (LBFGSConfig.trial_gradients="
+                         "False: values at every trial, one gradient at the chosen one) instead of the GPU default "
+                         "(every trial's gradient)")
     args = ap.parse_args(argv)
     robot = jm.load_robot("franka_panda")
     if args.mbm:
@@ -69,6 +73,10 @@ def main(argv=None):
     for k in _ks(args.collision_seeds):
         runs += [(f"{w}, collision_seeds={k}", wd, dataclasses.replace(c, collision_seeds=k), sz)
                  for w, wd, c, sz in runs[:] if wd is not None and c.collision_seeds == cfg.collision_seeds]
+    if args.values_first:
+        runs += [(f"{w}, values-first line search", wd, dataclasses.replace(
+                     c, lbfgs=dataclasses.replace(c.lbfgs, trial_gradients=False)), sz)
+                 for w, wd, c, sz in runs[:] if wd is not None and c.collision_impl == cfg.collision_impl]
     if args.lm is not None:
         lm_cfg = dataclasses.replace(cfg, lm_iterations=args.lm, lm_impl="auto")  # the kernel on a GPU
         what = f"LM pose phase ({args.lm} steps, lm_impl auto)" if args.lm else "particle + L-BFGS pose phase"
