@@ -49,6 +49,8 @@ def main(argv=None):
                     help="also bookshelf rows with the L-BFGS line search values-first (LBFGSConfig.trial_gradients="
                          "False: values at every trial, one gradient at the chosen one) instead of the GPU default "
                          "(every trial's gradient)")
+    ap.add_argument("--only", default=None, metavar="TEXT",
+                    help="run only the rows whose world label contains TEXT (e.g. 'values-first')")
     args = ap.parse_args(argv)
     robot = jm.load_robot("franka_panda")
     if args.mbm:
@@ -81,6 +83,8 @@ def main(argv=None):
         lm_cfg = dataclasses.replace(cfg, lm_iterations=args.lm, lm_impl="auto")  # the kernel on a GPU
         what = f"LM pose phase ({args.lm} steps, lm_impl auto)" if args.lm else "particle + L-BFGS pose phase"
         runs += [(f"{w}, {what}", wd, lm_cfg, sz) for w, wd, c, sz in runs if c.collision_impl == cfg.collision_impl]
+    if args.only:
+        runs = [r for r in runs if args.only in r[0]]
     for world_name, world, run_cfg, run_sizes in runs:
         for n in run_sizes:
             m = n if world is None else 8 * n + 64
