@@ -570,6 +570,8 @@ def build_parser():
     ap.add_argument("--trajopt-iterations", type=int, default=None,
                     help="override the L-BFGS iterations of each trajopt stage (TrajOptConfig.lbfgs.max_iterations)")
     ap.add_argument("--trajopt-stages", type=int, default=None, help="override TrajOptConfig.stages")
+    ap.add_argument("--trajopt-scales", default=None, metavar="A,B,...",
+                    help="override the trajopt L-BFGS line-search scales (LBFGSConfig.line_search_scales)")
     ap.add_argument("--trajopt-unroll", type=int, default=None, metavar="K",
                     help="override the trajopt L-BFGS loop's unroll (LBFGSConfig.unroll: K steps per loop trip)")
     ap.add_argument("--no-freeze", action="store_true",
@@ -656,6 +658,10 @@ def main(argv=None) -> int:
             raise SystemExit(f"--trajopt-stages must be >= 1, got {args.trajopt_stages}")
         tc = dataclasses.replace(tc, stages=args.trajopt_stages)
         cfg_label += f"; {args.trajopt_stages} trajopt stages"
+    if args.trajopt_scales is not None:
+        scales = tuple(float(v) for v in args.trajopt_scales.split(","))
+        tc = dataclasses.replace(tc, lbfgs=dataclasses.replace(tc.lbfgs, line_search_scales=scales))
+        cfg_label += f"; trajopt line-search scales {scales}"
     if args.trajopt_unroll is not None:
         tc = dataclasses.replace(tc, lbfgs=dataclasses.replace(tc.lbfgs, unroll=args.trajopt_unroll))
         cfg_label += f"; trajopt L-BFGS unroll={args.trajopt_unroll}"
