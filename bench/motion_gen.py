@@ -572,6 +572,8 @@ def build_parser():
     ap.add_argument("--trajopt-stages", type=int, default=None, help="override TrajOptConfig.stages")
     ap.add_argument("--trajopt-scales", default=None, metavar="A,B,...",
                     help="override the trajopt L-BFGS line-search scales (LBFGSConfig.line_search_scales)")
+    ap.add_argument("--finetune-dt-scale", type=float, default=None,
+                    help="override TrajOptConfig.finetune_dt_scale (the retimed dt's scale before the next stage)")
     ap.add_argument("--trajopt-unroll", type=int, default=None, metavar="K",
                     help="override the trajopt L-BFGS loop's unroll (LBFGSConfig.unroll: K steps per loop trip)")
     ap.add_argument("--no-freeze", action="store_true",
@@ -662,6 +664,9 @@ def main(argv=None) -> int:
         scales = tuple(float(v) for v in args.trajopt_scales.split(","))
         tc = dataclasses.replace(tc, lbfgs=dataclasses.replace(tc.lbfgs, line_search_scales=scales))
         cfg_label += f"; trajopt line-search scales {scales}"
+    if args.finetune_dt_scale is not None:
+        tc = dataclasses.replace(tc, finetune_dt_scale=args.finetune_dt_scale)
+        cfg_label += f"; finetune_dt_scale={args.finetune_dt_scale:g}"
     if args.trajopt_unroll is not None:
         tc = dataclasses.replace(tc, lbfgs=dataclasses.replace(tc.lbfgs, unroll=args.trajopt_unroll))
         cfg_label += f"; trajopt L-BFGS unroll={args.trajopt_unroll}"
