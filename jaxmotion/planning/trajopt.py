@@ -91,8 +91,10 @@ class TrajOptConfig:
     # (the final retime restores the limits exactly); 1: re-optimise at the limit-tight dt.
     # 3 stages at 0.8 (not 2 at 1.0): motion time -20% at the same success in two CPU runs of
     # bench/results/trajopt_timing_cpu_stages.md (joint and pose goals); 2 stages at 0.8 lost a problem
-    # in the pose run, 0.7 lost two. The third stage costs half again the trajopt iterations of two
-    finetune_dt_scale: float = 0.8
+    # in the pose run, 0.7 lost two. The third stage costs half again the trajopt iterations of two.
+    # 0.75 (not 0.8): motion time -2.8% to -6.1% and lower max jerk at the same success on 63 pose
+    # goals one problem per call, one more retry in 63 (bench/results/motion_gen_cpu_finetune075.md)
+    finetune_dt_scale: float = 0.75
     # how a seed's knots advance along its path (`trajectory.hold_ends`, `timing_profile`): "trapezoid"
     # (half-cosine speed ramps, 1.25x the mean speed at the peak), "minimum_jerk" (rest-to-rest quintic,
     # 1.875x) or "linear" (constant speed with a stop at each end)
