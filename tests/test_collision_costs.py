@@ -491,7 +491,8 @@ def test_grow_spheres_grows_real_spheres_only_under_jit_and_grad():
         want = s.copy()
         want[..., 3] = np.where(s[..., 3] > 0, s[..., 3] + np.broadcast_to(c, s.shape[:-1]), s[..., 3])
         np.testing.assert_allclose(g, want, rtol=1e-6)
-    assert grow_spheres(jnp.asarray(s), 0) is not None and float(np.asarray(grow_spheres(jnp.asarray(s), 0))[0, 1, 2, 3]) == 0.0
+    x = jnp.asarray(s)
+    assert grow_spheres(x, 0) is x  # a Python 0: unchanged, no op traced
     # d/dc sum(radii) = the number of real spheres; centres pass their cotangent through unchanged
     dc = jax.grad(lambda c: jnp.sum(grow_spheres(jnp.asarray(s), c)[..., 3]))(0.01)
     assert float(dc) == float(np.sum(s[..., 3] > 0))

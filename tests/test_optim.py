@@ -316,7 +316,7 @@ def test_unrolled_fixed_iterations_take_the_same_steps(batch, armijo_batch):
     iters = int(np.asarray(armijo_batch[0].iterations).max()) + 3
     tight = {k: v for k, v in TIGHT.items() if k != "max_iterations"}
     plain, unrolled = (batch_solver(LBFGSConfig(max_iterations=iters, fixed_iterations=True, unroll=u, **tight))(*batch)
-                       for u in (1, 2 if iters % 2 else 3))
+                       for u in (1, next(k for k in (2, 3, 4, 5) if iters % k)))
     # float32: XLA fuses the unrolled body differently, so the iterates agree to rounding (and a
     # problem near the tolerance may converge a few steps apart)
     np.testing.assert_allclose(np.asarray(unrolled.x), np.asarray(plain.x), rtol=0, atol=1e-4)
