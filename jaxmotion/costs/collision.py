@@ -218,8 +218,7 @@ def grow_spheres(spheres, clearance):
     if isinstance(clearance, (int, float)) and clearance == 0:
         return spheres
     r = spheres[..., 3:]
-    c = jnp.asarray(clearance, spheres.dtype)
-    c = c[..., None] if c.ndim else c
+    c = jnp.asarray(clearance, spheres.dtype)[..., None]  # against the radius column (..., S, 1)
     # a concatenation, not `.at[..., 3].set`: on a GPU the scatter became an in-place update of a
     # copy of the input (two launches per solver iteration), the concatenation one fused write
     return jnp.concatenate([spheres[..., :3], jnp.where(r > 0, r + c, r)], axis=-1)

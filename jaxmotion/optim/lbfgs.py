@@ -75,7 +75,7 @@ class LBFGSConfig:
             on; the result, the best point seen, can still only improve, but the status is that of
             the last step. Saves those selects per iteration on a GPU, where each is a kernel launch.
         unroll: (static) with `fixed_iterations`, steps per trip of the loop (`lax.fori_loop`'s
-            `unroll`): the same iterates, a k-times larger loop body to compile, and the loop-carry
+            `unroll`): the same iterates up to float rounding, a k-times larger loop body to compile, and the loop-carry
             copies of the state once per k steps instead of every step.
         c1, c2: Armijo and curvature constants, 0 < c1 < c2 < 1.
         gradient_tol: converged when ||projected gradient||_2 <= this.

@@ -330,12 +330,14 @@ def interpolated_feasible(traj, dt, robot: Robot, world: Optional[World], cfg: T
 def _optimize_seeds(seeds, dts, robot, world, start, goal_pose, goal_q, cfg, joint_goal, lbfgs_cfg, key,
                     interp_bounds=1.0, end_jerk_bounds=1.0, clearance=0.0):
     # loop invariants, built once outside the solver loop
-    frames = None if joint_goal or cfg.hold_pose_goal_end else goal_frames(goal_pose)  # (held ends: no pose term)
+    # a pose goal with a held end is optimised as the joint goal of the seed's end: no pose term
+    held_end = cfg.hold_pose_goal_end and not joint_goal
+    frames = None if joint_goal or held_end else goal_frames(goal_pose)
     table = world_table(world, cfg.collision_impl)
 
     def one(x0, dt, k):
         gq, jg = goal_q, joint_goal
-        if cfg.hold_pose_goal_end and not joint_goal:
+        if held_end:
             # pose goal: hold the seed's end (an IK solution, exact and collision-free) instead of
             # letting the collision term push it off a goal that sits within the activation distance
             gq, jg = x0[-1], True
