@@ -3,6 +3,7 @@ compared against the plain-jnp reference, and timed against the linkwise XLA lay
 
     python -m bench.fk_kernel_check            # GPU: batches 1, 1000, 100k, 1M
     python -m bench.fk_kernel_check --sweep    # + launch-config variants at 1000 and 1M
+    python -m bench.fk_kernel_check --sizes none --sweep --name fk_kernel_sweep   # the sweep only
     python -m bench.fk_kernel_check --quick    # CPU smoke run (interpret mode, batches 1, 64)
 
 Robot: the Franka (15 links, tool frame, 61 spheres). Per batch, one row: the largest absolute
@@ -19,6 +20,7 @@ its message, the other rows still run. `--sweep` adds kernel-only timings of oth
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import traceback
 
 import jax
@@ -38,7 +40,79 @@ NOTES = ("Errors: max |kernel - reference| (reference: jaxmotion.robot.kinematic
          "through the kernel (FKKernelConfig defaults) and through the linkwise layout; fwd+bwd is "
          "the gradient of the weighted sum. Targets (H100): 1M configurations <= 0.5 ms forward; "
          "batch 1000 >= 3x faster than MJX (~107 us).")
-SWEEP_HEADER = ["batch", "config", "block / warps", "kernel fwd us", "kernel fwd+bwd us"]
+SWEEP_HEADER = ["batch", "outputs", "config", "block / warps", "fwd us", "fwd device us", "fwd+bwd us",
+                "fwd GB/s written"]
+SWEEP_NOTES = ("Outputs 'tool+spheres': frames_and_spheres(robot, q, robot.tool_links) (what the costs "
+               "call; 12 + 244 floats written per configuration); 'all links': every link frame + "
+               "spheres (15 x 12 + 244 floats), what forward_kinematics runs before its quaternion "
+               "conversion. 'fwd us': median wall time per call (dispatch included); 'fwd device us': "
+               "bench._common.loop_time (32 chained calls in one jitted loop, per call); fwd+bwd: the "
+               "gradient of a fixed weighted sum, timed for tool+spheres only. 'GB/s written': output "
+               "bytes / fwd device time. The 'XLA write floor' rows time a jnp op that reads q and "
+               "writes an array of the same size (one fused XLA loop): the achievable write bandwidth.")
+
+
+def _variants():
+    """FKKernelConfigs of the sweep: block size x warps x column-tile width (valid combinations)."""
+    from jaxmotion_kernels import kinematics as K
+
+    out = [K.DEFAULT_FK_CONFIG, dataclasses.replace(K.DEFAULT_FK_CONFIG, chunk=1)]
+    for b in (128, 256):
+        for w in (2, 4, 8):
+            if w * 32 > b:
+                continue
+            for c in (8, 16, 32, 64):
+                out.append(K.FKKernelConfig(block_b=b, num_warps=w, chunk=c))
+    return out
+
+
+def _sweep(robot, weights, interpret: bool, sizes, progress=None):
+    """Rows of SWEEP_HEADER: every variant at every size, both output sets, plus the XLA write floor."""
+    from bench._common import loop_time
+    from jaxmotion_kernels import kinematics as K
+
+    rows = []
+    n_tools = robot.n_tools
+    for n in sizes:
+        q = jax.random.uniform(jax.random.PRNGKey(n), (n, robot.dof), minval=robot.lower,
+                               maxval=robot.upper)
+        for outputs, links, floats in (("tool+spheres", robot.tool_links, 12 * n_tools + 4 * robot.n_spheres),
+                                       ("all links", None, 12 * robot.n_links + 4 * robot.n_spheres)):
+            floor = jax.jit(lambda q, f=floats: jnp.broadcast_to(jnp.sin(q[:, :1]), (q.shape[0], f)) * 1.5)
+            try:
+                tf = time_fn(floor, q)["median"]
+                td = loop_time(floor, q)
+                rows.append([n, outputs, "XLA write floor", "-", tf * 1e6, td * 1e6, "-",
+                             n * floats * 4 / td / 1e9])
+            except Exception as e:  # noqa: BLE001
+                rows.append([n, outputs, "XLA write floor", "-", _message(e), "-", "-", "-"])
+            print("sweep:", " | ".join(str(x) for x in rows[-1]), flush=True)
+            seen = set()
+            for v in _variants():
+                key = (v.launch(n), v.chunk)
+                if key in seen:  # the same kernel as one timed already
+                    continue
+                seen.add(key)
+                label = f"block_b={v.block_b} warps={v.num_warps} chunk={v.chunk}"
+                try:
+                    fwd = jax.jit(lambda r, q, v=v, links=links: K.frames_and_spheres(
+                        r, q, links, True, impl="kernel", interpret=interpret, config=v))
+                    tf = time_fn(fwd, robot, q)["median"]
+                    td = loop_time(lambda q, fwd=fwd: fwd(robot, q), q)
+                    tb = "-"
+                    if links is not None:
+                        bwd = _fns(robot, v, interpret, weights)["kernel"][1]
+                        tb = time_fn(bwd, q, robot)["median"] * 1e6
+                    rows.append([n, outputs, label, "%d / %d" % v.launch(n), tf * 1e6, td * 1e6, tb,
+                                 n * floats * 4 / td / 1e9])
+                except Exception as e:  # noqa: BLE001
+                    traceback.print_exc()
+                    rows.append([n, outputs, label, "%d / %d" % v.launch(n), _message(e), "-", "-", "-"])
+                print("sweep:", " | ".join(str(x) for x in rows[-1]), flush=True)
+                if progress:
+                    progress(rows)
+        del q
+    return rows
 
 
 def _message(e: BaseException) -> str:
@@ -115,7 +189,9 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="CPU smoke run (interpret mode)")
     ap.add_argument("--sweep", action="store_true", help="also time other FKKernelConfigs")
     ap.add_argument("--sizes", default=None,
-                    help="comma-separated batches (default 1,1000,100000,1000000)")
+                    help="comma-separated batches (default 1,1000,100000,1000000; 'none': no main table)")
+    ap.add_argument("--name", default=None, help="result name (default fk_kernel_check[_cpu])")
+    ap.add_argument("--sweep-sizes", default="1000,1000000", help="--sweep: batches")
     args = ap.parse_args(argv)
 
     import jaxmotion as jm
@@ -123,7 +199,9 @@ def main(argv=None):
     from jaxmotion_kernels import kinematics as K
 
     interpret = not kcfg.on_gpu()
-    if args.sizes:
+    if args.sizes == "none":
+        sizes = []
+    elif args.sizes:
         sizes = [int(s) for s in args.sizes.split(",")]
     else:
         sizes = [1, 64] if args.quick or interpret else [1, 1000, 100_000, 1_000_000]
@@ -135,7 +213,7 @@ def main(argv=None):
     cfg = K.DEFAULT_FK_CONFIG
     print(f"interpret={interpret} backend={jax.default_backend()} config={cfg}", flush=True)
     fns = _fns(robot, cfg, interpret, weights)
-    name = "fk_kernel_check" + ("_cpu" if interpret else "")
+    name = args.name or ("fk_kernel_check" + ("_cpu" if interpret else ""))
     rows = LiveRows(name, TITLE, HEADER, NOTES)
     for n in sizes:
         row = [n, "%d / %d" % cfg.launch(n)]
@@ -164,25 +242,14 @@ def main(argv=None):
 
     extra = ""
     if args.sweep:
-        sweep = []
-        variants = [K.FKKernelConfig(chunk=c, block_b=b) for b in (64, 128, 256) for c in (1, 8, 32)]
-        for n in ([64] if interpret else [1000, 1_000_000]):
-            q = jax.random.uniform(jax.random.PRNGKey(n), (n, robot.dof), minval=robot.lower,
-                                   maxval=robot.upper)
-            seen = set()
-            for v in variants:
-                if (v.launch(n), v.chunk) in seen:  # the same kernel as one timed already
-                    continue
-                seen.add((v.launch(n), v.chunk))
-                label = f"block_b={v.block_b} chunk={v.chunk}"
-                try:
-                    tf, tb = _times(robot, q, _fns(robot, v, interpret, weights), "kernel")
-                    sweep.append([n, label, "%d / %d" % v.launch(n), tf, tb])
-                except Exception as e:  # noqa: BLE001
-                    traceback.print_exc()
-                    sweep.append([n, label, "%d / %d" % v.launch(n), _message(e), "-"])
-                print("sweep:", " | ".join(str(x) for x in sweep[-1]), flush=True)
-        extra = "\n".join(["## Launch-config sweep (kernel only)", ""] + markdown_table(SWEEP_HEADER, sweep))
+        sweep_sizes = [64] if interpret else [int(x) for x in args.sweep_sizes.split(",") if x]
+        def section(sweep):
+            return "\n".join(["## Launch-config sweep (kernel only)", "", SWEEP_NOTES, ""]
+                             + markdown_table(SWEEP_HEADER, sweep))
+
+        # rewritten after every row: a run cut at its time limit keeps what it measured
+        extra = section(_sweep(robot, weights, interpret, sweep_sizes, progress=lambda sw: write_table(
+            name, TITLE, HEADER, rows, notes=NOTES, extra_sections=section(sw), quiet=True)))
     write_table(name, TITLE, HEADER, rows, notes=NOTES, extra_sections=extra)
 
 
