@@ -51,6 +51,8 @@ def main(argv=None):
                          "(every trial's gradient)")
     ap.add_argument("--only", default=None, metavar="TEXT",
                     help="run only the rows whose world label contains TEXT (e.g. 'values-first')")
+    ap.add_argument("--skip", default=None, metavar="TEXT",
+                    help="leave out the rows whose world label contains TEXT (e.g. 'Pallas')")
     args = ap.parse_args(argv)
     robot = jm.load_robot("franka_panda")
     if args.mbm:
@@ -85,6 +87,8 @@ def main(argv=None):
         runs += [(f"{w}, {what}", wd, lm_cfg, sz) for w, wd, c, sz in runs if c.collision_impl == cfg.collision_impl]
     if args.only:
         runs = [r for r in runs if args.only in r[0]]
+    if args.skip:
+        runs = [r for r in runs if args.skip not in r[0]]
     for world_name, world, run_cfg, run_sizes in runs:
         for n in run_sizes:
             m = n if world is None else 8 * n + 64

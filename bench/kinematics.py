@@ -126,6 +126,9 @@ def main(argv=None):
                     help="CPU run: jaxmotion (dense layout) and pinocchio on this machine, no MJX "
                          "(its kinematics compile takes minutes on the CPU); writes kinematics_cpu.md")
     ap.add_argument("--elementwise", action="store_true", help="also time the elementwise FK layout")
+    ap.add_argument("--sizes", default=None, help="comma-separated batches (default: per mode)")
+    ap.add_argument("--mjx-sizes", default=None, help="comma-separated MJX batches (default 1,1000,100000 on a GPU)")
+    ap.add_argument("--name", default=None, help="result name (default kinematics[_cpu])")
     ap.add_argument("--layouts", default="dense,linkwise",
                     help="FK layouts timed at every size (of dense, linkwise, elementwise, kernel)")
     args = ap.parse_args(argv)
@@ -136,7 +139,11 @@ def main(argv=None):
         sizes, mjx_sizes = [1, 100, 1000, 10_000, 100_000], []
     else:
         sizes, mjx_sizes = [1, 100, 1000, 10_000, 100_000, 1_000_000], [1, 1000, 100_000]
-    name = "kinematics_cpu" if on_cpu else "kinematics"
+    if args.sizes:
+        sizes = [int(x) for x in args.sizes.split(",") if x]
+    if args.mjx_sizes is not None:
+        mjx_sizes = [int(x) for x in args.mjx_sizes.split(",") if x]
+    name = args.name or ("kinematics_cpu" if on_cpu else "kinematics")
     rows = LiveRows(name, TITLE, HEADER, NOTES)
     layouts = args.layouts.split(",")
     from jaxmotion.robot.kinematics import LAYOUTS
