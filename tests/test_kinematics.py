@@ -268,3 +268,32 @@ def test_self_collision_pairs_respect_ignores():
     assert ("panda_link0", "panda_link1") not in names and ("panda_link1", "panda_link0") not in names
     assert all(a != b for a, b in links)
     assert ("panda_link0", "panda_hand") in names or ("panda_hand", "panda_link0") in names
+
+
+def test_matrix_to_quat_matches_scipy(x64):
+    """Every Shepperd branch (random rotations, the half-turns about each axis, identity), w >= 0,
+    unit norm, finite gradients vs central differences, and a degenerate matrix gives identity."""
+    from jaxmotion.geometry.rotation import matrix_to_quat
+
+    M = np.concatenate([Rotation.random(2000, random_state=7).as_matrix(),
+                        np.stack([np.eye(3), np.diag([1.0, -1, -1]), np.diag([-1.0, 1, -1]),
+                                  np.diag([-1.0, -1, 1])])])
+    q = np.asarray(jax.jit(matrix_to_quat)(jnp.asarray(M)))
+    ref = Rotation.from_matrix(M).as_quat()[:, [3, 0, 1, 2]]
+    assert np.all(_quat_err(q, ref) < 1e-6)
+    assert np.all(q[:, 0] >= 0)
+    np.testing.assert_allclose(np.linalg.norm(q, axis=-1), 1.0, atol=1e-12)
+    # branch coverage: each of the four candidates is the selected one somewhere
+    t = np.stack([1 + M[:, 0, 0] + M[:, 1, 1] + M[:, 2, 2], 1 + M[:, 0, 0] - M[:, 1, 1] - M[:, 2, 2],
+                  1 - M[:, 0, 0] + M[:, 1, 1] - M[:, 2, 2], 1 - M[:, 0, 0] - M[:, 1, 1] + M[:, 2, 2]], -1)
+    assert set(np.argmax(t, -1)) == {0, 1, 2, 3}
+    w = jnp.asarray(np.random.default_rng(8).normal(size=4))
+    f = lambda R: jnp.sum(matrix_to_quat(R) * w)  # noqa: E731
+    R0 = jnp.asarray(M[:20])
+    g = jax.vmap(jax.grad(f))(R0)
+    eps = 1e-6
+    E = eps * jnp.eye(9).reshape(9, 3, 3)
+    fd = (jax.vmap(jax.vmap(f))(R0[:, None] + E) - jax.vmap(jax.vmap(f))(R0[:, None] - E)) / (2 * eps)
+    np.testing.assert_allclose(g.reshape(20, 9), fd, atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(matrix_to_quat(jnp.zeros((3, 3)))), [1.0, 0, 0, 0])
+    assert np.all(np.isfinite(np.asarray(jax.grad(f)(jnp.zeros((3, 3))))))

@@ -34,7 +34,10 @@ def matrix_to_quat(R):
     """R: (..., 3, 3) rotation -> (..., 4) unit wxyz with w >= 0.
 
     Branch-free Shepperd selection: every branch is computed with a guarded sqrt so that neither
-    the value nor the gradient of the unselected branches can be NaN.
+    the value nor the gradient of the unselected branches can be NaN. Written entry by entry with
+    no reduction (no argmax over the four candidates, no sum for the norm): on a GPU, XLA turns a
+    length-4 reduction over millions of rows into reduction kernels of their own with the
+    intermediates in memory, while this is one elementwise fusion.
     """
     m00, m01, m02 = R[..., 0, 0], R[..., 0, 1], R[..., 0, 2]
     m10, m11, m12 = R[..., 1, 0], R[..., 1, 1], R[..., 1, 2]
@@ -48,15 +51,25 @@ def matrix_to_quat(R):
         return 0.5 * jnp.sqrt(jnp.maximum(t, 1e-12))
 
     s0, s1, s2, s3 = safe_half_sqrt(t0), safe_half_sqrt(t1), safe_half_sqrt(t2), safe_half_sqrt(t3)
-    q0 = jnp.stack([s0, (m21 - m12) / (4 * s0), (m02 - m20) / (4 * s0), (m10 - m01) / (4 * s0)], -1)
-    q1 = jnp.stack([(m21 - m12) / (4 * s1), s1, (m01 + m10) / (4 * s1), (m02 + m20) / (4 * s1)], -1)
-    q2 = jnp.stack([(m02 - m20) / (4 * s2), (m01 + m10) / (4 * s2), s2, (m12 + m21) / (4 * s2)], -1)
-    q3 = jnp.stack([(m10 - m01) / (4 * s3), (m02 + m20) / (4 * s3), (m12 + m21) / (4 * s3), s3], -1)
-    ts = jnp.stack([t0, t1, t2, t3], -1)
-    best = jnp.argmax(ts, axis=-1)[..., None]
-    q = jnp.where(best == 0, q0, jnp.where(best == 1, q1, jnp.where(best == 2, q2, q3)))
-    q = jnp.where(q[..., :1] < 0, -q, q)
-    return quat_normalize(q)
+    d21, d02, d10 = m21 - m12, m02 - m20, m10 - m01
+    a01, a02, a12 = m01 + m10, m02 + m20, m12 + m21
+    cand = ((s0, d21 / (4 * s0), d02 / (4 * s0), d10 / (4 * s0)),
+            (d21 / (4 * s1), s1, a01 / (4 * s1), a02 / (4 * s1)),
+            (d02 / (4 * s2), a01 / (4 * s2), s2, a12 / (4 * s2)),
+            (d10 / (4 * s3), a02 / (4 * s3), a12 / (4 * s3), s3))
+    # the largest t (the first on ties, as argmax)
+    b0 = (t0 >= t1) & (t0 >= t2) & (t0 >= t3)
+    b1 = ~b0 & (t1 >= t2) & (t1 >= t3)
+    b2 = ~b0 & ~b1 & (t2 >= t3)
+    q = [jnp.where(b0, c0, jnp.where(b1, c1, jnp.where(b2, c2, c3))) for c0, c1, c2, c3 in zip(*cand)]
+    flip = q[0] < 0
+    q = [jnp.where(flip, -c, c) for c in q]
+    # quat_normalize, unrolled
+    n2 = q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]
+    safe = n2 > 1e-20
+    inv = jnp.where(safe, 1.0 / jnp.sqrt(jnp.where(safe, n2, 1.0)), 0.0)
+    q = [jnp.where(safe, c * inv, float(k == 0)) for k, c in enumerate(q)]
+    return jnp.stack(q, axis=-1)
 
 
 def quat_multiply(a, b):
