@@ -68,7 +68,9 @@ def main(argv=None):
     # of the collision cost's work
     full = load_scene("mbm_bookshelf_small_0")
     shelf = jm.World.from_obstacles(world_to_obstacles(full), capacity=jm.WorldCapacity(0, 0, 0, 0).fits(full.counts()))
-    runs = [("none", None, cfg, sizes), ("bookshelf_small", shelf, cfg, [n for n in sizes if n in (1, 10, 1000)])]
+    # bookshelf: batches 1, 10, 1000 of the default sizes, or every size --sizes names
+    shelf_sizes = sizes if args.sizes else [n for n in sizes if n in (1, 10, 1000)]
+    runs = [("none", None, cfg, sizes), ("bookshelf_small", shelf, cfg, shelf_sizes)]
     if args.no_world:
         runs = runs[:1]
     elif not (args.quick or args.cpu):  # the Pallas collision kernels inside IK, same problems

@@ -106,11 +106,13 @@ class IKConfig:
     # many of the num_seeds seeds per problem (at most num_seeds), those that failed the pose phase's
     # evaluation first (reached but colliding, then the nearest the goal); the rest keep their pose-phase
     # result. The phase is most of a collision-free solve's cost and scales with its seeds (0: all).
-    # 8 by default: on 50 MotionBenchMaker goals with their worlds (CPU) 100% either way, the median
-    # collision-free seeds of 32 per goal 10.5 against 11 (lm_seeds=128: 32 either way, minimum 4), in
-    # 2.0 s against 7.1 s (bench/results/ik_collision_seeds_cpu.md): most seeds the LM phase brings to the
-    # pose are clear already or stay stuck
-    collision_seeds: int = 8
+    # On 50 MotionBenchMaker goals with their worlds (CPU) 100% with 2, 4, 8 or all, the median
+    # collision-free seeds of 32 per goal 10-10.5 against 11 (lm_seeds=128: 31.5-32, minimum 4), in 0.8 /
+    # 1.2 / 2.0 s against 7.1 s (bench/results/ik_collision_seeds_cpu.md): most seeds the LM phase brings
+    # to the pose are clear already or stay stuck. On the GPU at batch 1000 the phase is throughput-bound
+    # (H100, bookshelf_small: 48 ms with 8, 175 ms with all 32; ik_h100_collision_seeds.md), so 4 (not 8):
+    # 300 random collision-free bookshelf goals 100% with 2, 4 or 8 (ik_collision_seeds_bookshelf_cpu.md)
+    collision_seeds: int = 4
     # the LM steps (pose phase and polish): "auto" (the kernel on a GPU, the reference elsewhere),
     # "kernel" or "reference". On an H100 without a world, 60 steps: batch 1 in 6.0 ms against
     # 12.7 ms, batch 1000 in 6.1 ms against 31.3 ms, 100% either way (bench/results/ik_lm.md)
