@@ -580,6 +580,9 @@ def build_parser():
                     help="trajopt's L-BFGS with freeze_finished=False (no per-iteration selects of finished seeds)")
     ap.add_argument("--lm-impl", default=None, choices=["reference", "auto", "kernel"],
                     help="override the config's IKConfig.lm_impl (the LM steps: jnp, or the kernel on a GPU)")
+    ap.add_argument("--ik-collision-skip", type=int, default=None, metavar="K",
+                    help="override PlanConfig.ik.collision_skip_at (skip IK's collision phase when K seeds "
+                         "already succeed after its pose phase; 0: never)")
     ap.add_argument("--ik-collision-seeds", type=int, default=None, metavar="K",
                     help="override the config's IKConfig.collision_seeds (the IK collision phase on K of its seeds; "
                          "0: all)")
@@ -677,6 +680,9 @@ def main(argv=None) -> int:
     if args.lm_impl is not None:
         cfg = dataclasses.replace(cfg, ik=dataclasses.replace(cfg.ik, lm_impl=args.lm_impl))
         cfg_label += f"; IK lm_impl={args.lm_impl!r}"
+    if args.ik_collision_skip is not None:
+        cfg = dataclasses.replace(cfg, ik=dataclasses.replace(cfg.ik, collision_skip_at=args.ik_collision_skip))
+        cfg_label += f"; IK collision_skip_at={args.ik_collision_skip}"
     if args.ik_collision_seeds is not None:
         cfg = dataclasses.replace(cfg, ik=dataclasses.replace(cfg.ik, collision_seeds=args.ik_collision_seeds))
         cfg_label += f"; IK collision_seeds={args.ik_collision_seeds}"

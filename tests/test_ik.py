@@ -183,6 +183,42 @@ def test_collision_phase_on_some_of_the_seeds(franka, shelf, shelf_ik):
     assert not np.any(seed_hit & np.asarray(res.seed_success))
 
 
+def test_collision_phase_skipped_when_enough_seeds_succeed(franka, shelf, shelf_ik):
+    """IKConfig.collision_skip_at: a problem with that many successful seeds after the pose phase keeps
+    the pose phase's seeds (those of the same solve without a world), the others get the collision
+    phase; solutions stay collision-free, goal sets' answers right; a threshold above num_seeds never
+    skips (the default's results)."""
+    import dataclasses
+
+    sets, flip, base = shelf_ik
+    g = jnp.asarray(sets)
+    key = jax.random.PRNGKey(5)
+    with pytest.raises(ValueError, match="collision_skip_at"):
+        dataclasses.replace(CFG, collision_skip_at=-1)
+    # the pose phase's seeds: the solve without a world (same keys, same LM phase)
+    free = jm.solve_ik(franka, g, None, config=dataclasses.replace(CFG, return_seeds=True), goal_set=True, key=key)
+    seeds = np.asarray(free.seeds)
+    hit = np.asarray(_IN_COLLISION(franka, shelf, jnp.asarray(seeds)))
+    count = np.sum(np.asarray(free.seed_success) & ~hit, -1)
+    k = int(np.median(count)) + 1  # a threshold some problems reach and some do not
+    skipped = count >= k
+    assert 0 < skipped.sum() < len(sets), count  # both kinds of problem in the batch
+    cfg = dataclasses.replace(CFG, collision_skip_at=k, return_seeds=True)
+    res = jm.solve_ik(franka, g, shelf, config=cfg, goal_set=True, key=key)
+    # (the two programs' LM phases agree to rounding, which a redundant arm's null space can grow to
+    # ~5 mrad at the tests' XLA optimisation level 0; the collision phase moves seeds by up to radians)
+    moved = np.abs(np.asarray(res.seeds) - seeds).max(axis=(1, 2))
+    assert np.all(moved[skipped] < 0.02) and np.all(moved[~skipped] > 0.1), (moved, skipped)
+    ok = np.asarray(res.success)
+    assert ok.mean() >= 0.8
+    assert not np.any(np.asarray(_IN_COLLISION(franka, shelf, res.q)) & ok)
+    np.testing.assert_array_equal(np.asarray(res.goal_index)[ok], flip[ok].astype(int))
+    never = jm.solve_ik(franka, g, shelf, config=dataclasses.replace(CFG, collision_skip_at=CFG.num_seeds + 1),
+                        goal_set=True, key=key)
+    np.testing.assert_array_equal(np.asarray(never.success), np.asarray(base.success))
+    np.testing.assert_allclose(np.asarray(never.q), np.asarray(base.q), atol=1e-5)
+
+
 def test_clearance_grows_the_spheres_of_the_world_cost(franka, shelf):
     """IK's cost with `clearance` (motion generation's per-link retry clearance, () or per sphere) is the
     world term of a robot whose spheres are that much larger, value and gradient; without

@@ -113,6 +113,12 @@ class IKConfig:
     # (H100, bookshelf_small: 48 ms with 8, 175 ms with all 32; ik_h100_collision_seeds.md), so 4 (not 8):
     # 300 random collision-free bookshelf goals 100% with 2, 4 or 8 (ik_collision_seeds_bookshelf_cpu.md)
     collision_seeds: int = 4
+    # with a world, > 0: when at least this many seeds already succeed (at the pose, within limits,
+    # collision-free) after the pose phase, the collision phase (L-BFGS + polish) is skipped and the
+    # seeds stay as the pose phase left them; never while motion generation's retries ask for extra
+    # clearance. Where problems are batched the phase runs if any problem of the batch needs it (the
+    # others keep their pose-phase seeds). 0: never skipped
+    collision_skip_at: int = 0
     # the LM steps (pose phase and polish): "auto" (the kernel on a GPU, the reference elsewhere),
     # "kernel" or "reference". On an H100 without a world, 60 steps: batch 1 in 6.0 ms against
     # 12.7 ms, batch 1000 in 6.1 ms against 31.3 ms, 100% either way (bench/results/ik_lm.md)
@@ -129,6 +135,8 @@ class IKConfig:
         if self.lm_seeds and (self.lm_seeds < self.num_seeds or not self.lm_iterations):
             raise ValueError(f"IKConfig: lm_seeds ({self.lm_seeds}) must be 0 or >= num_seeds ({self.num_seeds}), "
                              f"with lm_iterations > 0 ({self.lm_iterations})")
+        if self.collision_skip_at < 0:
+            raise ValueError(f"IKConfig: collision_skip_at must be >= 0 (0: never), got {self.collision_skip_at}")
         if self.collision_seeds < 0:
             raise ValueError(f"IKConfig: collision_seeds must be >= 0 (0: all seeds), got {self.collision_seeds}")
         if self.lm_iterations < 0 or not self.lm_step_clamp > 0:
@@ -322,26 +330,45 @@ def _solve_one(robot: Robot, world: Optional[World], goals, key, seed_q, retract
     n_rest = cfg.lbfgs.max_iterations - n_first
     evaluate = jax.vmap(lambda q: _evaluate(robot, world, q, goals, cfg))
     n_col = min(cfg.collision_seeds, cfg.num_seeds) if world is not None and n_rest else 0
-    if 0 < n_col < cfg.num_seeds:  # IKConfig.collision_seeds: the failed seeds nearest success get the phase
-        ok0, pe0, re0, _, st0 = evaluate(seeds)
-        err0 = scaled_pose_error(pe0, re0, cfg)
-        rank = jnp.where(ok0, 2e6, jnp.where(st0 == st.IN_COLLISION, 0.0, 1e6) + jnp.where(
-            jnp.isfinite(err0), jnp.minimum(err0, 1e5), 1e5))
-        sel = jax.lax.top_k(-rank, n_col)[1]
-        x = jax.vmap(lambda s: lbfgs(fun, s, n_rest))(seeds[sel])
-        x = seeds.at[sel].set(jnp.where(jnp.isfinite(x), x, seeds[sel]))
+    skip_at = cfg.collision_skip_at if world is not None and n_rest else 0
+    first_eval = evaluate(seeds) if (0 < n_col < cfg.num_seeds or skip_at) else None
+
+    def collision_phase(seeds):
+        """L-BFGS on the full cost (on n_col of the seeds, or all), then the LM polish ->
+        (q_all, ok, pe, re, g, status)."""
+        if 0 < n_col < cfg.num_seeds:  # IKConfig.collision_seeds: the failed seeds nearest success get the phase
+            ok0, pe0, re0, _, st0 = first_eval
+            err0 = scaled_pose_error(pe0, re0, cfg)
+            rank = jnp.where(ok0, 2e6, jnp.where(st0 == st.IN_COLLISION, 0.0, 1e6) + jnp.where(
+                jnp.isfinite(err0), jnp.minimum(err0, 1e5), 1e5))
+            sel = jax.lax.top_k(-rank, n_col)[1]
+            x = jax.vmap(lambda s: lbfgs(fun, s, n_rest))(seeds[sel])
+            x = seeds.at[sel].set(jnp.where(jnp.isfinite(x), x, seeds[sel]))
+        else:
+            x = jax.vmap(lambda s: lbfgs(fun, s, n_rest))(seeds) if n_rest else seeds
+        q_all = jnp.where(jnp.isfinite(x), x, seeds)
+        ok, pe, re, g, status = evaluate(q_all)
+        if cfg.refine_iterations and n_rest:  # (an LM-only solve ends polished)
+            # polish each seed towards the goal it is nearest; keep the polish unless it loses a
+            # success (a step into collision) or, for a failed seed, raises the pose error
+            q_ref = polish(q_all, g)
+            out = evaluate(q_ref)
+            keep = out[0] | (~ok & (scaled_pose_error(out[1], out[2], cfg) <= scaled_pose_error(pe, re, cfg)))
+            q_all = jnp.where(keep[:, None], q_ref, q_all)
+            ok, pe, re, g, status = (jnp.where(keep, a, b) for a, b in zip(out, (ok, pe, re, g, status)))
+        return q_all, ok, pe, re, g, status
+
+    if skip_at:
+        # IKConfig.collision_skip_at: enough seeds already succeed after the pose phase (and no extra
+        # clearance is asked for) -> keep them as they are. A while loop of at most one trip, not a
+        # cond: under vmap (plan's batch of one problem) a cond becomes a select that runs both
+        # branches, while a loop's batched predicate still skips the trip when no problem needs it
+        need = (jnp.sum(first_eval[0]) < skip_at) | jnp.any(jnp.asarray(clearance) != 0)
+        _, *outs = jax.lax.while_loop(lambda c: c[0], lambda c: (jnp.zeros((), bool), *collision_phase(seeds)),
+                                      (need, seeds, *first_eval))
+        q_all, ok, pe, re, g, status = outs
     else:
-        x = jax.vmap(lambda s: lbfgs(fun, s, n_rest))(seeds) if n_rest else seeds
-    q_all = jnp.where(jnp.isfinite(x), x, seeds)
-    ok, pe, re, g, status = evaluate(q_all)
-    if cfg.refine_iterations and n_rest:  # (an LM-only solve ends polished)
-        # polish each seed towards the goal it is nearest; keep the polish unless it loses a
-        # success (a step into collision) or, for a failed seed, raises the pose error
-        q_ref = polish(q_all, g)
-        out = evaluate(q_ref)
-        keep = out[0] | (~ok & (scaled_pose_error(out[1], out[2], cfg) <= scaled_pose_error(pe, re, cfg)))
-        q_all = jnp.where(keep[:, None], q_ref, q_all)
-        ok, pe, re, g, status = (jnp.where(keep, a, b) for a, b in zip(out, (ok, pe, re, g, status)))
+        q_all, ok, pe, re, g, status = collision_phase(seeds)
     # the seed's selection: successful seeds, precise ones first, by distance to retract; else by pose error
     dist = cspace_distance(q_all, retract)
     err = scaled_pose_error(pe, re, cfg)
