@@ -74,7 +74,13 @@ class PlanConfig:
     # trajopt targets per attempt. The IK collision phase runs on all 32 (collision_seeds=0, not
     # IKConfig's 8): on the 7 hard problems of bench/results/motion_gen_cpu_ikcs{0,8}.md (CPU) 8 needed
     # a second attempt on one of them and no less plan time (trajopt, not IK, is most of a plan)
-    ik: IKConfig = IKConfig(num_seeds=32, lm_seeds=128, collision_seeds=0)
+    # The collision phase is skipped when 8 of the 32 seeds already succeed after the LM pose phase
+    # (IKConfig.collision_skip_at; always run in retries that ask for clearance): that holds for 96% of
+    # the first 10 MotionBenchMaker problems per scene (bench/results/ik_skip_rate_cpu.md), where the
+    # phase's 50 L-BFGS iterations were 1551 of the 11.1k kernel launches of a plan on the H200
+    # (motion_gen_latency_pose_head_launches_pose.md). Same successes and attempts on the 7 hard and the
+    # first 4 problems per scene (CPU, bench/results/motion_gen_cpu_ikskip8.md); not yet run on a GPU
+    ik: IKConfig = IKConfig(num_seeds=32, lm_seeds=128, collision_seeds=0, collision_skip_at=8)
     # the trajectory's collision cost starts no farther from obstacles than IK's (1 cm): with
     # TrajOptConfig's 2.5 cm the held terminal state was pushed off IK goals in tight spots (the
     # MotionBenchMaker bookshelf goal has 1.03 cm clearance: TRAJOPT_FAIL at 3.4 cm, now reached)
