@@ -243,6 +243,7 @@ def main(argv=None):
     extra = ""
     if args.sweep:
         sweep_sizes = [64] if interpret else [int(x) for x in args.sweep_sizes.split(",") if x]
+
         def section(sweep):
             return "\n".join(["## Launch-config sweep (kernel only)", "", SWEEP_NOTES, ""]
                              + markdown_table(SWEEP_HEADER, sweep))

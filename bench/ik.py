@@ -169,7 +169,7 @@ def _pinocchio_rows(robot, n, rows):
 def _ks(text):
     """'2,4' -> [4, 2] (most first: a run cut at its time limit keeps the rows nearest the default's
     seed count; 0 = all seeds counts as the most); None -> []."""
-    return sorted((int(v) for v in text.split(",")), key=lambda k: -k if k else -10**9) if text else []
+    return sorted((int(v) for v in text.split(",")), key=lambda k: (k != 0, -k)) if text else []
 
 
 MBM_HEADER = ["config", "problems", "ms/batch", "success %", "bookshelf_small", "bookshelf_tall", "bookshelf_thin",

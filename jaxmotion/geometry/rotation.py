@@ -10,12 +10,14 @@ import numpy as np
 
 
 def quat_normalize(q):
-    """q: (..., 4) wxyz -> unit quaternion; a zero quaternion becomes identity (no NaN)."""
-    n2 = jnp.sum(q * q, axis=-1, keepdims=True)
+    """q: (..., 4) wxyz -> unit quaternion; a zero quaternion becomes identity (no NaN).
+
+    The squared norm is written out, not a sum over the last axis: on a GPU, XLA turns a length-4
+    reduction over millions of rows into a reduction kernel of its own (see `matrix_to_quat`)."""
+    n2 = (q[..., 0] * q[..., 0] + q[..., 1] * q[..., 1] + q[..., 2] * q[..., 2] + q[..., 3] * q[..., 3])[..., None]
     safe = n2 > 1e-20
     inv = jnp.where(safe, 1.0 / jnp.sqrt(jnp.where(safe, n2, 1.0)), 0.0)
-    ident = jnp.zeros_like(q).at[..., 0].set(1.0)
-    return jnp.where(safe, q * inv, ident)
+    return jnp.where(safe, q * inv, jnp.asarray([1.0, 0.0, 0.0, 0.0], q.dtype))
 
 
 def quat_to_matrix(q):
@@ -63,13 +65,7 @@ def matrix_to_quat(R):
     b2 = ~b0 & ~b1 & (t2 >= t3)
     q = [jnp.where(b0, c0, jnp.where(b1, c1, jnp.where(b2, c2, c3))) for c0, c1, c2, c3 in zip(*cand)]
     flip = q[0] < 0
-    q = [jnp.where(flip, -c, c) for c in q]
-    # quat_normalize, unrolled
-    n2 = q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]
-    safe = n2 > 1e-20
-    inv = jnp.where(safe, 1.0 / jnp.sqrt(jnp.where(safe, n2, 1.0)), 0.0)
-    q = [jnp.where(safe, c * inv, float(k == 0)) for k, c in enumerate(q)]
-    return jnp.stack(q, axis=-1)
+    return quat_normalize(jnp.stack([jnp.where(flip, -c, c) for c in q], axis=-1))
 
 
 def quat_multiply(a, b):
