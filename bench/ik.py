@@ -119,6 +119,7 @@ def main(argv=None):
             rows.append([f"none, 4 seeds x 2 LM steps (host overhead), {label}", 1, t * 1e3, 1 / t, "-", "-", "-",
                          "-", "-"])
     _pinocchio_rows(robot, 10 if args.quick else args.peer_problems, rows)
+    _tracik_rows(robot, 10 if args.quick else args.peer_problems, rows)
     write_table(name, TITLE, HEADER, rows, notes=_notes(cfg))
 
 
@@ -165,9 +166,13 @@ def _notes(cfg):
             "targets from collision-free random configurations), success includes collision-free; 'Pallas kernels': the same with IKConfig(collision_impl='kernel').\n"
             "References (published, RTX 4090, PyRoki's benchmark, not measured here): batch 1000 "
             "PyRoki 14.2 ms, cuRobo 26.0 ms.\n"
-            "Peer: pinocchio damped-least-squares IK with random restarts (TRAC-IK's recipe; pytracik "
-            "has no wheel), one problem at a time on the host CPU, no collision model; its ms/batch is "
-            "the median time per problem. Where pinocchio is not installed (the GPU image) the row says so.")
+            "Peer: pinocchio damped-least-squares IK with random restarts (TRAC-IK's recipe), one problem at a "
+            "time on the host CPU, no collision model; its ms/batch is "
+            "the median time per problem. Where pinocchio is not installed (the GPU image) the row says so.\n"
+            "Peer: TRAC-IK (pytracik: KDL Newton + SQP from one random seed within the limits, random restarts "
+            "until its 5 ms timeout, epsilon 1e-5), one problem at a time on the host CPU, no collision model; "
+            "success and errors with jaxmotion's tolerances and FK of its answer; ms/batch is the median time "
+            "per problem, failures included. Where pytracik is not installed the row says so.")
 
 
 def _pinocchio_rows(robot, n, rows):
@@ -190,6 +195,35 @@ def _pinocchio_rows(robot, n, rows):
     pct = lambda a, p: float(np.percentile(a, p)) if a.size else float("nan")  # noqa: E731
     rows.append([f"pinocchio DLS IK, CPU, 1 problem/call (none, {n} problems)", 1, t * 1e3, 1 / t, 100 * ok.mean(),
                  pct(pe, 50), pct(pe, 98), pct(re, 50), pct(re, 98)])
+
+
+def _tracik_rows(robot, n, rows):
+    import jax.numpy as jnp
+
+    import jaxmotion as jm
+    from bench.peers import tracik_ik
+    from jaxmotion.costs.pose import pose_errors
+    from jaxmotion.robot.config import ROBOTS_DIR
+
+    if not tracik_ik.AVAILABLE:
+        rows.append([f"TRAC-IK (not installed here: {tracik_ik.IMPORT_ERROR})"] + ["-"] * 8)
+        return
+    solver = tracik_ik.TracIKPeer(str(ROBOTS_DIR / "franka_panda" / "franka_panda.urdf"), "panda_link0", "panda_hand",
+                                  np.asarray(robot.lower), np.asarray(robot.upper))
+    q = jax.random.uniform(jax.random.PRNGKey(7), (n, robot.dof), minval=robot.lower, maxval=robot.upper)
+    goals = np.asarray(jm.forward_kinematics(robot, q).tool_poses[:, 0])
+    rng = np.random.default_rng(0)
+    out = [solver.solve(g, rng) for g in goals]
+    found = np.array([o[0] is not None for o in out])
+    qs = np.stack([o[0] if o[0] is not None else np.asarray(robot.retract) for o in out]).astype(np.float32)
+    pe, re = (np.asarray(a) for a in pose_errors(jm.forward_kinematics(robot, jnp.asarray(qs)).tool_poses[:, 0],
+                                                 jnp.asarray(goals)))
+    within = np.all((qs >= np.asarray(robot.lower) - 1e-6) & (qs <= np.asarray(robot.upper) + 1e-6), axis=-1)
+    ok = found & within & (pe <= 5e-3) & (re <= 0.05)
+    t = np.median([o[1] for o in out])
+    pct = lambda a, p: float(np.percentile(a, p)) if a.size else float("nan")  # noqa: E731
+    rows.append([f"TRAC-IK (pytracik), CPU, 1 problem/call (none, {n} problems)", 1, t * 1e3, 1 / t, 100 * ok.mean(),
+                 pct(pe[ok] * 1e3, 50), pct(pe[ok] * 1e3, 98), pct(re[ok], 50), pct(re[ok], 98)])
 
 
 def _ks(text):

@@ -1,8 +1,7 @@
 """Pinocchio damped-least-squares IK with random restarts on the CPU: the IK peer of bench/ik.py.
 
-pytracik has no wheel for this Python; TRAC-IK's recipe is Newton-type IK from random restarts
-until a time budget runs out, and this peer follows it with pinocchio's frame Jacobian (one
-problem at a time, single thread). Success uses jaxmotion's tolerances (position <= 5 mm,
+TRAC-IK's recipe (Newton-type IK from random restarts until a time budget runs out) with pinocchio's
+frame Jacobian, one problem at a time, single thread; TRAC-IK itself is `tracik_ik`. Success uses jaxmotion's tolerances (position <= 5 mm,
 rotation <= 0.05 rad) and joint limits; collision is not checked (the peer solves plain IK).
 
 `PinocchioIK(urdf, frame).solve(pose_wxyz (7,), rng) -> (q, success, pos_err, rot_err, seconds)`.
