@@ -22,6 +22,7 @@ import scipy.sparse.csgraph
 import jax
 import jax.numpy as jnp
 
+from _loops import rolled_loops
 from jaxmotion import status
 from jaxmotion.planning.graph_batch import plan_batch_core
 from jaxmotion.planning.graph_core import GraphPlannerConfig, sample_informed, sample_local
@@ -164,6 +165,10 @@ def test_sample_local_shares_between_components():
     assert np.all(np.asarray(comp_s)[np.asarray(c[:, 0]).astype(int)]) and np.all(has)
     c, has = f(jax.random.PRNGKey(4), 64, nodes, jnp.zeros(N, bool), jnp.zeros(N, bool), 1.0)
     assert not np.any(has)
+    # no loop in it: a while loop (searchsorted's default method) costs a GPU round ~300 launches
+    jaxpr = jax.make_jaxpr(sample_local, static_argnums=1)(jax.random.PRNGKey(0), m, nodes, comp_s, comp_g, 1.0)
+    assert not rolled_loops(jaxpr.jaxpr), "sample_local compiles to a loop"
+
 
 
 # ----------------------------------------------------------------------------------------------

@@ -5,6 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _loops import rolled_loops
 
 from jaxmotion.planning.trajectory import HOLD, TRAPEZOID_RAMP, held, hold_ends, interpolate, \
     interpolated_limit_ratio, respace, stencil_derivatives, timing_profile
@@ -448,6 +449,8 @@ def test_respace_keeps_the_path_and_follows_the_timing():
     vmax = np.array([2.0, 1.0, 3.0], np.float32)
     r = np.asarray(jax.jit(lambda x: respace(x, 1.0 / vmax))(jnp.asarray(q)))
     assert r.shape == q.shape
+    # no loop: it would be one per trajopt stage on a GPU
+    assert not rolled_loops(jax.make_jaxpr(lambda x: respace(x, 1.0 / vmax))(jnp.asarray(q)).jaxpr)
     np.testing.assert_array_equal(r[:HOLD + 1], q[:HOLD + 1])
     np.testing.assert_array_equal(r[-HOLD - 1:], q[-HOLD - 1:])
 

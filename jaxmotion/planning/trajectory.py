@@ -88,7 +88,8 @@ def respace(q, scale, hold: int = HOLD, timing: str = "trapezoid"):
     step = jnp.sqrt(jnp.sum(((core[1:] - core[:-1]) * scale) ** 2, -1) + 1e-24)  # (m-1,)
     arc = jnp.concatenate([jnp.zeros((1,), q.dtype), jnp.cumsum(step)])
     target = timing_profile(jnp.linspace(0.0, 1.0, m, dtype=q.dtype), timing) * arc[-1]
-    j = jnp.clip(jnp.searchsorted(arc, target, side="right") - 1, 0, m - 2)
+    # unrolled binary search: no while loop (5 launches a trip on a GPU)
+    j = jnp.clip(jnp.searchsorted(arc, target, side="right", method="scan_unrolled") - 1, 0, m - 2)
     f = jnp.clip((target - arc[j]) / step[j], 0.0, 1.0)
     return _held_layout(core, j + f, hold)
 
