@@ -473,6 +473,10 @@ def test_in_collision_with_the_franka(robot):
     assert not np.any(hit(robot, table.world, 0.02)), "the demo problems are free with 2 cm clearance"
     assert hit(robot, boxed)[0], "a box around the hand"
     assert not np.any(hit(robot, plane, 0.02)) and np.all(hit(robot, plane, 0.04)), "margin is a clearance"
+    # the obstacles' frames computed once by the caller (planner loops) give the same answers
+    with_frames = jax.jit(lambda w, q: C.in_collision(robot, w, q, 0.0, True, w.local_transforms()))
+    for w in (table.world, boxed, plane):
+        np.testing.assert_array_equal(np.asarray(with_frames(w, Q))[:, 0], hit(robot, w))
     # self collision: huge per-link buffers make every configuration collide, unless not checked
     fat = robot.replace(self_collision_buffer=robot.self_collision_buffer + 0.5)
     assert np.all(hit(fat, empty)) and not np.any(hit(fat, empty, self_collision=False))

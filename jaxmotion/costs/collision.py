@@ -188,9 +188,10 @@ def obstacle_sdf_and_grad(world: World, points, paired: bool = False) -> tuple[j
     return jnp.concatenate(ds, axis=-1), jnp.concatenate(gs, axis=-2)
 
 
-def point_world_distance(world: World, points) -> jax.Array:
-    """points (..., 3) -> (...) signed distance to the nearest valid obstacle (FAR_DISTANCE if none)."""
-    return jnp.min(obstacle_sdf(world, points), axis=-1, initial=FAR_DISTANCE)
+def point_world_distance(world: World, points, frames=None) -> jax.Array:
+    """points (..., 3) -> (...) signed distance to the nearest valid obstacle (FAR_DISTANCE if none).
+    `frames`: optionally `world.local_transforms()`, computed once by the caller."""
+    return jnp.min(obstacle_sdf(world, points, frames=frames), axis=-1, initial=FAR_DISTANCE)
 
 
 def point_world_distance_and_direction(world: World, points) -> tuple[jax.Array, jax.Array]:
@@ -224,13 +225,14 @@ def grow_spheres(spheres, clearance):
     return jnp.concatenate([spheres[..., :3], jnp.where(r > 0, r + c, r)], axis=-1)
 
 
-def sphere_world_distance(world: World, spheres) -> jax.Array:
+def sphere_world_distance(world: World, spheres, frames=None) -> jax.Array:
     """spheres (..., S, 4) -> (..., S): signed distance of each sphere's surface to the nearest
     valid obstacle (centre distance minus radius; negative = penetration). Disabled spheres
-    (r <= 0) and empty worlds give FAR_DISTANCE-sized values, never inf or NaN."""
+    (r <= 0) and empty worlds give FAR_DISTANCE-sized values, never inf or NaN. `frames`: as in
+    `point_world_distance`."""
     spheres = _check_spheres(spheres)
     r = spheres[..., 3]
-    d = point_world_distance(world, spheres[..., :3]) - r
+    d = point_world_distance(world, spheres[..., :3], frames) - r
     return jnp.where(r > 0, d, FAR_DISTANCE)
 
 
@@ -533,7 +535,8 @@ def self_collision_cost_autodiff(spheres, pairs, buffer=None) -> jax.Array:
 
 # ---- boolean queries ----
 
-def in_collision(robot, world: World, q, margin: float = 0.0, self_collision: bool = True) -> jax.Array:
+def in_collision(robot, world: World, q, margin: float = 0.0, self_collision: bool = True,
+                 frames=None) -> jax.Array:
     """Whether configurations collide, for validation and planning.
 
     Collision with the world: some sphere's surface is closer than `margin` to an obstacle.
@@ -547,13 +550,15 @@ def in_collision(robot, world: World, q, margin: float = 0.0, self_collision: bo
         q: (..., dof) joint positions.
         margin: clearance required (m).
         self_collision: also check the robot's self-collision pairs.
+        frames: optionally `world.local_transforms()`, computed once by a caller that checks in a
+            loop (XLA leaves the obstacles' quaternion -> matrix in a while loop's body).
     Returns:
         (...) bool.
     """
     from jaxmotion.robot.kinematics import forward_kinematics
 
     spheres = forward_kinematics(robot, q).spheres
-    hit = jnp.any(sphere_world_distance(world, spheres) < margin, axis=-1)
+    hit = jnp.any(sphere_world_distance(world, spheres, frames) < margin, axis=-1)
     if self_collision:
         d_self = self_collision_distance(spheres, robot.self_collision_pairs, robot.self_collision_buffer)
         hit = hit | (d_self < margin)

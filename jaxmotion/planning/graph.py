@@ -31,9 +31,12 @@ from jaxmotion.planning.graph_steer import resample_path
 
 
 def collision_free_fn(robot, world, margin=0.0, self_collision: bool = True):
-    """valid_fn(q (M, dof)) -> (M,) bool: no world or self collision with clearance `margin` (m)."""
+    """valid_fn(q (M, dof)) -> (M,) bool: no world or self collision with clearance `margin` (m).
+    The obstacles' local frames are computed here, once, not in every loop trip that checks."""
+    frames = world.local_transforms()
+
     def valid(q):
-        return ~in_collision(robot, world, q, margin, self_collision)
+        return ~in_collision(robot, world, q, margin, self_collision, frames)
     return valid
 
 
