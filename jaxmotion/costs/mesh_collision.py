@@ -185,18 +185,20 @@ def _check_world(world: World):
 
 
 def mesh_world_collision(meshes: CollisionMeshes, robot: Robot, world: World, q, margin: float = DEFAULT_MARGIN,
-                         chunk: int = DEFAULT_CHUNK, stop_at_first: bool = False, valid=None, per_part: bool = False):
+                         chunk: int = DEFAULT_CHUNK, stop_at_first: bool = False, valid=None, per_part: bool = False,
+                         groups=None):
     """Whether the robot's collision meshes touch the world at configurations q (N, dof): (N,) bool.
 
     `valid` (N,) bool: configurations to check (others report False). With `stop_at_first` the narrow
     phase may stop once some configuration hits (the others then may report False): for `any`.
     `per_part` (static): also return (P,) bool, the parts (`meshes.part_names`) found touching.
+    `groups`: optionally `obstacle_groups(world)`, computed once by a caller that checks in a loop.
     Analytic obstacles only: a world with voxel-grid slots raises (see `_check_world`)."""
     _check_world(world)
     q = jnp.asarray(q)
     Rp, tp = _part_poses(robot, meshes, q)
     hits, parts = jnp.zeros(q.shape[:1], bool), jnp.zeros((meshes.n_parts if per_part else 0,), bool)
-    for group, round_shape in obstacle_groups(world):
+    for group, round_shape in (obstacle_groups(world) if groups is None else groups):
         if group[4].shape[0] == 0:
             continue
         cand = _candidates(meshes, Rp, tp, group, margin)
@@ -238,12 +240,13 @@ def trajectory_mesh_collision(meshes: CollisionMeshes, robot: Robot, world: Worl
     x = jnp.concatenate([x, jnp.broadcast_to(x[-1:], (pad, x.shape[1]))], 0)
     valid = jnp.concatenate([valid, jnp.zeros((pad,), bool)])
     n_valid = jnp.sum(valid)  # valid samples are a prefix
+    groups = obstacle_groups(world)  # once: XLA left the quaternion -> matrix in the loop body
 
     def body(c):
         b, _ = c
         xb = jax.lax.dynamic_slice_in_dim(x, b * block, block)
         vb = jax.lax.dynamic_slice_in_dim(valid, b * block, block)
-        out = mesh_world_collision(meshes, robot, world, xb, margin, chunk, True, vb, per_part=per_part)
+        out = mesh_world_collision(meshes, robot, world, xb, margin, chunk, True, vb, per_part=per_part, groups=groups)
         return b + 1, out[1] if per_part else jnp.any(out)
 
     def cond(c):
