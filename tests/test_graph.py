@@ -170,7 +170,6 @@ def test_sample_local_shares_between_components():
     assert not rolled_loops(jaxpr.jaxpr), "sample_local compiles to a loop"
 
 
-
 # ----------------------------------------------------------------------------------------------
 # shortest paths
 

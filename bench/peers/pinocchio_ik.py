@@ -1,8 +1,9 @@
 """Pinocchio damped-least-squares IK with random restarts on the CPU: the IK peer of bench/ik.py.
 
 TRAC-IK's recipe (Newton-type IK from random restarts until a time budget runs out) with pinocchio's
-frame Jacobian, one problem at a time, single thread; TRAC-IK itself is `tracik_ik`. Success uses jaxmotion's tolerances (position <= 5 mm,
-rotation <= 0.05 rad) and joint limits; collision is not checked (the peer solves plain IK).
+frame Jacobian, one problem at a time, single thread; TRAC-IK itself is `tracik_ik`. Success uses
+jaxmotion's tolerances (position <= 5 mm, rotation <= 0.05 rad) and joint limits; collision is not
+checked (the peer solves plain IK).
 
 `PinocchioIK(urdf, frame).solve(pose_wxyz (7,), rng) -> (q, success, pos_err, rot_err, seconds)`.
 Import-guarded: `AVAILABLE` is False where pinocchio is not installed.

@@ -225,8 +225,7 @@ def sample_local(key, m: int, nodes, comp_start, comp_goal, balance=0.0) -> tupl
         # unrolled: the same binary search, but no loop (the default 'scan' is a 15-trip while loop
         # of 5 launches a trip on a GPU, two per call: 304 of the 457 launches of a planner round)
         i = jnp.searchsorted(cum, u, side="right", method="scan_unrolled")
-        picks.append((jnp.minimum(i, nodes.shape[0] - 1),
-                      cum[-1]))
+        picks.append((jnp.minimum(i, nodes.shape[0] - 1), cum[-1]))
     (i_s, n_s), (i_g, n_g) = picks  # member index draws, component sizes
     has_s, has_g = n_s > 0, n_g > 0
     n_s, n_g = n_s.astype(nodes.dtype), n_g.astype(nodes.dtype)
