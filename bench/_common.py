@@ -84,6 +84,28 @@ def loop_time(fn, x, inner: int = 32, **kw) -> float:
     return time_fn(looped, x, **kw)["median"] / inner
 
 
+def chain_time(fn, x, inner: int = 8, **kw) -> float:
+    """Device time (s) of one `fn(x)` call without a loop: `inner` calls written out one after another
+    in one jitted function (each call's input is x plus 1e-30 x a slice of the previous outputs, and
+    every call's outputs are returned, so none is dead code), the median wall time of that function
+    divided by `inner`. Unlike `loop_time` it pays no loop trip per call (a while loop's per-trip cost
+    on a GPU, ~30 us, is most of a small FK call there); it still pays one dispatch per `inner` calls."""
+    def feedback(out):
+        leaf = jax.tree_util.tree_leaves(out)[0]
+        return leaf.reshape(leaf.shape[0], -1)[:, :1].reshape((leaf.shape[0],) + (1,) * (x.ndim - 1))
+
+    @jax.jit
+    def chained(x):
+        outs = []
+        for _ in range(inner):
+            out = fn(x)
+            x = x + 1e-30 * feedback(out).astype(x.dtype)
+            outs.append(out)
+        return x, outs
+
+    return time_fn(chained, x, **kw)["median"] / inner
+
+
 def typed_override(old, v: str, spec: str):
     """A `--variant` value `v` typed as the field's default `old`: True / False for a bool (and for a
     field whose default is None), "None" for None, an int for another field whose default is None."""

@@ -15,7 +15,7 @@ import time
 import jax
 import jax.numpy as jnp
 
-from bench._common import LiveRows, loop_time, time_fn, write_table
+from bench._common import LiveRows, chain_time, loop_time, time_fn, write_table
 
 
 def _jaxmotion_rows(sizes, layouts, rows, kernel_sizes=None):
@@ -35,8 +35,9 @@ def _jaxmotion_rows(sizes, layouts, rows, kernel_sizes=None):
             tb = time_fn(bwd, q, robot)["median"]
             lf = loop_time(lambda q: jm.forward_kinematics(robot, q), q)
             lb = loop_time(lambda q: bwd(q, robot), q)
+            cf = chain_time(lambda q: jm.forward_kinematics(robot, q), q) * 1e6 if n <= CHAIN_MAX else "-"
             rows.append([f"jaxmotion ({layout})", n, tf * 1e6, tf / n * 1e9, tb * 1e6, tb / n * 1e9,
-                         lf * 1e6, lf / n * 1e9, lb * 1e6])
+                         lf * 1e6, lf / n * 1e9, lb * 1e6, cf])
     os.environ.pop("JAXMOTION_FK_LAYOUT", None)
     return rows
 
@@ -67,14 +68,15 @@ def _mjx_rows(sizes, rows):
         mx = mjx.put_model(m)
         fk = jax.jit(jax.vmap(lambda qpos: mjx.kinematics(mx, mjx.make_data(mx).replace(qpos=qpos)).xpos))
     except Exception as e:  # peer unavailable: say why in the table
-        rows.append([f"mjx.kinematics (unavailable: {type(e).__name__}: {str(e)[:80]})"] + ["-"] * 8)
+        rows.append([f"mjx.kinematics (unavailable: {type(e).__name__}: {str(e)[:80]})"] + ["-"] * 9)
         return rows
     for n in sizes:
         qpos = jax.random.uniform(jax.random.PRNGKey(n), (n, m.nq), minval=-1.0, maxval=1.0)
         t = time_fn(fk, qpos)["median"]
         lt = loop_time(fk, qpos)
+        ct = chain_time(fk, qpos) * 1e6 if n <= CHAIN_MAX else "-"
         rows.append([f"mjx.kinematics ({m.nbody} bodies, link frames only)", n, t * 1e6, t / n * 1e9, "-", "-",
-                     lt * 1e6, lt / n * 1e9, "-"])
+                     lt * 1e6, lt / n * 1e9, "-", ct])
     return rows
 
 
@@ -82,7 +84,7 @@ def _pinocchio_rows(rows, n_calls=2000):
     try:
         import pinocchio as pin
     except ImportError as e:
-        rows.append([f"pinocchio (not installed here: {e})"] + ["-"] * 8)
+        rows.append([f"pinocchio (not installed here: {e})"] + ["-"] * 9)
         return rows
     from jaxmotion.robot.config import ROBOTS_DIR
 
@@ -94,12 +96,13 @@ def _pinocchio_rows(rows, n_calls=2000):
         pin.forwardKinematics(model, data, q)
         pin.updateFramePlacements(model, data)
     t = (time.perf_counter() - t0) / n_calls
-    rows.append(["pinocchio (CPU, one config per call)", 1, t * 1e6, t * 1e9] + ["-"] * 5)
+    rows.append(["pinocchio (CPU, one config per call)", 1, t * 1e6, t * 1e9] + ["-"] * 6)
     return rows
 
 
 HEADER = ["impl", "batch", "fwd us/call", "fwd ns/config", "fwd+bwd us/call", "fwd+bwd ns/config",
-          "fwd device us/call", "fwd device ns/config", "fwd+bwd device us/call"]
+          "fwd device us/call", "fwd device ns/config", "fwd+bwd device us/call", "fwd chained us/call"]
+CHAIN_MAX = 100_000  # the chained column's largest batch (8 calls' outputs are kept: memory)
 TITLE = "Forward kinematics: Franka, 15 links + tool + 61 spheres"
 NOTES = ("Targets (H100): 1M configurations <= 0.5 ms forward; batch 1000 >= 3x faster than MJX.\n"
          "jaxmotion computes link poses + tool pose + 61 sphere centres (fwd+bwd: gradient of their sum "
@@ -109,7 +112,10 @@ NOTES = ("Targets (H100): 1M configurations <= 0.5 ms forward; batch 1000 >= 3x 
          "so, and `python -m bench.kinematics --cpu` measures it beside jaxmotion on a CPU.\n"
          "Columns 'us/call': wall time of one jitted call from Python, results blocked (dispatch included); "
          "'device': `bench._common.loop_time`, 32 calls chained inside one jitted fori_loop, per call "
-         "(no per-call dispatch; each call's input depends on the previous outputs).\n"
+         "(no per-call dispatch; each call's input depends on the previous outputs); 'chained': "
+         "`bench._common.chain_time`, 8 calls written out one after another in one jitted function, per "
+         "call (no loop trip either: a GPU while loop's ~30 us per trip is most of a small FK call's "
+         "'device' time), batches up to 100k.\n"
          "Layouts: 'dense' ((..., 3, 3) frames and dots, the default everywhere); 'linkwise' (the same "
          "frames, products as multiply-adds, an optimization barrier per link); 'kernel' (one fused Pallas "
          "kernel for the chain and its spheres, a second one for the gradient, jaxmotion_kernels/"
@@ -159,7 +165,7 @@ def main(argv=None):
     if mjx_sizes:
         _mjx_rows(mjx_sizes, rows)
     else:
-        rows.append(["mjx.kinematics (not run on the CPU)"] + ["-"] * 8)
+        rows.append(["mjx.kinematics (not run on the CPU)"] + ["-"] * 9)
     _pinocchio_rows(rows, 200 if args.quick else 5000)
     if args.elementwise:
         _jaxmotion_rows([1000, 1_000_000] if not on_cpu else [1000], ["elementwise"], rows)
