@@ -103,11 +103,8 @@ def main(argv=None):
             t = time_fn(fn, goals, repeat=5)["median"]
             res = fn(goals)
             ok = np.asarray(res.success)
-            pe = np.asarray(res.position_error)[ok] * 1e3
-            re = np.asarray(res.rotation_error)[ok]
-            pct = lambda a, p: float(np.percentile(a, p)) if a.size else float("nan")  # noqa: E731
-            rows.append([world_name, len(goals), t * 1e3, len(goals) / t, 100 * ok.mean(), pct(pe, 50), pct(pe, 98),
-                         pct(re, 50), pct(re, 98)])
+            rows.append(_row(world_name, len(goals), t, ok, np.asarray(res.position_error)[ok] * 1e3,
+                             np.asarray(res.rotation_error)[ok]))
     if args.overhead:  # the host's share of one query: a tiny solve as a user calls it, and inside one jit
         tiny = jm.IKConfig(num_seeds=4, lm_iterations=2)
         q = jax.random.uniform(jax.random.PRNGKey(3), (1, 7), minval=robot.lower, maxval=robot.upper)
@@ -175,8 +172,23 @@ def _notes(cfg):
             "per problem, failures included. Where pytracik is not installed the row says so.")
 
 
-def _pinocchio_rows(robot, n, rows):
+def _row(label, batch: int, seconds: float, ok, pe_mm, re):
+    """A table row: ms per batch, solutions/s, success % of `ok`, median / p98 of the successful
+    problems' position (mm) and rotation errors."""
+    pct = lambda a, p: float(np.percentile(a, p)) if a.size else float("nan")  # noqa: E731
+    return [label, batch, seconds * 1e3, batch / seconds, 100 * np.mean(ok), pct(pe_mm, 50), pct(pe_mm, 98),
+            pct(re, 50), pct(re, 98)]
+
+
+def _peer_goals(robot, n: int) -> np.ndarray:
+    """(n, 7) reachable tool poses for the CPU peers (FK of random configurations, key 7)."""
     import jaxmotion as jm
+
+    q = jax.random.uniform(jax.random.PRNGKey(7), (n, robot.dof), minval=robot.lower, maxval=robot.upper)
+    return np.asarray(jm.forward_kinematics(robot, q).tool_poses[:, 0])
+
+
+def _pinocchio_rows(robot, n, rows):
     from bench.peers import pinocchio_ik
     from jaxmotion.robot.config import ROBOTS_DIR
 
@@ -184,17 +196,12 @@ def _pinocchio_rows(robot, n, rows):
         rows.append([f"pinocchio DLS IK (not installed here: {pinocchio_ik.IMPORT_ERROR})"] + ["-"] * 8)
         return
     solver = pinocchio_ik.PinocchioIK(str(ROBOTS_DIR / "franka_panda" / "franka_panda.urdf"), "panda_hand", robot.dof)
-    q = jax.random.uniform(jax.random.PRNGKey(7), (n, robot.dof), minval=robot.lower, maxval=robot.upper)
-    goals = np.asarray(jm.forward_kinematics(robot, q).tool_poses[:, 0])
     rng = np.random.default_rng(0)
-    out = [solver.solve(g, rng) for g in goals]
+    out = [solver.solve(g, rng) for g in _peer_goals(robot, n)]
     ok = np.array([o[1] for o in out])
-    t = np.median([o[4] for o in out])
-    pe = np.array([o[2] for o in out])[ok] * 1e3
-    re = np.array([o[3] for o in out])[ok]
-    pct = lambda a, p: float(np.percentile(a, p)) if a.size else float("nan")  # noqa: E731
-    rows.append([f"pinocchio DLS IK, CPU, 1 problem/call (none, {n} problems)", 1, t * 1e3, 1 / t, 100 * ok.mean(),
-                 pct(pe, 50), pct(pe, 98), pct(re, 50), pct(re, 98)])
+    rows.append(_row(f"pinocchio DLS IK, CPU, 1 problem/call (none, {n} problems)", 1,
+                     np.median([o[4] for o in out]), ok, np.array([o[2] for o in out])[ok] * 1e3,
+                     np.array([o[3] for o in out])[ok]))
 
 
 def _tracik_rows(robot, n, rows):
@@ -210,8 +217,7 @@ def _tracik_rows(robot, n, rows):
         return
     solver = tracik_ik.TracIKPeer(str(ROBOTS_DIR / "franka_panda" / "franka_panda.urdf"), "panda_link0", "panda_hand",
                                   np.asarray(robot.lower), np.asarray(robot.upper))
-    q = jax.random.uniform(jax.random.PRNGKey(7), (n, robot.dof), minval=robot.lower, maxval=robot.upper)
-    goals = np.asarray(jm.forward_kinematics(robot, q).tool_poses[:, 0])
+    goals = _peer_goals(robot, n)
     rng = np.random.default_rng(0)
     out = [solver.solve(g, rng) for g in goals]
     found = np.array([o[0] is not None for o in out])
@@ -220,10 +226,8 @@ def _tracik_rows(robot, n, rows):
                                                  jnp.asarray(goals)))
     within = np.all((qs >= np.asarray(robot.lower) - 1e-6) & (qs <= np.asarray(robot.upper) + 1e-6), axis=-1)
     ok = found & within & (pe <= 5e-3) & (re <= 0.05)
-    t = np.median([o[1] for o in out])
-    pct = lambda a, p: float(np.percentile(a, p)) if a.size else float("nan")  # noqa: E731
-    rows.append([f"TRAC-IK (pytracik), CPU, 1 problem/call (none, {n} problems)", 1, t * 1e3, 1 / t, 100 * ok.mean(),
-                 pct(pe[ok] * 1e3, 50), pct(pe[ok] * 1e3, 98), pct(re[ok], 50), pct(re[ok], 98)])
+    rows.append(_row(f"TRAC-IK (pytracik), CPU, 1 problem/call (none, {n} problems)", 1,
+                     np.median([o[1] for o in out]), ok, pe[ok] * 1e3, re[ok]))
 
 
 def _ks(text):
