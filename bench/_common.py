@@ -59,16 +59,20 @@ def time_fn(fn, *args, warmup: int = 3, repeat: int = 20, min_time: float = 0.2)
             "p90": float(np.percentile(t, 90)), "n": len(t)}
 
 
+def _fed_back(x, out):
+    """x (batch, ...) plus 1e-30 x the first column of `out`'s first leaf: the next chained call's input,
+    so that calls depend on each other and cannot be merged or hoisted."""
+    leaf = jax.tree_util.tree_leaves(out)[0]
+    col = leaf.reshape(leaf.shape[0], -1)[:, :1].reshape((leaf.shape[0],) + (1,) * (x.ndim - 1))
+    return x + 1e-30 * col.astype(x.dtype)
+
+
 def loop_time(fn, x, inner: int = 32, **kw) -> float:
     """Device time (s) of one `fn(x)` call without the per-call dispatch: `inner` calls chained in one
     jitted `fori_loop` (each call's input is x plus 1e-30 x a slice of the previous outputs, so
     calls cannot be merged or hoisted; every output is loop-carried, so none is dead code), the
     median wall time of that loop (`time_fn`) divided by `inner`. x: (batch, ...)."""
     import jax.numpy as jnp
-
-    def feedback(out):
-        leaf = jax.tree_util.tree_leaves(out)[0]
-        return leaf.reshape(leaf.shape[0], -1)[:, :1].reshape((leaf.shape[0],) + (1,) * (x.ndim - 1))
 
     out0 = jax.eval_shape(fn, x)
 
@@ -77,7 +81,7 @@ def loop_time(fn, x, inner: int = 32, **kw) -> float:
         def body(_, c):
             xi, _ = c
             out = fn(xi)
-            return xi + 1e-30 * feedback(out).astype(xi.dtype), out
+            return _fed_back(xi, out), out
         init = (x, jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), out0))
         return jax.lax.fori_loop(0, inner, body, init)
 
@@ -90,16 +94,12 @@ def chain_time(fn, x, inner: int = 8, **kw) -> float:
     every call's outputs are returned, so none is dead code), the median wall time of that function
     divided by `inner`. Unlike `loop_time` it pays no loop trip per call (a while loop's per-trip cost
     on a GPU, ~30 us, is most of a small FK call there); it still pays one dispatch per `inner` calls."""
-    def feedback(out):
-        leaf = jax.tree_util.tree_leaves(out)[0]
-        return leaf.reshape(leaf.shape[0], -1)[:, :1].reshape((leaf.shape[0],) + (1,) * (x.ndim - 1))
-
     @jax.jit
     def chained(x):
         outs = []
         for _ in range(inner):
             out = fn(x)
-            x = x + 1e-30 * feedback(out).astype(x.dtype)
+            x = _fed_back(x, out)
             outs.append(out)
         return x, outs
 
