@@ -4,6 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _loops import eqns
 
 import jaxmotion as jm
 from jaxmotion import status as st
@@ -147,17 +148,6 @@ def test_collision_free_ik_never_collides_and_goal_sets(franka, shelf, shelf_ik)
     assert np.all(np.asarray(res.status)[bad] != st.SUCCESS)
 
 
-def _eqns(jaxpr):
-    """Every equation of a jaxpr and of the jaxprs nested in its equations' parameters."""
-    for e in jaxpr.eqns:
-        yield e
-        for p in e.params.values():
-            for sub in (p if isinstance(p, (tuple, list)) else (p,)):
-                inner = getattr(sub, "jaxpr", sub)
-                if hasattr(inner, "eqns"):
-                    yield from _eqns(inner)
-
-
 def test_collision_phase_on_some_of_the_seeds(franka, shelf, shelf_ik):
     """IKConfig.collision_seeds: the collision phase's L-BFGS runs on 4 of the 16 seeds (its loop
     carries (B, 4, dof) iterates, not (B, 16, dof)), the rest keep their pose-phase result; the solutions stay collision-free and
@@ -171,7 +161,7 @@ def test_collision_phase_on_some_of_the_seeds(franka, shelf, shelf_ik):
         dataclasses.replace(CFG, collision_seeds=-1)
     jaxpr = jax.make_jaxpr(lambda g: jm.solve_ik(franka, g, shelf, cfg, goal_set=True).q)(jnp.asarray(sets))
     n_rest = CFG.lbfgs.max_iterations - CFG.pose_first_iterations()
-    carries = {tuple(v.aval.shape) for e in _eqns(jaxpr.jaxpr)
+    carries = {tuple(v.aval.shape) for e in eqns(jaxpr.jaxpr)
                if e.primitive.name == "scan" and e.params["length"] == n_rest for v in e.outvars}
     B = len(sets)
     assert (B, 4, 7) in carries and (B, 16, 7) not in carries, sorted(carries)
@@ -213,7 +203,7 @@ def test_collision_phase_skipped_when_enough_seeds_succeed(franka, shelf, shelf_
     # the compacted phase's L-BFGS carries (cap, collision_seeds, dof) iterates, not (B, ...)
     jaxpr = jax.make_jaxpr(lambda g: jm.solve_ik(franka, g, shelf, cfg, goal_set=True).q)(g)
     n_rest = CFG.lbfgs.max_iterations - CFG.pose_first_iterations()
-    carries = {tuple(v.aval.shape) for e in _eqns(jaxpr.jaxpr)
+    carries = {tuple(v.aval.shape) for e in eqns(jaxpr.jaxpr)
                if e.primitive.name == "scan" and e.params["length"] == n_rest for v in e.outvars}
     assert (cap, CFG.collision_seeds, 7) in carries and (B, CFG.collision_seeds, 7) not in carries, sorted(carries)
     res = jm.solve_ik(franka, g, shelf, config=cfg, goal_set=True, key=key)
