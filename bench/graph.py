@@ -141,6 +141,8 @@ def main(argv=None):
     ap.add_argument("--ompl-workers", type=int, default=None)
     ap.add_argument("--ompl-time-limit", type=float, default=20.0)
     ap.add_argument("--no-cage-fix", action="store_true")
+    ap.add_argument("--launches", action="store_true",
+                    help="after the single queries, count the plan_path program's kernel launches (<name>_launches.md)")
     ap.add_argument("--name", default="graph")
     args = ap.parse_args(argv)
 
@@ -196,6 +198,15 @@ def main(argv=None):
                            rounds=int(r.rounds), n_waypoints=int(r.n_waypoints)))
     print(f"single: compile {compile_single:.1f}s, median {np.median([s['time'] for s in single])*1e3:.2f} ms",
           flush=True)
+    if args.launches:
+        from bench.plan_launches import write_launches
+        from jaxmotion.planning import graph as graph_mod
+        write_launches(f"{args.name}_launches", graph_mod._plan_path,
+                       ((robot, worlds[0], starts[0], goals[0], config, keys[0], None, jnp.float32(0.0), True), {}),
+                       float(np.median([s["time"] for s in single])) * 1e3, "plan_path, one query",
+                       program="plan_path (one query)", what="the geometric planner's program",
+                       notes=f"The planner's round loop counts as one round; the median query here used "
+                             f"{np.median([s['rounds'] for s in single]):g}.")
 
     # ---- all problems in one batched call
     batched = not args.no_batch

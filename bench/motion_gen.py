@@ -512,35 +512,6 @@ CSV_FIELDS = ["scene", "index", "problem", "position", "goal", "mode", "valid", 
 
 # ----------------------------------------------------------------------------- main
 
-def write_launches(name: str, fn, call, median_ms, label: str) -> None:
-    """`<name>.md`: the kernel launches and host syncs of one run of the plan program as compiled
-    here (`bench.plan_launches.launch_counts`), beside the run's median plan time."""
-    from bench._common import write_table
-    from bench.plan_launches import launch_counts, loop_section
-
-    try:
-        t0 = time.perf_counter()
-        text = fn.lower(*call[0], **call[1]).compile().as_text()
-        c = launch_counts(text)
-        if os.environ.get("OUT"):  # the optimised HLO itself, for a closer look on another machine
-            import gzip
-            with gzip.open(Path(os.environ["OUT"]) / f"{name}_hlo.txt.gz", "wt") as f:
-                f.write(text)
-        print(f"launch count: {time.perf_counter() - t0:.1f} s", flush=True)
-    except Exception as e:  # the run's result stands without it
-        print(f"launch count failed: {type(e).__name__}: {e}", flush=True)
-        return
-    per = f"{median_ms * 1e3 / c['launches']:.3g}" if median_ms else "-"
-    write_table(name, f"Launches of the plan program, {label}",
-                ["program", "median plan ms", "launches", "host syncs", "us per launch", "loops", "dynamic loops"],
-                [["plan (one problem)", median_ms if median_ms else "-", c["launches"], c["syncs"], per,
-                  len(c["loops"]), sum(lp["trips"] is None for lp in c["loops"])]],
-                "Counted from the compiled program's optimised HLO by bench.plan_launches.launch_counts: loops "
-                "of unknown trip count (the attempt loop, early-exit solver loops) at one trip each, so the "
-                "launches are those of a first-attempt success; us per launch = median plan time / launches.",
-                extra_sections="\n".join(loop_section("loops", c, 25)))
-
-
 def build_parser():
     ap = argparse.ArgumentParser(prog="python -m bench.motion_gen", description=__doc__.split("\n")[0])
     ap.add_argument("--dataset", default="mbm", choices=["mbm", "robometrics"])
@@ -879,8 +850,10 @@ def main(argv=None) -> int:
                 skipped.append(f"{label}: stopped after {stopped}/{n} problems (budget)")
             if args.launches:
                 mg_mod._plan_batch_jit = originals["_plan_batch_jit"]
+                from bench.plan_launches import write_launches
                 write_launches(f"{name}_launches_{goal_mode}", originals["_plan_batch_jit"], seen["_plan_batch_jit"],
-                               float(np.median([r["plan_time"] for r in recs])) * 1e3 if recs else None, label)
+                               float(np.median([r["plan_time"] for r in recs])) * 1e3 if recs else None, label,
+                               notes="The attempt loop counts as one attempt: a first-attempt success.")
             end(label)
 
     # ---- validation of every plan that reports success

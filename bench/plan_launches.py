@@ -155,6 +155,40 @@ def loop_section(label: str, counts: dict, top: int) -> list[str]:
                f"{lp['per_trip']} | {lp['launches']} | {lp['calls']} |" for lp in loops] + [""])
 
 
+def write_launches(name: str, fn, call, median_ms, label: str, program: str = "plan (one problem)",
+                   what: str = "the plan program", notes: str = "") -> None:
+    """`<name>.md`: the kernel launches and host syncs of one run of the jitted `fn` at the arguments
+    `call` = (args, kwargs) as compiled here (`launch_counts`), beside the run's median time (ms); with
+    $OUT set, the optimised HLO too (`<name>_hlo.txt.gz`). A failure is printed, not raised: the
+    run's own result stands without it."""
+    import gzip
+    import os
+    import time
+
+    from bench._common import write_table
+
+    try:
+        t0 = time.perf_counter()
+        text = fn.lower(*call[0], **call[1]).compile().as_text()
+        c = launch_counts(text)
+        if os.environ.get("OUT"):  # for a closer look on another machine
+            with gzip.open(Path(os.environ["OUT"]) / f"{name}_hlo.txt.gz", "wt") as f:
+                f.write(text)
+        print(f"launch count: {time.perf_counter() - t0:.1f} s", flush=True)
+    except Exception as e:
+        print(f"launch count failed: {type(e).__name__}: {e}", flush=True)
+        return
+    per = f"{median_ms * 1e3 / c['launches']:.3g}" if median_ms else "-"
+    write_table(name, f"Launches of {what}, {label}",
+                ["program", "median ms", "launches", "host syncs", "us per launch", "loops", "dynamic loops"],
+                [[program, median_ms if median_ms else "-", c["launches"], c["syncs"], per,
+                  len(c["loops"]), sum(lp["trips"] is None for lp in c["loops"])]],
+                "Counted from the compiled program's optimised HLO by bench.plan_launches.launch_counts: loops "
+                "of unknown trip count (early-exit loops) at one trip each; us per launch = median time / "
+                "launches." + (" " + notes if notes else ""),
+                extra_sections="\n".join(loop_section("loops", c, 25)))
+
+
 def capture(module, names):
     """Wrap the module's jitted functions `names` so their first call's arguments are kept."""
     seen: dict = {}
