@@ -380,6 +380,14 @@ def _plan_batch(robot, worlds, starts, goal_poses, goal_qs, keys, cfg: PlanConfi
                 batched_world: bool, attempts=None, meshes=None):
     fn = lambda w, s, gp, gq, k: _plan_one(robot, w, s, gp, gq, k, cfg, joint_goal, attempts, meshes)  # noqa: E731
     with fk_layout_scope(layout_for_batch(cfg.fk_layout, starts.shape[0])):  # B is static: part of the jit key
+        if starts.shape[0] == 1:
+            # one problem (`plan`): no vmap. Under vmap, a while loop whose predicate depends on the
+            # problem selects every carried buffer after each trip, and a cond on the problem's data
+            # runs both branches (the planner's heuristic and sampling rounds, its shortcut and
+            # give-up paths); unbatched, only the branch taken runs
+            w = jax.tree_util.tree_map(lambda a: a[0], worlds) if batched_world else worlds
+            out = fn(w, starts[0], goal_poses[0], goal_qs[0], keys[0])
+            return jax.tree_util.tree_map(lambda a: a[None], out)
         return jax.vmap(fn, in_axes=(0 if batched_world else None, 0, 0, 0, 0))(worlds, starts, goal_poses, goal_qs,
                                                                                 keys)
 
