@@ -1,0 +1,185 @@
+"""Benchmark: where one query's device time goes, kernel by kernel, from a profiler trace.
+
+`bench.plan_launches` counts launches from the compiled HLO; this measures them. It runs the
+program a few times after warm-up under `jax.profiler.trace` (Perfetto JSON), and from the trace's
+device events reports, per call: the wall time, the kernels run, the time the device was busy, and
+the busy share of the wall time (a low share: launch- or sync-bound; a high one: the kernels
+themselves). Then the ops by total device time, each with the jaxmotion source lines that made it
+(from the program's optimised HLO, as `bench.plan_launches`).
+
+    python -m bench.kernel_profile --what graph --calls 5     # plan_path, joint goals
+    python -m bench.kernel_profile --what plan --calls 5      # jm.plan, pose goals, mesh check
+
+Writes bench/results/kernel_profile_<what>.md (or --name).
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import glob
+import gzip
+import json
+import re
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+_NAMED = re.compile(r"^\s*(?:ROOT\s+)?%([\w.\-]+) = (.*?) ([a-z][a-z0-9\-]*)\((.*)$")
+
+
+def hlo_sources(text: str) -> dict:
+    """{instruction name: (opcode, 'file:line fn < ...')} of an optimised HLO module's text."""
+    from bench.plan_launches import _where, parse_hlo
+
+    _, _, frames = parse_hlo(text)
+    out = {}
+    for line in text.splitlines():
+        m = _NAMED.match(line)
+        if m:
+            out[m.group(1)] = (m.group(3), _where(m.group(4), frames, 2))
+    return out
+
+
+def device_events(trace: dict) -> list[dict]:
+    """Complete ('X') events on the trace's GPU device lanes (process names with '/device:GPU')."""
+    events = trace["traceEvents"] if isinstance(trace, dict) else trace
+    gpu_pids = {e["pid"] for e in events if e.get("ph") == "M" and e.get("name") == "process_name"
+                and "/device:GPU" in str(e.get("args", {}).get("name", ""))}
+    return [e for e in events if e.get("ph") == "X" and e.get("pid") in gpu_pids and "dur" in e]
+
+
+def op_name(e: dict) -> str:
+    a = e.get("args", {})
+    return str(a.get("hlo_op") or a.get("long_name") or e.get("name", "?"))
+
+
+def summarise(events: list[dict], calls: list[tuple[float, float]], t0_us: float, sources: dict, module: str,
+              top: int):
+    """Per-call rows and the top ops. calls: (start, end) host perf_counter seconds of each call;
+    t0_us: the trace's timestamp (us) of perf_counter 0, from the first event's alignment."""
+    kern = [e for e in events if module in str(e.get("args", {}).get("hlo_module", module))]
+    rows = []
+    for k, (a, b) in enumerate(calls):
+        lo, hi = t0_us + a * 1e6, t0_us + b * 1e6
+        ev = [e for e in kern if lo <= e["ts"] <= hi]
+        busy = _union([(e["ts"], e["ts"] + e["dur"]) for e in ev])
+        span = (max(e["ts"] + e["dur"] for e in ev) - min(e["ts"] for e in ev)) if ev else 0.0
+        rows.append([k, round((b - a) * 1e3, 3), len(ev), round(span / 1e3, 3), round(busy / 1e3, 3),
+                     f"{100 * busy / max((b - a) * 1e6, 1e-9):.0f}%"])
+    by = collections.defaultdict(lambda: [0.0, 0])
+    for e in kern:
+        by[op_name(e)][0] += e["dur"]
+        by[op_name(e)][1] += 1
+    n = max(len(calls), 1)
+    total = sum(v[0] for v in by.values()) or 1.0
+    ops = []
+    for name, (dur, cnt) in sorted(by.items(), key=lambda kv: -kv[1][0])[:top]:
+        opc, where = sources.get(name, ("?", "?"))
+        ops.append([name, opc, where, round(dur / n, 1), round(cnt / n, 1), f"{100 * dur / total:.1f}%"])
+    return rows, ops
+
+
+def _union(iv: list[tuple[float, float]]) -> float:
+    total, end = 0.0, -1e300
+    for a, b in sorted(iv):
+        if b <= end:
+            continue
+        total += b - max(a, end)
+        end = b
+    return total
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--what", choices=["graph", "plan"], default="graph")
+    ap.add_argument("--calls", type=int, default=5, help="traced calls (problems: the first of each scene in turn)")
+    ap.add_argument("--top", type=int, default=30)
+    ap.add_argument("--name", default=None)
+    args = ap.parse_args(argv)
+
+    import jax
+    import jax.numpy as jnp
+
+    import jaxmotion as jm
+    from bench._common import write_table
+    from bench.motion_gen import capacity_for, load_dataset, scenes_interleaved
+
+    robot = jm.load_robot("franka_panda")
+    problems, allp = load_dataset("mbm", None, cage_fix=True)
+    cap = capacity_for(allp)
+    order = scenes_interleaved(problems)[:args.calls + 2]
+    worlds = [jm.World.from_obstacles(p["obstacles"], cap) for p in order]
+    starts = [jnp.asarray(p["start"], jnp.float32) for p in order]
+    if args.what == "graph":
+        from bench.graph import RESOLUTION
+        from jaxmotion.planning import graph as gmod
+        from jaxmotion.planning.graph_core import GraphPlannerConfig
+
+        cfg = GraphPlannerConfig(resolution=RESOLUTION)
+        goals = [jnp.asarray(p["goal"], jnp.float32) for p in order]
+        fn = gmod._plan_path
+        call_args = lambda i: (robot, worlds[i], starts[i], goals[i], cfg, jax.random.PRNGKey(i), None,  # noqa: E731
+                               jnp.float32(0.0), True)
+        run = lambda i: fn(*call_args(i))  # noqa: E731
+        lower = lambda: fn.lower(*call_args(0))  # noqa: E731
+        label = f"plan_path, joint goals, {cfg.rounds} rounds max"
+    else:
+        from jaxmotion.planning import motion_gen as mg
+        from bench.plan_launches import capture
+
+        fk = jax.jit(lambda q: jm.forward_kinematics(robot, q).tool_poses[..., 0, :])
+        goals = [fk(jnp.asarray(p["goal"], jnp.float32)) for p in order]
+        meshes = jm.load_collision_meshes(robot)
+        cfg = jm.PlanConfig()
+        seen, originals = capture(mg, ["_plan_batch_jit"])
+        run = lambda i: jm.plan(robot, worlds[i], starts[i], goals[i], cfg, jax.random.PRNGKey(i), meshes)  # noqa: E731
+        lower = lambda: originals["_plan_batch_jit"].lower(*seen["_plan_batch_jit"][0], **seen["_plan_batch_jit"][1])  # noqa: E731
+        label = "jm.plan, pose goals, default PlanConfig, mesh check on"
+    for i in range(2):  # compile, then warm on other data
+        jax.block_until_ready(run(i))
+    text = lower().compile().as_text()
+    module = re.search(r"HloModule ([\w.\-]+)", text).group(1)
+    sources = hlo_sources(text)
+
+    d = tempfile.mkdtemp()
+    calls = []
+    with jax.profiler.trace(d, create_perfetto_trace=True):
+        mark = time.perf_counter()
+        with jax.profiler.TraceAnnotation("kernel_profile_mark"):
+            pass
+        for i in range(2, 2 + args.calls):
+            a = time.perf_counter()
+            jax.block_until_ready(run(i))
+            calls.append((a - mark, time.perf_counter() - mark))
+    path = glob.glob(d + "/**/perfetto_trace.json.gz", recursive=True)[0]
+    trace = json.load(gzip.open(path))
+    events = trace["traceEvents"] if isinstance(trace, dict) else trace
+    marks = [e for e in events if e.get("name") == "kernel_profile_mark" and e.get("ph") == "X"]
+    t0_us = marks[0]["ts"] if marks else min(e["ts"] for e in events if "ts" in e)
+    dev = device_events(trace)
+    print(f"{len(events)} trace events, {len(dev)} on GPU lanes, module {module}", flush=True)
+    for e in dev[:12]:
+        print("sample device event:", json.dumps(e)[:300], flush=True)
+    rows, ops = summarise(dev, calls, t0_us, sources, module.split(".")[0], args.top)
+    if not dev:  # a CPU run: the host lanes carry the thunks
+        host = [e for e in events if e.get("ph") == "X" and "hlo_op" in e.get("args", {})]
+        rows, ops = summarise(host, calls, t0_us, sources, module.split(".")[0], args.top)
+    ops_lines = (["### ops by device time (per call)", "",
+                  "| op | opcode | source (innermost jaxmotion frames) | us per call | runs per call | share |",
+                  "|---|---|---|---|---|---|"] + ["| " + " | ".join(str(c) for c in r) + " |" for r in ops] + [""])
+    write_table(args.name or f"kernel_profile_{args.what}", f"Device time by kernel: {label}",
+                ["call", "wall ms", "kernels", "kernel span ms", "device busy ms", "busy / wall"], rows,
+                f"{label}; problems: the first of each MotionBenchMaker scene in turn, after two warm-up calls. "
+                "From a `jax.profiler.trace` (Perfetto JSON) of the calls: wall = host time of the call (blocked); "
+                "kernels, span and busy = the device events of the program's module within it (busy: their union). "
+                "Ops: device time summed over the calls / calls, source lines from the optimised HLO.",
+                extra_sections="\n".join(ops_lines))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
