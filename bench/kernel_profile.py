@@ -53,8 +53,25 @@ def device_events(trace: dict) -> list[dict]:
 
 
 def op_name(e: dict) -> str:
+    """The HLO instruction of a device event; inside a command buffer (a CUDA graph: XLA:GPU groups
+    a computation's fusions into one) the event's hlo_op is the buffer's, and the kernel's own name
+    (its fusion's name, '.' spelled '_') says which instruction ran."""
     a = e.get("args", {})
-    return str(a.get("hlo_op") or a.get("long_name") or e.get("name", "?"))
+    op = str(a.get("hlo_op") or a.get("long_name") or e.get("name", "?"))
+    if op.startswith("command_buffer"):
+        return "cb:" + str(e.get("name", "?"))
+    return op
+
+
+def _source(name: str, sources: dict):
+    """(opcode, source) of an op_name, trying the kernel-name spelling of instruction names."""
+    key = name[3:] if name.startswith("cb:") else name
+    if key in sources:
+        return sources[key]
+    m = re.match(r"^(.*?)_(\d+)$", key)
+    if m and f"{m.group(1)}.{m.group(2)}" in sources:
+        return sources[f"{m.group(1)}.{m.group(2)}"]
+    return ("?", "?")
 
 
 def summarise(events: list[dict], calls: list[tuple[float, float]], t0_us: float, sources: dict, module: str,
@@ -78,7 +95,7 @@ def summarise(events: list[dict], calls: list[tuple[float, float]], t0_us: float
     total = sum(v[0] for v in by.values()) or 1.0
     ops = []
     for name, (dur, cnt) in sorted(by.items(), key=lambda kv: -kv[1][0])[:top]:
-        opc, where = sources.get(name, ("?", "?"))
+        opc, where = _source(name, sources)
         ops.append([name, opc, where, round(dur / n, 1), round(cnt / n, 1), f"{100 * dur / total:.1f}%"])
     return rows, ops
 
