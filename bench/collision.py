@@ -10,7 +10,8 @@
 
 Both implementations run in the same process on the same inputs; the table also gives their
 largest difference. A second self-collision kernel (dense register tile, opt-in in KernelConfig)
-is timed beside the default pair-loop kernel. `--quick` runs tiny sizes on the CPU to check that
+is timed beside the default pair-loop kernel, and so is the jnp reference's 'dense' layout (all
+S x S sphere combinations under the pair mask in one reduction, `JAXMOTION_SELF_COLLISION=dense`). `--quick` runs tiny sizes on the CPU to check that
 the script works (kernels in Pallas interpret mode; the swept kernel left out and 1 sweep step,
 for compile time; tests/test_kernels.py covers the kernel); only GPU results are kept.
 
@@ -30,6 +31,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench._common import LiveRows, time_fn, write_table  # noqa: E402
+from jaxmotion.costs import collision as C  # noqa: E402
 from jaxmotion.robot import forward_kinematics, load_robot  # noqa: E402
 from jaxmotion.world import World, WorldCapacity  # noqa: E402
 from jaxmotion_kernels import config as kcfg  # noqa: E402
@@ -156,13 +158,17 @@ def bench_a(robot, sizes, rows, split: bool = True):
     def self_cost(s, impl, config=None):
         return self_collision(s, pairs, buf, impl=impl, config=config)
 
+    def dense_cost(s):  # the reference's maths in its 'dense' layout (costs.collision.self_collision_layout)
+        return C.self_collision_cost(s, pairs, buf, layout="dense")
+
     parts = {
         "(a) self + world": (lambda s, impl: world_cost(s, impl) + self_cost(s, impl),
                              {"kernel": (lambda s: world_cost(s, "kernel") + self_cost(s, "kernel"),
                                          False)}),
         "(a) world": (world_cost, {"kernel": (lambda s: world_cost(s, "kernel"), False)}),
         "(a) self": (self_cost, {"kernel (pair loop)": (lambda s: self_cost(s, "kernel"), False),
-                                 "kernel (tile)": (lambda s: self_cost(s, "kernel", TILE), True)}),
+                                 "kernel (tile)": (lambda s: self_cost(s, "kernel", TILE), True),
+                                 "jnp dense layout": (lambda s: dense_cost(s), False)}),
     }
     if not split:
         parts = {k: parts[k] for k in ("(a) self + world",)}
@@ -194,7 +200,9 @@ def bench_bc(robot, seeds, T, rows, swept_kernel: bool = True, sweep_steps: int 
              {"kernel": (lambda s: swept(s, "kernel"), False)} if swept_kernel else {}, grads=True)
     _compare(rows, "(c) self", size, "us/call", 1e6, traj, lambda s: self_cost(s, "reference"),
              {"kernel (pair loop)": (lambda s: self_cost(s, "kernel"), False),
-              "kernel (tile)": (lambda s: self_cost(s, "kernel", TILE), True)}, grads=True)
+              "kernel (tile)": (lambda s: self_cost(s, "kernel", TILE), True),
+              "jnp dense layout": (lambda s: C.self_collision_cost(s, pairs, buf, layout="dense"), False)},
+             grads=True)
     frac = float(jnp.mean(swept(traj, "reference") > 0))
     print(f"(b) fraction of sphere-timesteps with swept cost > 0: {frac:.3f}")
 

@@ -1,6 +1,8 @@
 """Collision costs: sphere-world distance vs trimesh, the activation penalty, swept cost vs a loop
 reference of the seed's algorithm, self collision vs brute force, gradients, in_collision."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -18,7 +20,7 @@ ETA = 0.025
 dist = jax.jit(C.sphere_world_distance)
 cost_fn = jax.jit(C.world_collision_cost)
 swept_fn = jax.jit(C.swept_world_collision_cost, static_argnames=("sweep_steps", "speed_metric"))
-self_cost = jax.jit(C.self_collision_cost, static_argnums=1)
+self_cost = jax.jit(C.self_collision_cost, static_argnums=1, static_argnames="layout")
 in_collision = jax.jit(C.in_collision, static_argnames=("self_collision",))
 swept_vg = jax.jit(jax.value_and_grad(lambda tr, w, dt: jnp.sum(C.swept_world_collision_cost(w, tr, dt))))
 cost_vg = jax.jit(jax.value_and_grad(lambda s, w: jnp.sum(C.world_collision_cost(w, s))))
@@ -380,7 +382,9 @@ def _self_ref(spheres, pairs, buffer):
     return best
 
 
-def test_self_collision_matches_brute_force_and_grads_hit_the_worst_pair(x64):
+@pytest.mark.parametrize("layout", C.SELF_COLLISION_LAYOUTS)
+def test_self_collision_matches_brute_force_and_grads_hit_the_worst_pair(x64, layout):
+    self_cost = functools.partial(globals()["self_cost"], layout=layout)
     rng = np.random.default_rng(7)
     S = 12
     spheres = np.concatenate([rng.uniform(-0.3, 0.3, (16, S, 3)), rng.uniform(0.02, 0.1, (16, S, 1))], -1)
@@ -390,7 +394,7 @@ def test_self_collision_matches_brute_force_and_grads_hit_the_worst_pair(x64):
     got = self_cost(jnp.asarray(spheres), pairs_s, jnp.asarray(buffer))
     np.testing.assert_allclose(got, _self_ref(spheres, pairs, buffer), atol=1e-12)
     assert np.sum(np.asarray(got) > 0) >= 8
-    g = jax.jit(jax.vmap(jax.grad(lambda s: C.self_collision_cost(s, pairs, buffer))))(jnp.asarray(spheres))
+    g = jax.jit(jax.vmap(jax.grad(lambda s: C.self_collision_cost(s, pairs, buffer, layout))))(jnp.asarray(spheres))
     for b in range(16):
         if float(got[b]) == 0:
             assert np.all(g[b] == 0)
@@ -409,18 +413,20 @@ def test_self_collision_matches_brute_force_and_grads_hit_the_worst_pair(x64):
     disabled[:, :, 3] = -1.0
     assert float(jnp.max(self_cost(jnp.asarray(far), pairs_s, buffer))) == 0.0
     assert float(jnp.max(self_cost(jnp.asarray(disabled), pairs_s, buffer))) == 0.0
-    assert C.self_collision_cost(jnp.asarray(spheres), np.zeros((0, 2), int)).shape == (16,)
+    assert C.self_collision_cost(jnp.asarray(spheres), np.zeros((0, 2), int), layout=layout).shape == (16,)
     same = jnp.asarray(np.tile([[0.1, 0.2, 0.3, 0.05]], (S, 1)))
-    v, g_same = jax.jit(jax.value_and_grad(lambda s: C.self_collision_cost(s, pairs)))(same)
+    v, g_same = jax.jit(jax.value_and_grad(lambda s: C.self_collision_cost(s, pairs, layout=layout)))(same)
     assert float(v) == pytest.approx(0.1) and np.all(np.isfinite(g_same))
     with pytest.raises(ValueError, match="outside"):
         C.self_collision_cost(jnp.asarray(spheres), np.array([[0, S]]))
 
 
-def test_self_collision_custom_jvp_matches_autodiff(x64):
+@pytest.mark.parametrize("layout", C.SELF_COLLISION_LAYOUTS)
+def test_self_collision_custom_jvp_matches_autodiff(x64, layout):
     """The factored derivative (one-hot weights on the maximising pair) against autodiff of the plain
     formula: reverse mode w.r.t. spheres and buffer under jit and vmap, forward mode, and central
-    differences; 200 random configurations, about half of them in self-collision."""
+    differences; 200 random configurations, about half of them in self-collision. In both layouts
+    (autodiff of the pair layout's formula is the reference for both)."""
     rng = np.random.default_rng(11)
     S, B = 10, 200
     spheres = np.concatenate([rng.uniform(-0.25, 0.25, (B, S, 3)), rng.uniform(0.02, 0.08, (B, S, 1))], -1)
@@ -433,7 +439,8 @@ def test_self_collision_custom_jvp_matches_autodiff(x64):
         f = lambda s, b: fn(s, pairs, b)  # noqa: E731
         return jax.jit(jax.vmap(jax.value_and_grad(f, argnums=(0, 1)), in_axes=(0, None)))(sph, buffer)
 
-    (v, (gs, gb)), (v0, (gs0, gb0)) = grads(C.self_collision_cost), grads(C.self_collision_cost_autodiff)
+    cost = functools.partial(C.self_collision_cost, layout=layout)
+    (v, (gs, gb)), (v0, (gs0, gb0)) = grads(cost), grads(C.self_collision_cost_autodiff)
     hit = np.asarray(v0) > 0
     assert 0.3 < hit.mean() < 0.9, "inputs should mix hits and misses"
     np.testing.assert_allclose(v, v0, atol=1e-12)
@@ -442,11 +449,43 @@ def test_self_collision_custom_jvp_matches_autodiff(x64):
     assert np.all(np.asarray(gs)[:7, 4] == 0)
     tangent = jnp.asarray(rng.normal(size=(B, S, 4)))
     jv = lambda fn: jax.jvp(lambda s: fn(s, pairs, buffer), (sph,), (tangent,))[1]  # noqa: E731
-    np.testing.assert_allclose(jv(C.self_collision_cost), jv(C.self_collision_cost_autodiff), atol=1e-12)
+    np.testing.assert_allclose(jv(cost), jv(C.self_collision_cost_autodiff), atol=1e-12)
     eps = 1e-6
-    f = lambda s: C.self_collision_cost(s, pairs, buffer)  # noqa: E731
+    f = lambda s: cost(s, pairs, buffer)  # noqa: E731
     fd = (f(sph + eps * tangent) - f(sph - eps * tangent)) / (2 * eps)
     np.testing.assert_allclose(jnp.sum(gs * tangent, axis=(-2, -1)), fd, atol=1e-6)
+
+
+def test_self_collision_dense_layout_is_the_pair_layout(robot, monkeypatch):
+    """The 'dense' layout (all S x S combinations under the pair mask) returns the pair layout's
+    distances, costs and gradients bit for bit on the Franka's 694 pairs (300 random configurations,
+    some in self-collision, two spheres disabled), under jit and vmap, as the library's calls read it
+    from JAXMOTION_SELF_COLLISION; a table out of row-major order falls back to pairs; a bad value is
+    an error."""
+    from jaxmotion.robot.kinematics import forward_kinematics
+
+    q = jax.random.uniform(jax.random.PRNGKey(5), (300, robot.dof), minval=robot.lower, maxval=robot.upper)
+    sph = forward_kinematics(robot, q).spheres.at[:, 3, 3].set(-1.0).at[:, 40, 3].set(0.0)
+    pairs, buf = robot.self_collision_pairs, robot.self_collision_buffer
+    dist = lambda s: C.self_collision_distance(s, pairs, buf)  # noqa: E731
+    cost = jax.vmap(jax.value_and_grad(lambda s, b: C.self_collision_cost(s, pairs, b), argnums=(0, 1)),
+                    in_axes=(0, None))
+    out = {}
+    for layout in C.SELF_COLLISION_LAYOUTS:
+        monkeypatch.setenv("JAXMOTION_SELF_COLLISION", layout)
+        assert C.self_collision_layout() == layout
+        out[layout] = jax.jit(lambda s: (dist(s), cost(s, buf)))(sph)  # traced here: reads the layout
+    (d0, (c0, (gs0, gb0))), (d1, (c1, (gs1, gb1))) = out["pairs"], out["dense"]
+    assert 0.02 < float(jnp.mean(c0 > 0)) < 0.5
+    for a, b in ((d0, d1), (c0, c1), (gs0, gs1), (gb0, gb1)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    p = np.asarray(pairs.array)
+    assert C._dense_mask(p, 61, "dense") is not None
+    assert C._dense_mask(p[::-1], 61, "dense") is None and C._dense_mask(p, 61, "pairs") is None
+    np.testing.assert_array_equal(C.self_collision_distance(sph[:5], p[::-1], buf, layout="dense"), d0[:5])
+    monkeypatch.setenv("JAXMOTION_SELF_COLLISION", "tiles")
+    with pytest.raises(ValueError, match="JAXMOTION_SELF_COLLISION"):
+        C.self_collision_distance(sph[:2], pairs, buf)
 
 
 # ---- in_collision ----

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import os
 
 import jax
 import jax.numpy as jnp
@@ -418,13 +419,61 @@ def _pairs_array(pairs, n_spheres: int) -> np.ndarray:
     return p
 
 
-def self_collision_distance(spheres, pairs, buffer=None) -> jax.Array:
+SELF_COLLISION_LAYOUTS = ("pairs", "dense")
+
+
+def self_collision_layout() -> str:
+    """How the self-collision distance and cost are computed, read when a program is traced (set it
+    before the first call): `JAXMOTION_SELF_COLLISION` = 'pairs' (default) or 'dense'.
+
+    'pairs' gathers both spheres of every listed pair: (..., P) distances written out, then reduced.
+    'dense' evaluates all S x S sphere combinations under the pair table's static mask in one
+    reduction that XLA can fuse with its producers, so nothing of size P is written: ~S^2 / P times the
+    arithmetic (5.4x for the Franka) and no gathers. The same results (a row-major argmax picks the
+    table's first maximising pair, so the table must be in row-major order without repeats; another
+    table falls back to 'pairs'). Which is faster on a GPU is for `bench.collision` / `bench.motion_gen`
+    to say; 'pairs' stays the default until it has.
+    """
+    v = os.environ.get("JAXMOTION_SELF_COLLISION", "pairs")
+    if v not in SELF_COLLISION_LAYOUTS:
+        raise ValueError(f"JAXMOTION_SELF_COLLISION must be one of {SELF_COLLISION_LAYOUTS}, got {v!r}")
+    return v
+
+
+def _dense_mask(p: np.ndarray, n_spheres: int, layout: str | None = None):
+    """(S, S) bool mask of the pair table for the 'dense' layout, or None: the 'pairs' layout, or a
+    table not in row-major order without repeats (where the dense argmax could pick another pair)."""
+    if (layout or self_collision_layout()) != "dense" or p.shape[0] == 0:
+        return None
+    key = p[:, 0] * n_spheres + p[:, 1]
+    if np.any(np.diff(key) <= 0):
+        return None
+    m = np.zeros((n_spheres, n_spheres), bool)
+    m[p[:, 0], p[:, 1]] = True
+    return m
+
+
+def _dense_pairwise(spheres, rb, mask: np.ndarray, penetration: bool = False):
+    """spheres (..., S, 4), rb (..., S) radii + buffer -> (..., S, S) signed distances of the masked
+    pairs, FAR_DISTANCE elsewhere and for disabled spheres (penetration: their negatives, -FAR_DISTANCE
+    elsewhere), in the pair layout's operation order, so the values are the same bits."""
+    c, r = spheres[..., :3], spheres[..., 3]
+    dist = _sdf.safe_norm(c[..., :, None, :] - c[..., None, :, :])
+    ri, rj = rb[..., :, None], rb[..., None, :]
+    on = jnp.asarray(mask) & (r[..., :, None] > 0) & (r[..., None, :] > 0)
+    if penetration:
+        return jnp.where(on, ri + rj - dist, -FAR_DISTANCE)
+    return jnp.where(on, dist - ri - rj, FAR_DISTANCE)
+
+
+def self_collision_distance(spheres, pairs, buffer=None, layout: str | None = None) -> jax.Array:
     """Smallest signed surface distance over the sphere pairs (negative = deepest penetration).
 
     Args:
         spheres: (..., S, 4) in the base frame.
         pairs: (P, 2) int sphere index pairs (static: numpy, list or StaticArray).
         buffer: (S,) per-sphere inflation added to the radii (the robot's per-link buffers).
+        layout: 'pairs' or 'dense' (None: `self_collision_layout()`).
     Returns:
         (...) min over pairs of |c_i - c_j| - (r_i + b_i) - (r_j + b_j); FAR_DISTANCE with no
         (enabled) pairs.
@@ -437,6 +486,9 @@ def self_collision_distance(spheres, pairs, buffer=None) -> jax.Array:
         return jnp.full(batch, FAR_DISTANCE, spheres.dtype)
     r = spheres[..., 3]
     rb = r if buffer is None else r + jnp.asarray(buffer, spheres.dtype)
+    mask = _dense_mask(p, S, layout)
+    if mask is not None:
+        return jnp.min(_dense_pairwise(spheres, rb, mask), axis=(-2, -1))
     i, j = p[:, 0], p[:, 1]
     dist = _sdf.safe_norm(spheres[..., i, :3] - spheres[..., j, :3])
     d = dist - rb[..., i] - rb[..., j]
@@ -506,15 +558,65 @@ def _self_cost_jvp(table, primals, tangents):
     return jnp.maximum(best, 0.0), jnp.sum(w * t_spheres, axis=(-2, -1)) + jnp.sum(w[..., 3] * t_buffer, axis=-1)
 
 
-def self_collision_cost(spheres, pairs, buffer=None) -> jax.Array:
+@dataclasses.dataclass(frozen=True)
+class PairMask:
+    """The 'dense' layout's static (S, S) bool pair mask, hashable (a custom derivative's
+    non-differentiable argument)."""
+
+    mask: StaticArray
+
+    @property
+    def array(self) -> np.ndarray:
+        return self.mask.array
+
+
+def _dense_best(spheres, rb, mask: PairMask):
+    """spheres (B, S, 4), rb (B, S) -> the first maximising masked pair (2, B) int32 and its
+    penetration (B,) (-FAR_DISTANCE with no enabled pair), recomputed from the pair's two spheres
+    so that only the argmax reduction reads all S x S combinations."""
+    B, S = spheres.shape[0], spheres.shape[1]
+    pen = _dense_pairwise(spheres, rb, mask.array, penetration=True).reshape(B, S * S)
+    k = jnp.argmax(pen, axis=-1).astype(jnp.int32)
+    i, j = k // S, k % S
+    si = jnp.take_along_axis(spheres, i[:, None, None], axis=1)[:, 0]
+    sj = jnp.take_along_axis(spheres, j[:, None, None], axis=1)[:, 0]
+    rbi = jnp.take_along_axis(rb, i[:, None], axis=1)[:, 0]
+    rbj = jnp.take_along_axis(rb, j[:, None], axis=1)[:, 0]
+    diff = si[:, :3] - sj[:, :3]
+    dist = _sdf.safe_norm(diff)
+    on = jnp.asarray(mask.array)[i, j] & (si[:, 3] > 0) & (sj[:, 3] > 0)
+    best = jnp.where(on, rbi + rbj - dist, -FAR_DISTANCE)
+    return jnp.stack([i, j]), best, diff, dist
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(2,))
+def _self_cost_dense(spheres, buffer, mask: PairMask):
+    """spheres (B, S, 4), buffer (S,) -> (B,) cost, the 'dense' layout of `_self_cost_flat`."""
+    rb = spheres[..., 3] + buffer
+    return jnp.maximum(jnp.max(_dense_pairwise(spheres, rb, mask.array, penetration=True), axis=(-2, -1)), 0.0)
+
+
+@_self_cost_dense.defjvp
+def _self_cost_dense_jvp(mask, primals, tangents):
+    spheres, buffer = primals
+    t_spheres, t_buffer = tangents
+    idx, best, d, dist = _dense_best(spheres, spheres[..., 3] + buffer, mask)
+    pair = jnp.where((best > 0)[None, :], idx, -1)
+    u = d / jnp.maximum(dist, 1e-12)[:, None]  # coincident: u = 0
+    w, _ = pair_gradient(pair, jax.lax.stop_gradient(u), jnp.ones_like(best), spheres.shape[1])
+    w = jax.lax.stop_gradient(w)
+    return jnp.maximum(best, 0.0), jnp.sum(w * t_spheres, axis=(-2, -1)) + jnp.sum(w[..., 3] * t_buffer, axis=-1)
+
+
+def self_collision_cost(spheres, pairs, buffer=None, layout: str | None = None) -> jax.Array:
     """cuRobo's self-collision cost: the largest penetration over the sphere pairs, >= 0.
 
     `max(0, max_{(i,j)} (r_i + b_i + r_j + b_j - |c_i - c_j|))` (NVlabs/curobo
     `self_collision_kernel.cu`, `self_collision_distance_kernel`); the gradient flows to the two
     spheres of the maximising pair, along the line between their centres (a custom JVP with that
     factored Jacobian: autodiff's scatter-add over all P gathered pairs made value+grad ~10x the
-    value on a GPU, bench/results/collision.md). Ties pick the first maximising pair. Shapes as in
-    `self_collision_distance`; returns (...).
+    value on a GPU, bench/results/collision.md). Ties pick the first maximising pair. Shapes and
+    `layout` as in `self_collision_distance`; returns (...).
     """
     spheres = _check_spheres(spheres)
     S = spheres.shape[-2]
@@ -524,6 +626,9 @@ def self_collision_cost(spheres, pairs, buffer=None) -> jax.Array:
         return jnp.zeros(batch, spheres.dtype)
     buf = jnp.zeros((S,), spheres.dtype) if buffer is None else jnp.asarray(buffer, spheres.dtype)
     flat = spheres.reshape((-1, S, 4))
+    mask = _dense_mask(p, S, layout)
+    if mask is not None:
+        return _self_cost_dense(flat, buf, PairMask(StaticArray(mask))).reshape(batch)
     return _self_cost_flat(flat, buf, PairTable(StaticArray(p.astype(np.int32)), S)).reshape(batch)
 
 
