@@ -90,7 +90,7 @@ def main(argv=None) -> int:
         ok = np.array(ok)
         n_valid = int(valid.sum())
         rows.append([name, spec.partition("=")[2] or "(default as is)", f"{int((ok & valid).sum())}/{n_valid}",
-                     f"{np.median(times) * 1e3:.0f}", f"{np.mean(lengths):.3f}" if lengths else "-",
+                     f"{np.median(times) * 1e3:.4g}", f"{np.mean(lengths):.3f}" if lengths else "-",
                      f"{cfg.node_capacity(1)}", f"{compile_s:.0f}"])
         print(rows[-1], flush=True)
     on_cpu = jax.default_backend() == "cpu"
