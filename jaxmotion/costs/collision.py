@@ -457,8 +457,11 @@ def _dense_pairwise(spheres, rb, mask: np.ndarray, penetration: bool = False):
     """spheres (..., S, 4), rb (..., S) radii + buffer -> (..., S, S) signed distances of the masked
     pairs, FAR_DISTANCE elsewhere and for disabled spheres (penetration: their negatives, -FAR_DISTANCE
     elsewhere), in the pair layout's operation order, so the values are the same bits."""
-    c, r = spheres[..., :3], spheres[..., 3]
-    dist = _sdf.safe_norm(c[..., :, None, :] - c[..., None, :, :])
+    r = spheres[..., 3]
+    # the squared norm written out, not as a sum over xyz: a reduction there would be written out as
+    # (..., S, S) before the min / argmax over pairs (XLA does not fuse a reduce into a reduce)
+    dx, dy, dz = (spheres[..., :, None, k] - spheres[..., None, :, k] for k in range(3))
+    dist = _sdf._safe_sqrt(dx * dx + dy * dy + dz * dz)
     ri, rj = rb[..., :, None], rb[..., None, :]
     on = jnp.asarray(mask) & (r[..., :, None] > 0) & (r[..., None, :] > 0)
     if penetration:
@@ -488,7 +491,8 @@ def self_collision_distance(spheres, pairs, buffer=None, layout: str | None = No
     rb = r if buffer is None else r + jnp.asarray(buffer, spheres.dtype)
     mask = _dense_mask(p, S, layout)
     if mask is not None:
-        return jnp.min(_dense_pairwise(spheres, rb, mask), axis=(-2, -1))
+        d = _dense_pairwise(spheres, rb, mask)
+        return jnp.min(d.reshape(d.shape[:-2] + (S * S,)), axis=-1)  # one axis: fused into the producer
     i, j = p[:, 0], p[:, 1]
     dist = _sdf.safe_norm(spheres[..., i, :3] - spheres[..., j, :3])
     d = dist - rb[..., i] - rb[..., j]
@@ -593,7 +597,9 @@ def _dense_best(spheres, rb, mask: PairMask):
 def _self_cost_dense(spheres, buffer, mask: PairMask):
     """spheres (B, S, 4), buffer (S,) -> (B,) cost, the 'dense' layout of `_self_cost_flat`."""
     rb = spheres[..., 3] + buffer
-    return jnp.maximum(jnp.max(_dense_pairwise(spheres, rb, mask.array, penetration=True), axis=(-2, -1)), 0.0)
+    B, S = spheres.shape[0], spheres.shape[1]
+    pen = _dense_pairwise(spheres, rb, mask.array, penetration=True).reshape(B, S * S)
+    return jnp.maximum(jnp.max(pen, axis=-1), 0.0)
 
 
 @_self_cost_dense.defjvp
