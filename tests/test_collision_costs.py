@@ -458,10 +458,11 @@ def test_self_collision_custom_jvp_matches_autodiff(x64, layout):
 
 def test_self_collision_dense_layout_is_the_pair_layout(robot, monkeypatch):
     """The 'dense' layout (all S x S combinations under the pair mask) returns the pair layout's
-    distances, costs and gradients bit for bit on the Franka's 694 pairs (300 random configurations,
-    some in self-collision, two spheres disabled), under jit and vmap, as the library's calls read it
-    from JAXMOTION_SELF_COLLISION; a table out of row-major order falls back to pairs; a bad value is
-    an error."""
+    distances, costs and gradients up to float32 rounding (XLA may contract the written-out squared
+    distance into FMAs) on the Franka's 694 pairs (300 random configurations, some in self-collision,
+    two spheres disabled), with the same maximising pairs, under jit and vmap, as the library's calls
+    read it from JAXMOTION_SELF_COLLISION; a table out of row-major order falls back to pairs; a bad
+    value is an error."""
     from jaxmotion.robot.kinematics import forward_kinematics
 
     q = jax.random.uniform(jax.random.PRNGKey(5), (300, robot.dof), minval=robot.lower, maxval=robot.upper)
@@ -478,11 +479,14 @@ def test_self_collision_dense_layout_is_the_pair_layout(robot, monkeypatch):
     (d0, (c0, (gs0, gb0))), (d1, (c1, (gs1, gb1))) = out["pairs"], out["dense"]
     assert 0.02 < float(jnp.mean(c0 > 0)) < 0.5
     for a, b in ((d0, d1), (c0, c1), (gs0, gs1), (gb0, gb1)):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-7)
+    # the gradient sits on the same two spheres (the same maximising pair)
+    np.testing.assert_array_equal(np.asarray(gs0[..., 3]) != 0, np.asarray(gs1[..., 3]) != 0)
     p = np.asarray(pairs.array)
     assert C._dense_mask(p, 61, "dense") is not None
     assert C._dense_mask(p[::-1], 61, "dense") is None and C._dense_mask(p, 61, "pairs") is None
-    np.testing.assert_array_equal(C.self_collision_distance(sph[:5], p[::-1], buf, layout="dense"), d0[:5])
+    np.testing.assert_allclose(C.self_collision_distance(sph[:5], p[::-1], buf, layout="dense"), d0[:5],
+                               rtol=1e-6, atol=1e-7)
     monkeypatch.setenv("JAXMOTION_SELF_COLLISION", "tiles")
     with pytest.raises(ValueError, match="JAXMOTION_SELF_COLLISION"):
         C.self_collision_distance(sph[:2], pairs, buf)

@@ -429,9 +429,9 @@ def self_collision_layout() -> str:
     'pairs' gathers both spheres of every listed pair: (..., P) distances written out, then reduced.
     'dense' evaluates all S x S sphere combinations under the pair table's static mask in one
     reduction that XLA can fuse with its producers, so nothing of size P is written: ~S^2 / P times the
-    arithmetic (5.4x for the Franka) and no gathers. The same results (a row-major argmax picks the
-    table's first maximising pair, so the table must be in row-major order without repeats; another
-    table falls back to 'pairs'). Which is faster on a GPU is for `bench.collision` / `bench.motion_gen`
+    arithmetic (5.4x for the Franka) and no gathers. The same results up to float rounding (a
+    row-major argmax picks the table's first maximising pair, so the table must be in row-major order
+    without repeats; another table falls back to 'pairs'). Which is faster on a GPU is for `bench.collision` / `bench.motion_gen`
     to say; 'pairs' stays the default until it has.
     """
     v = os.environ.get("JAXMOTION_SELF_COLLISION", "pairs")
@@ -456,7 +456,8 @@ def _dense_mask(p: np.ndarray, n_spheres: int, layout: str | None = None):
 def _dense_pairwise(spheres, rb, mask: np.ndarray, penetration: bool = False):
     """spheres (..., S, 4), rb (..., S) radii + buffer -> (..., S, S) signed distances of the masked
     pairs, FAR_DISTANCE elsewhere and for disabled spheres (penetration: their negatives, -FAR_DISTANCE
-    elsewhere), in the pair layout's operation order, so the values are the same bits."""
+    elsewhere), in the pair layout's operation order (the same values up to float rounding: XLA may
+    contract the written-out squared distance into FMAs, where the pair layout's is a reduction)."""
     r = spheres[..., 3]
     # the squared norm written out, not as a sum over xyz: a reduction there would be written out as
     # (..., S, S) before the min / argmax over pairs (XLA does not fuse a reduce into a reduce)
