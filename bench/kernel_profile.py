@@ -5,7 +5,8 @@ program a few times after warm-up under `jax.profiler.trace` (Perfetto JSON), an
 device events reports, per call: the wall time, the kernels run, the time the device was busy, and
 the busy share of the wall time (a low share: launch- or sync-bound; a high one: the kernels
 themselves). Then the ops by total device time, each with the jaxmotion source lines that made it
-(from the program's optimised HLO, as `bench.plan_launches`).
+(from the program's optimised HLO, as `bench.plan_launches`), and the device's idle time summed by
+the op that ran before each gap (a loop condition or predicate followed by a host round trip).
 
     python -m bench.kernel_profile --what graph --calls 5     # plan_path, joint goals
     python -m bench.kernel_profile --what plan --calls 5      # jm.plan, pose goals, mesh check
@@ -100,6 +101,33 @@ def summarise(events: list[dict], calls: list[tuple[float, float]], t0_us: float
     return rows, ops
 
 
+def idle_gaps(events: list[dict], calls, t0_us: float, sources: dict, module: str, top: int):
+    """Where the device waits: the gaps between consecutive kernels of each call (the device idle
+    from one kernel's end to the next's start), summed by the op that ran before the gap (a while
+    loop's condition or a conditional's predicate, then the host round trip, typically). Rows: op
+    before, its source, idle us per call, gaps per call, largest gap (us)."""
+    kern = [e for e in events if module in str(e.get("args", {}).get("hlo_module", module))]
+    by = collections.defaultdict(lambda: [0.0, 0, 0.0])
+    for a, b in calls:
+        lo, hi = t0_us + a * 1e6, t0_us + b * 1e6
+        ev = sorted((e for e in kern if lo <= e["ts"] <= hi), key=lambda e: e["ts"])
+        end, prev = None, None
+        for e in ev:
+            if end is not None and e["ts"] > end:
+                g = e["ts"] - end
+                rec = by[op_name(prev)]
+                rec[0] += g
+                rec[1] += 1
+                rec[2] = max(rec[2], g)
+            if end is None or e["ts"] + e["dur"] >= end:
+                end, prev = e["ts"] + e["dur"], e
+    n = max(len(calls), 1)
+    rows = []
+    for name, (g, cnt, mx) in sorted(by.items(), key=lambda kv: -kv[1][0])[:top]:
+        rows.append([name, _source(name, sources)[1], round(g / n, 1), round(cnt / n, 1), round(mx, 1)])
+    return rows
+
+
 def _union(iv: list[tuple[float, float]]) -> float:
     total, end = 0.0, -1e300
     for a, b in sorted(iv):
@@ -181,13 +209,15 @@ def main(argv=None) -> int:
     print(f"{len(events)} trace events, {len(dev)} on GPU lanes, module {module}", flush=True)
     for e in dev[:12]:
         print("sample device event:", json.dumps(e)[:300], flush=True)
-    rows, ops = summarise(dev, calls, t0_us, sources, module.split(".")[0], args.top)
-    if not dev:  # a CPU run: the host lanes carry the thunks
-        host = [e for e in events if e.get("ph") == "X" and "hlo_op" in e.get("args", {})]
-        rows, ops = summarise(host, calls, t0_us, sources, module.split(".")[0], args.top)
+    lanes = dev or [e for e in events if e.get("ph") == "X" and "hlo_op" in e.get("args", {})]  # CPU: host lanes
+    rows, ops = summarise(lanes, calls, t0_us, sources, module.split(".")[0], args.top)
+    gaps = idle_gaps(lanes, calls, t0_us, sources, module.split(".")[0], 20)
     ops_lines = (["### ops by device time (per call)", "",
                   "| op | opcode | source (innermost jaxmotion frames) | us per call | runs per call | share |",
-                  "|---|---|---|---|---|---|"] + ["| " + " | ".join(str(c) for c in r) + " |" for r in ops] + [""])
+                  "|---|---|---|---|---|---|"] + ["| " + " | ".join(str(c) for c in r) + " |" for r in ops] + [""]
+                 + ["### device idle, by the op before the gap (per call)", "",
+                    "| op before the gap | source | idle us per call | gaps per call | largest gap (us) |",
+                    "|---|---|---|---|---|"] + ["| " + " | ".join(str(c) for c in r) + " |" for r in gaps] + [""])
     write_table(args.name or f"kernel_profile_{args.what}", f"Device time by kernel: {label}",
                 ["call", "wall ms", "kernels", "kernel span ms", "device busy ms", "busy / wall"], rows,
                 f"{label}; problems: the first of each MotionBenchMaker scene in turn, after two warm-up calls. "
