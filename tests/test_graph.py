@@ -195,6 +195,11 @@ def test_bellman_ford_and_paths_match_scipy():
                 mat[s, t] = mat[t, s] = min(mat[s, t], ww)
         ref = scipy.sparse.csgraph.dijkstra(np.where(np.isinf(mat), 0, mat), indices=0)
         np.testing.assert_allclose(d, ref, rtol=1e-5)
+        if trial == 0:  # relaxations per loop trip (GraphPlannerConfig.bf_unroll): the same fixed point
+            for unroll in (1, 3):
+                du = jax.jit(lambda d, s, t, w, on: bellman_ford(d, s, t, w, on, 800 // unroll, unroll))(
+                    d0, src, dst, w, on)
+                np.testing.assert_array_equal(np.asarray(du), d)
         pred = _pred(jnp.asarray(d), src, dst, w, on)
         reach = np.flatnonzero(np.isfinite(ref))
         for target in reach[:10]:
@@ -355,6 +360,9 @@ def test_rounds_past_the_growth_keep_shapes_and_solved_queries(point_results):
     assert longer.node_capacity(3) > full.node_capacity(3) and longer.edge_capacity(3) > full.edge_capacity(3)
     assert GraphPlannerConfig(rounds=6).round_schedule() == dataclasses.replace(
         GraphPlannerConfig(rounds=6), growth_rounds=None).round_schedule()  # growth_rounds >= rounds: all grow
+    for bad in (dict(bf_unroll=0), dict(bf_max_iters=-1), dict(bf_unroll=2.0)):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            GraphPlannerConfig(**bad)
 
     q, args, res = point_results  # POINT_CFG: 6 rounds, all growing
     more = dataclasses.replace(POINT_CFG, rounds=9, growth_rounds=6)

@@ -96,7 +96,10 @@ class GraphPlannerConfig:
     post_budget: int = static_field(default=8192)  # cap: checked states per post-processing pass
     check_chunk: int = static_field(default=8192)  # states per validity call; a check loops over
     #   chunks only as far as its states go, so the caps above cost nothing when unused
-    bf_max_iters: int = static_field(default=32)  # Bellman-Ford loop bound (x8 relaxations)
+    bf_max_iters: int = static_field(default=32)  # Bellman-Ford loop bound (trips of bf_unroll relaxations)
+    # relaxations per Bellman-Ford loop trip: one convergence test (on a GPU a host sync, ~30 us) per
+    # trip against a scatter-min over all edges (~22 us on an H200) per relaxation past convergence
+    bf_unroll: int = static_field(default=8)
     keep_prefix: bool = static_field(default=True)  # blocked edges' valid prefixes become nodes
     connect_terminals: bool = static_field(default=True)  # also steer from the start's and the
     #   goals' components (nearest member) toward every sample: bidirectional growth, as RRTConnect
@@ -115,6 +118,12 @@ class GraphPlannerConfig:
     local_sigma: float = 0.5  # rad, std of those local samples around a random component node
     local_balance: float = 1.0
     min_prefix_length: float = 0.1  # rad, shorter valid prefixes add no node
+
+    def __post_init__(self):
+        for name in ("bf_max_iters", "bf_unroll"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise ValueError(f"GraphPlannerConfig.{name} must be a positive int, got {v!r}")
 
     def round_schedule(self) -> tuple[tuple[int, int], ...]:
         """(n_r, k_r) for every round, static."""
@@ -484,7 +493,7 @@ def step_state(valid_fn: ValidFn, state: GraphState, config: GraphPlannerConfig)
     goal_src = jnp.full((L.n_cap,), jnp.inf, st.dist.dtype).at[goal_nodes].set(
         jnp.where(new["goal_ok"], 0.0, jnp.inf))
     d2 = jnp.stack([st.dist, jnp.minimum(st.dist_goal, goal_src)], axis=1)
-    d2 = bellman_ford(d2, new["src"], new["dst"], new["weight"], new["edge_on"], cfg.bf_max_iters)
+    d2 = bellman_ford(d2, new["src"], new["dst"], new["weight"], new["edge_on"], cfg.bf_max_iters, cfg.bf_unroll)
     dist, dist_goal = d2[:, 0], d2[:, 1]
     reached = jnp.any(new["goal_ok"] & jnp.isfinite(dist[goal_nodes]))
     t = st.t + 1
