@@ -10,6 +10,7 @@ the op that ran before each gap (a loop condition or predicate followed by a hos
 
     python -m bench.kernel_profile --what graph --calls 5     # plan_path, joint goals
     python -m bench.kernel_profile --what plan --calls 5      # jm.plan, pose goals, mesh check
+    python -m bench.kernel_profile --what graph_batch --calls 1   # the 700 queries in one batched call
 
 Writes bench/results/kernel_profile_<what>.md (or --name).
 """
@@ -140,9 +141,11 @@ def _union(iv: list[tuple[float, float]]) -> float:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--what", choices=["graph", "plan"], default="graph")
+    ap.add_argument("--what", choices=["graph", "graph_batch", "plan"], default="graph")
     ap.add_argument("--calls", type=int, default=5, help="traced calls (problems: the first of each scene in turn)")
     ap.add_argument("--top", type=int, default=30)
+    ap.add_argument("--limit", type=int, default=None, help="graph_batch: problems per scene (default all 100)")
+    ap.add_argument("--lanes", type=int, default=128, help="graph_batch: plan_path_batch's lanes (0: plain vmap)")
     ap.add_argument("--name", default=None)
     args = ap.parse_args(argv)
 
@@ -159,7 +162,25 @@ def main(argv=None) -> int:
     order = scenes_interleaved(problems)[:args.calls + 2]
     worlds = [jm.World.from_obstacles(p["obstacles"], cap) for p in order]
     starts = [jnp.asarray(p["start"], jnp.float32) for p in order]
-    if args.what == "graph":
+    if args.what == "graph_batch":  # all problems in one plan_path_batch call, as bench.graph's batched row
+        from bench.graph import RESOLUTION, load_problems, world_capacity
+        from jaxmotion.planning import graph as gmod
+        from jaxmotion.planning.graph_core import GraphPlannerConfig
+        from jaxmotion.world import stack_worlds
+
+        gp = load_problems(args.limit)
+        gcap = world_capacity(gp)
+        bw = stack_worlds([jm.World.from_obstacles(p["obstacles"], gcap) for p in gp])
+        bs = jnp.asarray([p["start"] for p in gp], jnp.float32)
+        bg = jnp.asarray([p["goal"] for p in gp], jnp.float32)
+        cfg = GraphPlannerConfig(resolution=RESOLUTION)
+        lanes = args.lanes or None
+        call_args = lambda i: (robot, bw, bs, bg, cfg, jax.random.PRNGKey(i), None, jnp.float32(0.0), True,  # noqa: E731
+                               lanes, True)
+        run = lambda i: gmod._plan_path_batch(*call_args(i))  # noqa: E731
+        lower = lambda: gmod._plan_path_batch.lower(*call_args(0))  # noqa: E731
+        label = f"plan_path_batch, {len(gp)} joint-goal problems in one call, lanes={lanes}"
+    elif args.what == "graph":
         from bench.graph import RESOLUTION
         from jaxmotion.planning import graph as gmod
         from jaxmotion.planning.graph_core import GraphPlannerConfig
