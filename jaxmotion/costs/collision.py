@@ -427,12 +427,13 @@ def self_collision_layout() -> str:
     before the first call): `JAXMOTION_SELF_COLLISION` = 'pairs' (default) or 'dense'.
 
     'pairs' gathers both spheres of every listed pair: (..., P) distances written out, then reduced.
-    'dense' evaluates all S x S sphere combinations under the pair table's static mask in one
-    reduction that XLA can fuse with its producers, so nothing of size P is written: ~S^2 / P times the
-    arithmetic (5.4x for the Franka) and no gathers. The same results up to float rounding (a
-    row-major argmax picks the table's first maximising pair, so the table must be in row-major order
-    without repeats; another table falls back to 'pairs'). Which is faster on a GPU is for `bench.collision` / `bench.motion_gen`
-    to say; 'pairs' stays the default until it has.
+    'dense' evaluates all S x S sphere combinations under the pair table's static mask inside one
+    reduction (min, or the cost's argmax), written so that XLA can fuse the evaluation into it:
+    ~S^2 / P times the arithmetic (5.4x for the Franka), no gathers, and (where XLA fuses, as it did
+    for the cost on the CPU) nothing of size P or S^2 written. The same results up to float rounding
+    (a row-major argmax picks the table's first maximising pair, so the table must be in row-major
+    order without repeats; another table falls back to 'pairs'). Which is faster on a GPU is for
+    `bench.collision` and `bench.motion_gen` to say; 'pairs' stays the default until they have.
     """
     v = os.environ.get("JAXMOTION_SELF_COLLISION", "pairs")
     if v not in SELF_COLLISION_LAYOUTS:
@@ -493,7 +494,7 @@ def self_collision_distance(spheres, pairs, buffer=None, layout: str | None = No
     mask = _dense_mask(p, S, layout)
     if mask is not None:
         d = _dense_pairwise(spheres, rb, mask)
-        return jnp.min(d.reshape(d.shape[:-2] + (S * S,)), axis=-1)  # one axis: fused into the producer
+        return jnp.min(d.reshape(d.shape[:-2] + (S * S,)), axis=-1)  # over one flattened axis, as the cost
     i, j = p[:, 0], p[:, 1]
     dist = _sdf.safe_norm(spheres[..., i, :3] - spheres[..., j, :3])
     d = dist - rb[..., i] - rb[..., j]
@@ -576,9 +577,10 @@ class PairMask:
 
 
 def _dense_best(spheres, rb, mask: PairMask):
-    """spheres (B, S, 4), rb (B, S) -> the first maximising masked pair (2, B) int32 and its
-    penetration (B,) (-FAR_DISTANCE with no enabled pair), recomputed from the pair's two spheres
-    so that only the argmax reduction reads all S x S combinations."""
+    """spheres (B, S, 4), rb (B, S) -> the first maximising masked pair (2, B) int32, its
+    penetration (B,) (-FAR_DISTANCE with no enabled pair), c_i - c_j (B, 3) and |c_i - c_j| (B,),
+    recomputed from the pair's two spheres so that only the argmax reduction reads all S x S
+    combinations."""
     B, S = spheres.shape[0], spheres.shape[1]
     pen = _dense_pairwise(spheres, rb, mask.array, penetration=True).reshape(B, S * S)
     k = jnp.argmax(pen, axis=-1).astype(jnp.int32)
