@@ -384,14 +384,14 @@ def _self_ref(spheres, pairs, buffer):
 
 @pytest.mark.parametrize("layout", C.SELF_COLLISION_LAYOUTS)
 def test_self_collision_matches_brute_force_and_grads_hit_the_worst_pair(x64, layout):
-    self_cost = functools.partial(globals()["self_cost"], layout=layout)
+    cost = functools.partial(self_cost, layout=layout)
     rng = np.random.default_rng(7)
     S = 12
     spheres = np.concatenate([rng.uniform(-0.3, 0.3, (16, S, 3)), rng.uniform(0.02, 0.1, (16, S, 1))], -1)
     pairs = np.array([(i, j) for i in range(S) for j in range(i + 2, S)])  # skip neighbours, like ignored links
     buffer = rng.uniform(0, 0.02, S)
     pairs_s = StaticArray(pairs)
-    got = self_cost(jnp.asarray(spheres), pairs_s, jnp.asarray(buffer))
+    got = cost(jnp.asarray(spheres), pairs_s, jnp.asarray(buffer))
     np.testing.assert_allclose(got, _self_ref(spheres, pairs, buffer), atol=1e-12)
     assert np.sum(np.asarray(got) > 0) >= 8
     g = jax.jit(jax.vmap(jax.grad(lambda s: C.self_collision_cost(s, pairs, buffer, layout))))(jnp.asarray(spheres))
@@ -411,8 +411,8 @@ def test_self_collision_matches_brute_force_and_grads_hit_the_worst_pair(x64, la
     far[..., :3] *= 100
     disabled = spheres.copy()
     disabled[:, :, 3] = -1.0
-    assert float(jnp.max(self_cost(jnp.asarray(far), pairs_s, buffer))) == 0.0
-    assert float(jnp.max(self_cost(jnp.asarray(disabled), pairs_s, buffer))) == 0.0
+    assert float(jnp.max(cost(jnp.asarray(far), pairs_s, buffer))) == 0.0
+    assert float(jnp.max(cost(jnp.asarray(disabled), pairs_s, buffer))) == 0.0
     assert C.self_collision_cost(jnp.asarray(spheres), np.zeros((0, 2), int), layout=layout).shape == (16,)
     same = jnp.asarray(np.tile([[0.1, 0.2, 0.3, 0.05]], (S, 1)))
     v, g_same = jax.jit(jax.value_and_grad(lambda s: C.self_collision_cost(s, pairs, layout=layout)))(same)

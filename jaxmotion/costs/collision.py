@@ -556,10 +556,18 @@ def _self_cost_jvp(table, primals, tangents):
     k = jnp.argmax(pen, axis=-1)  # the first maximising pair, as the kernel's strict comparison
     best = jnp.take_along_axis(pen, k[:, None], axis=-1)[:, 0]
     idx = jnp.asarray(table.array, jnp.int32)[k]  # (B, 2)
-    pair = jnp.where((best > 0)[None, :], idx.T, -1)
     d = jnp.take_along_axis(diff, k[:, None, None], axis=1)[:, 0]
-    u = d / jnp.maximum(jnp.take_along_axis(dist, k[:, None], axis=-1), 1e-12)  # coincident: u = 0
-    w, _ = pair_gradient(pair, jax.lax.stop_gradient(u), jnp.ones_like(best), table.n_spheres)  # (B, S, 4)
+    return _max_pair_jvp(idx.T, best, d, jnp.take_along_axis(dist, k[:, None], axis=-1)[:, 0], t_spheres, t_buffer,
+                         table.n_spheres)
+
+
+def _max_pair_jvp(idx, best, d, dist, t_spheres, t_buffer, n_spheres: int):
+    """Both layouts' cost JVP from the maximising pair: idx (2, B) its spheres, best (B,) its
+    penetration, d (B, 3) c_i - c_j, dist (B,) |d|; tangents of spheres (B, S, 4) and buffer (S,)
+    -> (cost (B,), its tangent (B,))."""
+    pair = jnp.where((best > 0)[None, :], idx, -1)
+    u = d / jnp.maximum(dist, 1e-12)[:, None]  # coincident: u = 0
+    w, _ = pair_gradient(pair, jax.lax.stop_gradient(u), jnp.ones_like(best), n_spheres)  # (B, S, 4)
     w = jax.lax.stop_gradient(w)
     return jnp.maximum(best, 0.0), jnp.sum(w * t_spheres, axis=(-2, -1)) + jnp.sum(w[..., 3] * t_buffer, axis=-1)
 
@@ -576,14 +584,19 @@ class PairMask:
         return self.mask.array
 
 
+def _dense_penetrations(spheres, rb, mask: PairMask):
+    """spheres (B, S, 4), rb (B, S) -> (B, S * S) masked penetrations, row-major over (i, j)."""
+    B, S = spheres.shape[0], spheres.shape[1]
+    return _dense_pairwise(spheres, rb, mask.array, penetration=True).reshape(B, S * S)
+
+
 def _dense_best(spheres, rb, mask: PairMask):
     """spheres (B, S, 4), rb (B, S) -> the first maximising masked pair (2, B) int32, its
     penetration (B,) (-FAR_DISTANCE with no enabled pair), c_i - c_j (B, 3) and |c_i - c_j| (B,),
     recomputed from the pair's two spheres so that only the argmax reduction reads all S x S
     combinations."""
-    B, S = spheres.shape[0], spheres.shape[1]
-    pen = _dense_pairwise(spheres, rb, mask.array, penetration=True).reshape(B, S * S)
-    k = jnp.argmax(pen, axis=-1).astype(jnp.int32)
+    S = spheres.shape[1]
+    k = jnp.argmax(_dense_penetrations(spheres, rb, mask), axis=-1).astype(jnp.int32)
     i, j = k // S, k % S
     si = jnp.take_along_axis(spheres, i[:, None, None], axis=1)[:, 0]
     sj = jnp.take_along_axis(spheres, j[:, None, None], axis=1)[:, 0]
@@ -599,10 +612,7 @@ def _dense_best(spheres, rb, mask: PairMask):
 @functools.partial(jax.custom_jvp, nondiff_argnums=(2,))
 def _self_cost_dense(spheres, buffer, mask: PairMask):
     """spheres (B, S, 4), buffer (S,) -> (B,) cost, the 'dense' layout of `_self_cost_flat`."""
-    rb = spheres[..., 3] + buffer
-    B, S = spheres.shape[0], spheres.shape[1]
-    pen = _dense_pairwise(spheres, rb, mask.array, penetration=True).reshape(B, S * S)
-    return jnp.maximum(jnp.max(pen, axis=-1), 0.0)
+    return jnp.maximum(jnp.max(_dense_penetrations(spheres, spheres[..., 3] + buffer, mask), axis=-1), 0.0)
 
 
 @_self_cost_dense.defjvp
@@ -610,11 +620,7 @@ def _self_cost_dense_jvp(mask, primals, tangents):
     spheres, buffer = primals
     t_spheres, t_buffer = tangents
     idx, best, d, dist = _dense_best(spheres, spheres[..., 3] + buffer, mask)
-    pair = jnp.where((best > 0)[None, :], idx, -1)
-    u = d / jnp.maximum(dist, 1e-12)[:, None]  # coincident: u = 0
-    w, _ = pair_gradient(pair, jax.lax.stop_gradient(u), jnp.ones_like(best), spheres.shape[1])
-    w = jax.lax.stop_gradient(w)
-    return jnp.maximum(best, 0.0), jnp.sum(w * t_spheres, axis=(-2, -1)) + jnp.sum(w[..., 3] * t_buffer, axis=-1)
+    return _max_pair_jvp(idx, best, d, dist, t_spheres, t_buffer, spheres.shape[1])
 
 
 def self_collision_cost(spheres, pairs, buffer=None, layout: str | None = None) -> jax.Array:
