@@ -30,17 +30,14 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-_NAMED = re.compile(r"^\s*(?:ROOT\s+)?%([\w.\-]+) = (.*?) ([a-z][a-z0-9\-]*)\((.*)$")
-
-
 def hlo_sources(text: str) -> dict:
     """{instruction name: (opcode, 'file:line fn < ...')} of an optimised HLO module's text."""
-    from bench.plan_launches import _where, parse_hlo
+    from bench.plan_launches import _INSTR, _where, parse_hlo
 
     _, _, frames = parse_hlo(text)
     out = {}
     for line in text.splitlines():
-        m = _NAMED.match(line)
+        m = _INSTR.match(line)
         if m:
             out[m.group(1)] = (m.group(3), _where(m.group(4), frames, 2))
     return out
@@ -76,15 +73,25 @@ def _source(name: str, sources: dict):
     return ("?", "?")
 
 
+def _module_events(events: list[dict], module: str) -> list[dict]:
+    """The events of the program's module (events without a module name are kept)."""
+    return [e for e in events if module in str(e.get("args", {}).get("hlo_module", module))]
+
+
+def _per_call(kern: list[dict], calls, t0_us: float):
+    """(call index, (start, end) s, its events by start time) for each call's window."""
+    for k, (a, b) in enumerate(calls):
+        lo, hi = t0_us + a * 1e6, t0_us + b * 1e6
+        yield k, (a, b), sorted((e for e in kern if lo <= e["ts"] <= hi), key=lambda e: e["ts"])
+
+
 def summarise(events: list[dict], calls: list[tuple[float, float]], t0_us: float, sources: dict, module: str,
               top: int):
     """Per-call rows and the top ops. calls: (start, end) host perf_counter seconds of each call;
     t0_us: the trace's timestamp (us) of perf_counter 0, from the first event's alignment."""
-    kern = [e for e in events if module in str(e.get("args", {}).get("hlo_module", module))]
+    kern = _module_events(events, module)
     rows = []
-    for k, (a, b) in enumerate(calls):
-        lo, hi = t0_us + a * 1e6, t0_us + b * 1e6
-        ev = [e for e in kern if lo <= e["ts"] <= hi]
+    for k, (a, b), ev in _per_call(kern, calls, t0_us):
         busy = _union([(e["ts"], e["ts"] + e["dur"]) for e in ev])
         span = (max(e["ts"] + e["dur"] for e in ev) - min(e["ts"] for e in ev)) if ev else 0.0
         rows.append([k, round((b - a) * 1e3, 3), len(ev), round(span / 1e3, 3), round(busy / 1e3, 3),
@@ -107,11 +114,8 @@ def idle_gaps(events: list[dict], calls, t0_us: float, sources: dict, module: st
     from one kernel's end to the next's start), summed by the op that ran before the gap (a while
     loop's condition or a conditional's predicate, then the host round trip, typically). Rows: op
     before, its source, idle us per call, gaps per call, largest gap (us)."""
-    kern = [e for e in events if module in str(e.get("args", {}).get("hlo_module", module))]
     by = collections.defaultdict(lambda: [0.0, 0, 0.0])
-    for a, b in calls:
-        lo, hi = t0_us + a * 1e6, t0_us + b * 1e6
-        ev = sorted((e for e in kern if lo <= e["ts"] <= hi), key=lambda e: e["ts"])
+    for _, _, ev in _per_call(_module_events(events, module), calls, t0_us):
         end, prev = None, None
         for e in ev:
             if end is not None and e["ts"] > end:
@@ -157,11 +161,12 @@ def main(argv=None) -> int:
     from bench.motion_gen import capacity_for, load_dataset, scenes_interleaved
 
     robot = jm.load_robot("franka_panda")
-    problems, allp = load_dataset("mbm", None, cage_fix=True)
-    cap = capacity_for(allp)
-    order = scenes_interleaved(problems)[:args.calls + 2]
-    worlds = [jm.World.from_obstacles(p["obstacles"], cap) for p in order]
-    starts = [jnp.asarray(p["start"], jnp.float32) for p in order]
+    if args.what != "graph_batch":  # one problem per call: the first of each scene in turn
+        problems, allp = load_dataset("mbm", None, cage_fix=True)
+        cap = capacity_for(allp)
+        order = scenes_interleaved(problems)[:args.calls + 2]
+        worlds = [jm.World.from_obstacles(p["obstacles"], cap) for p in order]
+        starts = [jnp.asarray(p["start"], jnp.float32) for p in order]
     if args.what == "graph_batch":  # all problems in one plan_path_batch call, as bench.graph's batched row
         from bench.graph import RESOLUTION, load_problems, world_capacity
         from jaxmotion.planning import graph as gmod
