@@ -11,9 +11,10 @@
 Both implementations run in the same process on the same inputs; the table also gives their
 largest difference. A second self-collision kernel (dense register tile, opt-in in KernelConfig)
 is timed beside the default pair-loop kernel, and so is the jnp reference's 'dense' layout (all
-S x S sphere combinations under the pair mask in one reduction, `JAXMOTION_SELF_COLLISION=dense`). `--quick` runs tiny sizes on the CPU to check that
-the script works (kernels in Pallas interpret mode; the swept kernel left out and 1 sweep step,
-for compile time; tests/test_kernels.py covers the kernel); only GPU results are kept.
+S x S sphere combinations under the pair mask in one reduction, `JAXMOTION_SELF_COLLISION=dense`).
+`--quick` runs tiny sizes on the CPU to check that the script works (kernels in Pallas interpret
+mode; the swept kernel left out and 1 sweep step, for compile time; tests/test_kernels.py covers
+the kernel); only GPU results are kept.
 
 Usage: python bench/collision.py [--quick] [--sizes 1000,100000,1000000]
 """
@@ -21,6 +22,7 @@ Usage: python bench/collision.py [--quick] [--sizes 1000,100000,1000000]
 from __future__ import annotations
 
 import argparse
+import functools
 import sys
 from pathlib import Path
 
@@ -147,6 +149,11 @@ def _fmt(t, scale):
 TILE = kcfg.KernelConfig(self_tile_max_spheres=128)
 
 
+def dense_cost(pairs, buf, s):
+    """The jnp reference's self-collision cost in its 'dense' layout (`costs.collision.self_collision_layout`)."""
+    return C.self_collision_cost(s, pairs, buf, layout="dense")
+
+
 def bench_a(robot, sizes, rows, split: bool = True):
     world = random_cuboid_world(50, seed=0)
     pairs, buf = robot.self_collision_pairs, robot.self_collision_buffer
@@ -158,9 +165,6 @@ def bench_a(robot, sizes, rows, split: bool = True):
     def self_cost(s, impl, config=None):
         return self_collision(s, pairs, buf, impl=impl, config=config)
 
-    def dense_cost(s):  # the reference's maths in its 'dense' layout (costs.collision.self_collision_layout)
-        return C.self_collision_cost(s, pairs, buf, layout="dense")
-
     parts = {
         "(a) self + world": (lambda s, impl: world_cost(s, impl) + self_cost(s, impl),
                              {"kernel": (lambda s: world_cost(s, "kernel") + self_cost(s, "kernel"),
@@ -168,7 +172,7 @@ def bench_a(robot, sizes, rows, split: bool = True):
         "(a) world": (world_cost, {"kernel": (lambda s: world_cost(s, "kernel"), False)}),
         "(a) self": (self_cost, {"kernel (pair loop)": (lambda s: self_cost(s, "kernel"), False),
                                  "kernel (tile)": (lambda s: self_cost(s, "kernel", TILE), True),
-                                 "jnp dense layout": (lambda s: dense_cost(s), False)}),
+                                 "jnp dense layout": (functools.partial(dense_cost, pairs, buf), False)}),
     }
     if not split:
         parts = {k: parts[k] for k in ("(a) self + world",)}
@@ -201,7 +205,7 @@ def bench_bc(robot, seeds, T, rows, swept_kernel: bool = True, sweep_steps: int 
     _compare(rows, "(c) self", size, "us/call", 1e6, traj, lambda s: self_cost(s, "reference"),
              {"kernel (pair loop)": (lambda s: self_cost(s, "kernel"), False),
               "kernel (tile)": (lambda s: self_cost(s, "kernel", TILE), True),
-              "jnp dense layout": (lambda s: C.self_collision_cost(s, pairs, buf, layout="dense"), False)},
+              "jnp dense layout": (functools.partial(dense_cost, pairs, buf), False)},
              grads=True)
     frac = float(jnp.mean(swept(traj, "reference") > 0))
     print(f"(b) fraction of sphere-timesteps with swept cost > 0: {frac:.3f}")
