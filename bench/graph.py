@@ -151,6 +151,7 @@ def main(argv=None):
 
     from bench._common import block, time_fn, write_table
     from jaxmotion import status as jm_status
+    from jaxmotion.costs.collision import self_collision_layout
     from jaxmotion.planning.graph import plan_path, plan_path_batch
     from jaxmotion.planning.graph_core import GraphPlannerConfig
     from jaxmotion.robot import load_robot
@@ -309,7 +310,8 @@ def main(argv=None):
         notes = (f"Franka Panda, 61 spheres + self-collision, {n} MotionBenchMaker problems "
                  f"({int(valid.sum())} valid under this model), joint goals, resolution {RESOLUTION} rad "
                  f"(L2) for steering and OMPL's motion validator. Cage scene: Cube1 shrunk 4 cm per edge "
-                 f"{'(off)' if args.no_cage_fix else '(on)'}. Planner config: {config}. {ompl_note}")
+                 f"{'(off)' if args.no_cage_fix else '(on)'}. Planner config: {config}. Self-collision layout "
+                 f"{self_collision_layout()!r} (JAXMOTION_SELF_COLLISION). {ompl_note}")
         write_table(args.name, "Parallel geometric planner on MotionBenchMaker (Panda, joint goals)", header,
                     rows, notes=notes, extra_sections="\n".join(lines))
 

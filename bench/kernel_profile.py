@@ -143,6 +143,57 @@ def _union(iv: list[tuple[float, float]]) -> float:
     return total
 
 
+def trace_calls(run, indices):
+    """Run `run(i)` (blocked) for each i under `jax.profiler.trace` (Perfetto JSON). Returns (all
+    events, device events, [(start, end)] of each call in host seconds, t0_us): a call's device events
+    are those with t0_us + start * 1e6 <= ts <= t0_us + end * 1e6 (`_per_call`), t0_us being the
+    trace time of a mark annotated just before the first call."""
+    import jax
+
+    d = tempfile.mkdtemp()
+    calls = []
+    with jax.profiler.trace(d, create_perfetto_trace=True):
+        mark = time.perf_counter()
+        with jax.profiler.TraceAnnotation("kernel_profile_mark"):
+            pass
+        for i in indices:
+            a = time.perf_counter()
+            jax.block_until_ready(run(i))
+            calls.append((a - mark, time.perf_counter() - mark))
+    path = glob.glob(d + "/**/perfetto_trace.json.gz", recursive=True)[0]
+    trace = json.load(gzip.open(path))
+    events = trace["traceEvents"] if isinstance(trace, dict) else trace
+    marks = [e for e in events if e.get("name") == "kernel_profile_mark" and e.get("ph") == "X"]
+    t0_us = marks[0]["ts"] if marks else min(e["ts"] for e in events if "ts" in e)
+    return events, device_events(trace), calls, t0_us
+
+
+def device_time(fn, args, n_calls: int = 20) -> dict:
+    """Device time of one call of the jitted `fn(*args)` from a profiler trace of `n_calls` calls
+    (after a warm-up call): medians over the calls of the kernel span (first kernel start to last
+    kernel end), the device busy time (union of the kernels) and the kernel count; None on a
+    machine whose trace has no GPU lanes. Unlike `bench._common.loop_time` it pays no loop trip per
+    call, and unlike a wall time no dispatch."""
+    import jax
+    import numpy as np
+
+    fn = fn if hasattr(fn, "lower") else jax.jit(fn)
+    jax.block_until_ready(fn(*args))
+    module = re.search(r"HloModule ([\w.\-]+)", fn.lower(*args).compile().as_text()).group(1).split(".")[0]
+    _, dev, calls, t0_us = trace_calls(lambda _: fn(*args), range(n_calls))
+    if not dev:
+        return None
+    spans, busy, count = [], [], []
+    for _, _, ev in _per_call(_module_events(dev, module), calls, t0_us):
+        if ev:
+            spans.append(max(e["ts"] + e["dur"] for e in ev) - min(e["ts"] for e in ev))
+            busy.append(_union([(e["ts"], e["ts"] + e["dur"]) for e in ev]))
+            count.append(len(ev))
+    if not spans:
+        return None
+    return {"span_us": float(np.median(spans)), "busy_us": float(np.median(busy)), "kernels": float(np.median(count))}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--what", choices=["graph", "graph_batch", "plan"], default="graph")
@@ -216,22 +267,7 @@ def main(argv=None) -> int:
     module = re.search(r"HloModule ([\w.\-]+)", text).group(1)
     sources = hlo_sources(text)
 
-    d = tempfile.mkdtemp()
-    calls = []
-    with jax.profiler.trace(d, create_perfetto_trace=True):
-        mark = time.perf_counter()
-        with jax.profiler.TraceAnnotation("kernel_profile_mark"):
-            pass
-        for i in range(2, 2 + args.calls):
-            a = time.perf_counter()
-            jax.block_until_ready(run(i))
-            calls.append((a - mark, time.perf_counter() - mark))
-    path = glob.glob(d + "/**/perfetto_trace.json.gz", recursive=True)[0]
-    trace = json.load(gzip.open(path))
-    events = trace["traceEvents"] if isinstance(trace, dict) else trace
-    marks = [e for e in events if e.get("name") == "kernel_profile_mark" and e.get("ph") == "X"]
-    t0_us = marks[0]["ts"] if marks else min(e["ts"] for e in events if "ts" in e)
-    dev = device_events(trace)
+    events, dev, calls, t0_us = trace_calls(run, range(2, 2 + args.calls))
     print(f"{len(events)} trace events, {len(dev)} on GPU lanes, module {module}", flush=True)
     for e in dev[:12]:
         print("sample device event:", json.dumps(e)[:300], flush=True)

@@ -37,9 +37,22 @@ def _jaxmotion_rows(sizes, layouts, rows, kernel_sizes=None):
             lb = loop_time(lambda q: bwd(q, robot), q)
             cf = chain_time(lambda q: jm.forward_kinematics(robot, q), q) * 1e6 if n <= CHAIN_MAX else "-"
             rows.append([f"jaxmotion ({layout})", n, tf * 1e6, tf / n * 1e9, tb * 1e6, tb / n * 1e9,
-                         lf * 1e6, lf / n * 1e9, lb * 1e6, cf])
+                         lf * 1e6, lf / n * 1e9, lb * 1e6, cf, *_profiled(fwd, (robot, q))])
     os.environ.pop("JAXMOTION_FK_LAYOUT", None)
     return rows
+
+
+def _profiled(fn, args):
+    """The profiler's device time of one call (`bench.kernel_profile.device_time`): kernel span (us),
+    kernels per call; '-' off the GPU (the trace has no device lanes)."""
+    from jaxmotion_kernels.config import on_gpu
+
+    if not on_gpu():
+        return ["-", "-"]
+    from bench.kernel_profile import device_time
+
+    d = device_time(fn, args)
+    return ["-", "-"] if d is None else [d["span_us"], d["kernels"]]
 
 
 def _mjx_model():
@@ -68,7 +81,7 @@ def _mjx_rows(sizes, rows):
         mx = mjx.put_model(m)
         fk = jax.jit(jax.vmap(lambda qpos: mjx.kinematics(mx, mjx.make_data(mx).replace(qpos=qpos)).xpos))
     except Exception as e:  # peer unavailable: say why in the table
-        rows.append([f"mjx.kinematics (unavailable: {type(e).__name__}: {str(e)[:80]})"] + ["-"] * 9)
+        rows.append([f"mjx.kinematics (unavailable: {type(e).__name__}: {str(e)[:80]})"] + ["-"] * (len(HEADER) - 1))
         return rows
     for n in sizes:
         qpos = jax.random.uniform(jax.random.PRNGKey(n), (n, m.nq), minval=-1.0, maxval=1.0)
@@ -76,7 +89,7 @@ def _mjx_rows(sizes, rows):
         lt = loop_time(fk, qpos)
         ct = chain_time(fk, qpos) * 1e6 if n <= CHAIN_MAX else "-"
         rows.append([f"mjx.kinematics ({m.nbody} bodies, link frames only)", n, t * 1e6, t / n * 1e9, "-", "-",
-                     lt * 1e6, lt / n * 1e9, "-", ct])
+                     lt * 1e6, lt / n * 1e9, "-", ct, *_profiled(fk, (qpos,))])
     return rows
 
 
@@ -84,7 +97,7 @@ def _pinocchio_rows(rows, n_calls=2000):
     try:
         import pinocchio as pin
     except ImportError as e:
-        rows.append([f"pinocchio (not installed here: {e})"] + ["-"] * 9)
+        rows.append([f"pinocchio (not installed here: {e})"] + ["-"] * (len(HEADER) - 1))
         return rows
     from jaxmotion.robot.config import ROBOTS_DIR
 
@@ -96,12 +109,13 @@ def _pinocchio_rows(rows, n_calls=2000):
         pin.forwardKinematics(model, data, q)
         pin.updateFramePlacements(model, data)
     t = (time.perf_counter() - t0) / n_calls
-    rows.append(["pinocchio (CPU, one config per call)", 1, t * 1e6, t * 1e9] + ["-"] * 6)
+    rows.append(["pinocchio (CPU, one config per call)", 1, t * 1e6, t * 1e9] + ["-"] * (len(HEADER) - 4))
     return rows
 
 
 HEADER = ["impl", "batch", "fwd us/call", "fwd ns/config", "fwd+bwd us/call", "fwd+bwd ns/config",
-          "fwd device us/call", "fwd device ns/config", "fwd+bwd device us/call", "fwd chained us/call"]
+          "fwd device us/call", "fwd device ns/config", "fwd+bwd device us/call", "fwd chained us/call",
+          "fwd kernel span us (profiler)", "fwd kernels per call"]
 CHAIN_MAX = 100_000  # the chained column's largest batch (8 calls' outputs are kept: memory)
 TITLE = "Forward kinematics: Franka, 15 links + tool + 61 spheres"
 NOTES = ("Targets (H100): 1M configurations <= 0.5 ms forward; batch 1000 >= 3x faster than MJX.\n"
@@ -115,7 +129,10 @@ NOTES = ("Targets (H100): 1M configurations <= 0.5 ms forward; batch 1000 >= 3x 
          "(no per-call dispatch; each call's input depends on the previous outputs); 'chained': "
          "`bench._common.chain_time`, 8 calls written out one after another in one jitted function, per "
          "call (no loop trip either: a GPU while loop's ~30 us per trip is most of a small FK call's "
-         "'device' time), batches up to 100k.\n"
+         "'device' time), batches up to 100k; 'kernel span (profiler)': `bench.kernel_profile.device_time`, "
+         "20 calls under jax.profiler.trace, median over the calls of first kernel start to last kernel end "
+         "on the device (neither dispatch nor loop trips: the device's own time for the call), with the "
+         "kernels it ran (GPU only).\n"
          "Layouts: 'dense' ((..., 3, 3) frames and dots, the default everywhere); 'linkwise' (the same "
          "frames, products as multiply-adds, an optimization barrier per link); 'kernel' (one fused Pallas "
          "kernel for the chain and its spheres, a second one for the gradient, jaxmotion_kernels/"
@@ -165,7 +182,7 @@ def main(argv=None):
     if mjx_sizes:
         _mjx_rows(mjx_sizes, rows)
     else:
-        rows.append(["mjx.kinematics (not run on the CPU)"] + ["-"] * 9)
+        rows.append(["mjx.kinematics (not run on the CPU)"] + ["-"] * (len(HEADER) - 1))
     _pinocchio_rows(rows, 200 if args.quick else 5000)
     if args.elementwise:
         _jaxmotion_rows([1000, 1_000_000] if not on_cpu else [1000], ["elementwise"], rows)

@@ -547,6 +547,8 @@ def build_parser():
                     help="override TrajOptConfig.finetune_dt_scale (the retimed dt's scale before the next stage)")
     ap.add_argument("--trajopt-unroll", type=int, default=None, metavar="K",
                     help="override the trajopt L-BFGS loop's unroll (LBFGSConfig.unroll: K steps per loop trip)")
+    ap.add_argument("--ik-unroll", type=int, default=None, metavar="K",
+                    help="override IK's L-BFGS loop unroll (IKConfig.lbfgs.unroll: K steps per loop trip)")
     ap.add_argument("--no-freeze", action="store_true",
                     help="trajopt's L-BFGS with freeze_finished=False (no per-iteration selects of finished seeds)")
     ap.add_argument("--lm-impl", default=None, choices=["reference", "auto", "kernel"],
@@ -644,6 +646,10 @@ def main(argv=None) -> int:
     if args.trajopt_unroll is not None:
         tc = dataclasses.replace(tc, lbfgs=dataclasses.replace(tc.lbfgs, unroll=args.trajopt_unroll))
         cfg_label += f"; trajopt L-BFGS unroll={args.trajopt_unroll}"
+    if args.ik_unroll is not None:
+        cfg = dataclasses.replace(cfg, ik=dataclasses.replace(
+            cfg.ik, lbfgs=dataclasses.replace(cfg.ik.lbfgs, unroll=args.ik_unroll)))
+        cfg_label += f"; IK L-BFGS unroll={args.ik_unroll}"
     if args.no_freeze:
         tc = dataclasses.replace(tc, lbfgs=dataclasses.replace(tc.lbfgs, freeze_finished=False))
         cfg_label += "; trajopt L-BFGS freeze_finished=False"
@@ -665,7 +671,9 @@ def main(argv=None) -> int:
             cfg.ik, pose_first_fraction=1.0 - args.ik_collision_iterations / total))
         assert total - cfg.ik.pose_first_iterations() == args.ik_collision_iterations
         cfg_label += f"; IK collision phase {args.ik_collision_iterations} L-BFGS iterations"
+    from jaxmotion.costs.collision import self_collision_layout
     from jaxmotion.robot.kinematics import layout_for_batch
+    cfg_label += f"; self-collision layout {self_collision_layout()!r}"
     env_layout = os.environ.get("JAXMOTION_FK_LAYOUT")
     cfg_label += (f"; FK layout {env_layout!r} (JAXMOTION_FK_LAYOUT)" if env_layout else
                   f"; FK layout (fk_layout={cfg.fk_layout!r}) {layout_for_batch(cfg.fk_layout, 1)!r} one problem per "
