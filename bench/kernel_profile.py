@@ -11,6 +11,7 @@ the op that ran before each gap (a loop condition or predicate followed by a hos
     python -m bench.kernel_profile --what graph --calls 5     # plan_path, joint goals
     python -m bench.kernel_profile --what plan --calls 5      # jm.plan, pose goals, mesh check
     python -m bench.kernel_profile --what graph_batch --calls 1   # the 700 queries in one batched call
+    python -m bench.kernel_profile --what fk --batch 1000 --calls 20  # forward_kinematics
 
 Writes bench/results/kernel_profile_<what>.md (or --name).
 """
@@ -196,7 +197,8 @@ def device_time(fn, args, n_calls: int = 20) -> dict:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--what", choices=["graph", "graph_batch", "plan"], default="graph")
+    ap.add_argument("--what", choices=["graph", "graph_batch", "plan", "fk"], default="graph")
+    ap.add_argument("--batch", type=int, default=1000, help="fk: configurations per call")
     ap.add_argument("--calls", type=int, default=5, help="traced calls (problems: the first of each scene in turn)")
     ap.add_argument("--top", type=int, default=30)
     ap.add_argument("--limit", type=int, default=None, help="graph_batch: problems per scene (default all 100)")
@@ -212,7 +214,7 @@ def main(argv=None) -> int:
     from bench.motion_gen import capacity_for, load_dataset, scenes_interleaved
 
     robot = jm.load_robot("franka_panda")
-    if args.what != "graph_batch":  # one problem per call: the first of each scene in turn
+    if args.what not in ("graph_batch", "fk"):  # one problem per call: the first of each scene in turn
         problems, allp = load_dataset("mbm", None, cage_fix=True)
         cap = capacity_for(allp)
         order = scenes_interleaved(problems)[:args.calls + 2]
@@ -236,6 +238,13 @@ def main(argv=None) -> int:
         run = lambda i: gmod._plan_path_batch(*call_args(i))  # noqa: E731
         lower = lambda: gmod._plan_path_batch.lower(*call_args(0))  # noqa: E731
         label = f"plan_path_batch, {len(gp)} joint-goal problems in one call, lanes={lanes}"
+    elif args.what == "fk":  # jm.forward_kinematics (link poses, tool poses, spheres), as bench.kinematics
+        qs = [jax.random.uniform(jax.random.PRNGKey(i), (args.batch, robot.dof), minval=robot.lower,
+                                 maxval=robot.upper) for i in range(2)]
+        fn = jax.jit(lambda q: jm.forward_kinematics(robot, q))
+        run = lambda i: fn(qs[i % 2])  # noqa: E731
+        lower = lambda: fn.lower(qs[0])  # noqa: E731
+        label = f"jm.forward_kinematics, Franka, batch {args.batch} (FK layout for that batch)"
     elif args.what == "graph":
         from bench.graph import RESOLUTION
         from jaxmotion.planning import graph as gmod
@@ -282,7 +291,8 @@ def main(argv=None) -> int:
                     "|---|---|---|---|---|"] + ["| " + " | ".join(str(c) for c in r) + " |" for r in gaps] + [""])
     write_table(args.name or f"kernel_profile_{args.what}", f"Device time by kernel: {label}",
                 ["call", "wall ms", "kernels", "kernel span ms", "device busy ms", "busy / wall"], rows,
-                f"{label}; problems: the first of each MotionBenchMaker scene in turn, after two warm-up calls. "
+                f"{label}; " + ("uniform random configurations (two sets, alternating)" if args.what == "fk" else
+                                "problems: the first of each MotionBenchMaker scene in turn") + ", after two warm-up calls. "
                 "From a `jax.profiler.trace` (Perfetto JSON) of the calls: wall = host time of the call (blocked); "
                 "kernels, span and busy = the device events of the program's module within it (busy: their union). "
                 "Ops: device time summed over the calls / calls, source lines from the optimised HLO.",
