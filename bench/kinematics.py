@@ -43,16 +43,16 @@ def _jaxmotion_rows(sizes, layouts, rows, kernel_sizes=None):
 
 
 def _profiled(fn, args):
-    """The profiler's device time of one call (`bench.kernel_profile.device_time`): kernel span (us),
-    kernels per call; '-' off the GPU (the trace has no device lanes)."""
+    """The profiler's device time of one call (`bench.kernel_profile.device_time`): kernel span and
+    device busy time (us), kernels per call; '-' off the GPU (the trace has no device lanes)."""
     from jaxmotion_kernels.config import on_gpu
 
     if not on_gpu():
-        return ["-", "-"]
+        return ["-", "-", "-"]
     from bench.kernel_profile import device_time
 
     d = device_time(fn, args)
-    return ["-", "-"] if d is None else [d["span_us"], d["kernels"]]
+    return ["-", "-", "-"] if d is None else [d["span_us"], d["busy_us"], d["kernels"]]
 
 
 def _mjx_model():
@@ -115,7 +115,7 @@ def _pinocchio_rows(rows, n_calls=2000):
 
 HEADER = ["impl", "batch", "fwd us/call", "fwd ns/config", "fwd+bwd us/call", "fwd+bwd ns/config",
           "fwd device us/call", "fwd device ns/config", "fwd+bwd device us/call", "fwd chained us/call",
-          "fwd kernel span us (profiler)", "fwd kernels per call"]
+          "fwd kernel span us (profiler)", "fwd device busy us (profiler)", "fwd kernels per call"]
 CHAIN_MAX = 100_000  # the chained column's largest batch (8 calls' outputs are kept: memory)
 TITLE = "Forward kinematics: Franka, 15 links + tool + 61 spheres"
 NOTES = ("Targets (H100): 1M configurations <= 0.5 ms forward; batch 1000 >= 3x faster than MJX.\n"
@@ -131,7 +131,8 @@ NOTES = ("Targets (H100): 1M configurations <= 0.5 ms forward; batch 1000 >= 3x 
          "call (no loop trip either: a GPU while loop's ~30 us per trip is most of a small FK call's "
          "'device' time), batches up to 100k; 'kernel span (profiler)': `bench.kernel_profile.device_time`, "
          "20 calls under jax.profiler.trace, median over the calls of first kernel start to last kernel end "
-         "on the device (neither dispatch nor loop trips: the device's own time for the call), with the "
+         "on the device (neither dispatch nor loop trips: the device's own time for the call), the device "
+         "busy time within it (the union of its kernels: without the gaps between launches) and the "
          "kernels it ran (GPU only).\n"
          "Layouts: 'dense' ((..., 3, 3) frames and dots, the default everywhere); 'linkwise' (the same "
          "frames, products as multiply-adds, an optimization barrier per link); 'kernel' (one fused Pallas "
