@@ -28,6 +28,11 @@ masked (never padded in memory), and a column count that is not a multiple of `c
 power-of-two pieces (244 sphere columns = 7 x 32 + 16 + 4). `chunk=1` stores / loads single
 (strided) columns, with no joins.
 
+Poses (`poses_and_spheres`, what `forward_kinematics` runs in the kernel layout): the same kernel
+writes each frame as a pose (B, 7 n) [t, quat wxyz] instead of R (B, 9 n) and t (B, 3 n), the
+quaternion computed in registers by `matrix_to_quat`'s branch-free Shepperd selection (`_quat`), so
+no XLA pass reads the rotations back; its backward runs through the frames kernel's VJP.
+
 Backward (a second Pallas kernel, `custom_vjp`). For a revolute joint j with world axis w_j and
 origin o_j, every point p of j's subtree moves with d p / d theta_j = w_j x (p - o_j), and every
 rotation with d R / d theta_j = [w_j]x R. With cotangents g_p of the points (sphere centres, frame
@@ -138,6 +143,7 @@ class _Spec:
     cfg: FKKernelConfig
     interpret: bool  # Pallas interpret mode
     tweaks: bool  # interpret mode's compile-time tweaks (see the module docstring)
+    poses: bool = False  # frames written as poses (B, 7 n) [t, quat wxyz] instead of R and t
 
     @property
     def n_links(self) -> int:
@@ -202,6 +208,36 @@ def _cross(a, b):
 
 def _matmul(A, B):
     return [[_dot(A[i], [B[0][j], B[1][j], B[2][j]]) for j in range(3)] for i in range(3)]
+
+
+def _quat(R, vec):
+    """`jaxmotion.geometry.rotation.matrix_to_quat` on one frame's entries ((block,) vectors or
+    floats): the same Shepperd branch (the first largest trace term, written as comparisons, as
+    the XLA version), guarded square roots, w >= 0, normalised (a zero quaternion -> identity).
+    Returns [w, x, y, z]."""
+    m = [[vec(R[a][b]) for b in range(3)] for a in range(3)]
+    m00, m01, m02 = m[0]
+    m10, m11, m12 = m[1]
+    m20, m21, m22 = m[2]
+    t = [1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22]
+    sq = [0.5 * jnp.sqrt(jnp.maximum(tk, 1e-12)) for tk in t]
+    d21, d02, d10 = m21 - m12, m02 - m20, m10 - m01
+    a01, a02, a12 = m01 + m10, m02 + m20, m12 + m21
+    cand = ((sq[0], d21 / (4 * sq[0]), d02 / (4 * sq[0]), d10 / (4 * sq[0])),
+            (d21 / (4 * sq[1]), sq[1], a01 / (4 * sq[1]), a02 / (4 * sq[1])),
+            (d02 / (4 * sq[2]), a01 / (4 * sq[2]), sq[2], a12 / (4 * sq[2])),
+            (d10 / (4 * sq[3]), a02 / (4 * sq[3]), a12 / (4 * sq[3]), sq[3]))
+    # branch k: t_k larger than every earlier term and not smaller than any later one (the first
+    # maximum; no boolean negation, which keeps to ops every Triton lowering has)
+    b0 = (t[0] >= t[1]) & (t[0] >= t[2]) & (t[0] >= t[3])
+    b1 = (t[1] > t[0]) & (t[1] >= t[2]) & (t[1] >= t[3])
+    b2 = (t[2] > t[0]) & (t[2] > t[1]) & (t[2] >= t[3])
+    q = [jnp.where(b0, c0, jnp.where(b1, c1, jnp.where(b2, c2, c3))) for c0, c1, c2, c3 in zip(*cand)]
+    q = [jnp.where(q[0] < 0, -c, c) for c in q]
+    n2 = q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]
+    safe = n2 > 1e-20
+    inv = jnp.where(safe, 1.0 / jnp.sqrt(jnp.where(safe, n2, 1.0)), 0.0)
+    return [jnp.where(safe, c * inv, 1.0 if k == 0 else 0.0) for k, c in enumerate(q)]
 
 
 def _chunks(n: int, chunk: int) -> list[tuple[int, int]]:
@@ -480,7 +516,20 @@ def _fk_kernel(*refs, spec: _Spec, block: int, batch: int):
     lanes = _Lanes(block, batch, spec.cfg.chunk, q_ref.dtype, spec.tweaks)
     q = lanes.load_q(q_ref, spec.dof)
     writers = []
-    if spec.links:
+    if spec.links and spec.poses:
+        P_ref, *outs = outs
+        quats = {}
+
+        def pose_col(F, l, c):
+            if c < 3:
+                return F[l][1][c]
+            if l not in quats:  # once per link, for its four columns
+                quats[l] = _quat(F[l][0], lanes.vec)
+            return quats[l][c - 3]
+
+        writers.append(_Writer(lanes, P_ref, [
+            (l, functools.partial(pose_col, l=l, c=c)) for l in spec.links for c in range(7)]))
+    elif spec.links:
         R_ref, t_ref, *outs = outs
         writers.append(_Writer(lanes, R_ref, [
             (l, functools.partial(lambda F, l, r, c: F[l][0][r][c], l=l, r=r, c=c))
@@ -518,7 +567,8 @@ def _inputs(spec: _Spec, q2, leaves):
 
 
 def _launch_fwd(spec: _Spec, q2, leaves):
-    """q2 (B, dof) -> (R (B, 9 n), t (B, 3 n)) if links, + (spheres (B, 4 S),) if spheres."""
+    """q2 (B, dof) -> (R (B, 9 n), t (B, 3 n)) if links (spec.poses: (poses (B, 7 n),)), + (spheres
+    (B, 4 S),) if spheres."""
     B = q2.shape[0]
     block, warps = spec.cfg.launch(B)
     outs = pl.pallas_call(
@@ -672,9 +722,49 @@ def _make_fn(spec: _Spec, template: Robot):
     return fn
 
 
+def _poses_from_frames(outs, n: int):
+    """(R (B, 9 n), t (B, 3 n), *rest) -> (poses (B, 7 n), *rest), in XLA."""
+    from jaxmotion.geometry.rotation import matrix_to_quat
+
+    R, t, *rest = outs
+    B = R.shape[0]
+    P = jnp.concatenate([t.reshape(B, n, 3), matrix_to_quat(R.reshape(B, n, 3, 3))], axis=-1)
+    return (P.reshape(B, 7 * n), *rest)
+
+
+def _make_poses_fn(spec: _Spec, template: Robot):
+    """The poses kernel (spec.poses) with a VJP through the frames kernel: its backward is the
+    frames kernel's forward, XLA's matrix_to_quat VJP and the backward kernel (the pose outputs'
+    quaternions are not a kernel's cotangent input); the forward writes the poses directly."""
+    via_frames = lambda q2, lv: _poses_from_frames(  # noqa: E731
+        _make_fn(dataclasses.replace(spec, poses=False), template)(q2, lv), len(spec.links))
+
+    @jax.custom_vjp
+    def fn(q2, leaves):
+        return _launch_fwd(spec, q2, leaves)
+
+    def fwd(q2, leaves):
+        leaves_perturbed = any(x.perturbed for x in leaves)
+        q2, leaves = q2.value, tuple(x.value for x in leaves)
+        return _launch_fwd(spec, q2, leaves), (q2, leaves, leaves_perturbed)
+
+    def bwd(res, cts):
+        q2, leaves, leaves_perturbed = res
+        full = tuple(jnp.zeros(c.aval.shape, c.aval.dtype) if isinstance(c, SymbolicZero) else c for c in cts)
+        if leaves_perturbed:
+            return jax.vjp(via_frames, q2, leaves)[1](full)
+        (dq,) = jax.vjp(lambda q: via_frames(q, leaves), q2)[1](full)
+        return dq, None
+
+    fn.defvjp(fwd, bwd, symbolic_zeros=True)
+    return fn
+
+
 def _out_shapes(spec: _Spec, B: int, dtype):
     out = []
-    if spec.links:
+    if spec.links and spec.poses:
+        out.append(jax.ShapeDtypeStruct((B, 7 * len(spec.links)), dtype))
+    elif spec.links:
         out += [jax.ShapeDtypeStruct((B, 9 * len(spec.links)), dtype),
                 jax.ShapeDtypeStruct((B, 3 * len(spec.links)), dtype)]
     if spec.spheres:
@@ -752,26 +842,72 @@ def frames_and_spheres(robot: Robot, q, links=None, spheres: bool = True, *, imp
     if _config.resolve_impl(impl) == "reference":
         return frames_and_spheres_reference(robot, q, links, spheres)
     q, links = _check(robot, q, links)
+    batch, n, S, dtype = q.shape[:-1], len(links), robot.n_spheres, q.dtype
+    outs, s = _run(robot, q, links, spheres, interpret, config, poses=False)
+    if outs and n:
+        R, t = outs.pop(0).reshape(batch + (n, 3, 3)), outs.pop(0).reshape(batch + (n, 3))
+    else:
+        R, t = jnp.zeros(batch + (n, 3, 3), dtype), jnp.zeros(batch + (n, 3), dtype)
+    return R, t, s
+
+
+def _run(robot: Robot, q, links: tuple, spheres: bool, interpret, config, poses: bool):
+    """Launch the kernel on checked inputs: (its frame outputs as a list, flat (B, .); empty when
+    nothing was launched) and the spheres (batch + (S, 4), zeros when the robot has none; None when
+    not requested)."""
     batch = q.shape[:-1]
     B = int(np.prod(batch)) if batch else 1
     n, S = len(links), robot.n_spheres
-    dtype = q.dtype
     want_s = bool(spheres) and S > 0
-    empty_s = jnp.zeros(batch + (S, 4), dtype) if spheres else None
+    empty_s = jnp.zeros(batch + (S, 4), q.dtype) if spheres else None
     if B == 0 or (n == 0 and not want_s):
-        return (jnp.zeros(batch + (n, 3, 3), dtype), jnp.zeros(batch + (n, 3), dtype), empty_s)
+        return [], empty_s
     interp = _config.resolve_interpret(interpret)
     spec = _Spec(parent=tuple(robot.parent), joint_type=tuple(robot.joint_type),
                  joint_source=tuple(robot.joint_source),
                  sphere_link=tuple(int(l) for l in np.asarray(robot.sphere_link)) if want_s else (),
                  dof=robot.dof, links=links, cfg=config or DEFAULT_FK_CONFIG,
-                 interpret=interp, tweaks=interp and _INTERPRET_TWEAKS)
+                 interpret=interp, tweaks=interp and _INTERPRET_TWEAKS, poses=poses and n > 0)
     leaves = tuple(getattr(robot, name) for name in FK_LEAVES)
-    outs = list(_make_fn(spec, _template(robot))(q.reshape(B, robot.dof), leaves))
-    if n:
-        R = outs.pop(0).reshape(batch + (n, 3, 3))
-        t = outs.pop(0).reshape(batch + (n, 3))
-    else:
-        R, t = jnp.zeros(batch + (n, 3, 3), dtype), jnp.zeros(batch + (n, 3), dtype)
-    s = outs.pop(0).reshape(batch + (S, 4)) if want_s else empty_s
-    return R, t, s
+    make = _make_poses_fn if spec.poses else _make_fn
+    outs = list(make(spec, _template(robot))(q.reshape(B, robot.dof), leaves))
+    s = outs.pop().reshape(batch + (S, 4)) if want_s else empty_s
+    return outs, s
+
+
+def poses_and_spheres_reference(robot: Robot, q, links=None, spheres: bool = True):
+    """Plain-jnp reference of `poses_and_spheres`: `frames_and_spheres_reference` and
+    `jaxmotion.geometry.rotation.matrix_to_quat`."""
+    from jaxmotion.geometry.rotation import matrix_to_quat
+
+    R, t, s = frames_and_spheres_reference(robot, q, links, spheres)
+    return jnp.concatenate([t, matrix_to_quat(R)], axis=-1), s
+
+
+def poses_and_spheres(robot: Robot, q, links=None, spheres: bool = True, *, impl: str = "auto",
+                      interpret: bool | None = None, config: FKKernelConfig | None = None):
+    """Forward kinematics as poses: `frames_and_spheres` with each frame written by the kernel as
+    a pose [x, y, z, qw, qx, qy, qz] (`matrix_to_quat`'s convention: w >= 0), so that no XLA pass
+    converts rotation matrices afterwards (at 1M Franka configurations that conversion and the
+    concatenation took ~1.5 ms next to the kernel's 1.9 ms on an H100, kernel_profile_fk_kernel_1m.md).
+
+    Args / differentiation: as `frames_and_spheres`; the backward pass runs through the frames
+    kernel (`_make_poses_fn`).
+
+    Returns:
+        poses (..., n, 7) in the base frame and spheres (..., S, 4), or None when `spheres` is False.
+
+    Example:
+        >>> from jaxmotion import load_robot
+        >>> robot = load_robot("franka_panda")
+        >>> P, s = poses_and_spheres(robot, robot.retract, robot.tool_links, impl="reference")
+        >>> P.shape, s.shape
+        ((1, 7), (61, 4))
+    """
+    if _config.resolve_impl(impl) == "reference":
+        return poses_and_spheres_reference(robot, q, links, spheres)
+    q, links = _check(robot, q, links)
+    batch, n = q.shape[:-1], len(links)
+    outs, s = _run(robot, q, links, spheres, interpret, config, poses=True)
+    P = outs[0].reshape(batch + (n, 7)) if outs and n else jnp.zeros(batch + (n, 7), q.dtype)
+    return P, s

@@ -121,6 +121,51 @@ def test_dual_ur10e_tool_frames_and_spheres_through_the_kernel_layout(monkeypatc
     _check_against_numpy(robot, q, robot.tool_links, out, g, w, "dual_ur10e")
 
 
+def _sign_aligned(P, P_ref):
+    """Poses (..., 7) with each quaternion's sign matched to the reference's (q and -q are one
+    rotation; both sides pick w >= 0, which is ambiguous only at w ~ 0)."""
+    d = np.sum(np.asarray(P)[..., 3:] * np.asarray(P_ref)[..., 3:], axis=-1, keepdims=True)
+    return np.concatenate([np.asarray(P)[..., :3], np.where(d < 0, -1.0, 1.0) * np.asarray(P)[..., 3:]], -1)
+
+
+def test_franka_poses_kernel_values_and_gradient(monkeypatch):
+    """`forward_kinematics` in the kernel layout (the kernel writes the 15 link poses as [t, quat]
+    itself, `poses_and_spheres`) against the XLA layout: poses, spheres, and the gradient of a random
+    weighted sum of all of them (its backward runs through the frames kernel)."""
+    robot = jm.load_robot("franka_panda")
+    q = jnp.asarray(_random_q(robot, B, seed=25), jnp.float32)
+    fk = lambda r, q, links: (lambda k: (k.link_poses, k.spheres))(jm.forward_kinematics(r, q))  # noqa: E731
+    w = _weights(jax.eval_shape(lambda q: fk(robot, q, None), q), 26)
+    out_r, g_r = _jit(_values_and_grad(fk, robot, None, w))(q)
+    monkeypatch.setenv("JAXMOTION_FK_LAYOUT", "kernel")
+    run = _values_and_grad(fk, robot, None, w)
+    jaxpr = str(jax.make_jaxpr(run)(q))
+    assert "jaxmotion_fk_bwd" in jaxpr and f"f32[{B},105]" in jaxpr  # a kernel writes the (B, 7 x 15) poses
+    out_k, g_k = _jit(run)(q)
+    assert [o.shape for o in out_k] == [(B, 15, 7), (B, 61, 4)]
+    np.testing.assert_allclose(_sign_aligned(out_k[0], out_r[0]), np.asarray(out_r[0]), atol=2e-6, rtol=0)
+    np.testing.assert_allclose(np.asarray(out_k[1]), np.asarray(out_r[1]), atol=2e-6, rtol=0)
+    np.testing.assert_allclose(np.asarray(g_k), np.asarray(g_r), atol=2e-5 * np.abs(np.asarray(g_r)).max(), rtol=0)
+
+
+def test_in_kernel_quaternion_matches_matrix_to_quat():
+    """The kernel's entry-wise `_quat` (run here on plain arrays) against `matrix_to_quat` on random
+    rotations and on rotations that select each Shepperd branch, ties between branches included
+    (180 degrees about x, y, z and about diagonals), and w < 0 (the flip)."""
+    from scipy.spatial.transform import Rotation
+
+    from jaxmotion.geometry.rotation import matrix_to_quat
+
+    axes = np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 0], [0, 1, 1], [1, 0, 1], [1, 1, 1]], float)
+    rots = [Rotation.random(200, random_state=5), Rotation.from_rotvec(np.pi * axes / np.linalg.norm(axes, axis=1)[:, None]),
+            Rotation.identity(1)]
+    R = jnp.asarray(np.concatenate([r.as_matrix() for r in rots]), jnp.float32)
+    got = jnp.stack(K._quat([[R[:, a, b] for b in range(3)] for a in range(3)], lambda v: v), axis=-1)
+    want = matrix_to_quat(R)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-7, rtol=0)
+    assert np.all(np.asarray(got)[:, 0] >= 0)
+
+
 # ------------------------------------------------------ a small robot: prismatic, mimic, locked
 
 

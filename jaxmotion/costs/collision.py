@@ -675,9 +675,9 @@ def in_collision(robot, world: World, q, margin: float = 0.0, self_collision: bo
     Returns:
         (...) bool.
     """
-    from jaxmotion.robot.kinematics import forward_kinematics
+    from jaxmotion.robot.kinematics import sphere_positions
 
-    spheres = forward_kinematics(robot, q).spheres
+    spheres = sphere_positions(robot, q)  # (the kernel layout then writes no link frames)
     hit = jnp.any(sphere_world_distance(world, spheres, frames) < margin, axis=-1)
     if self_collision:
         d_self = self_collision_distance(spheres, robot.self_collision_pairs, robot.self_collision_buffer)

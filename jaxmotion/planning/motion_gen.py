@@ -27,7 +27,7 @@ from jaxmotion.planning.graph_core import GraphPlannerConfig, plan_path_core
 from jaxmotion.planning.ik import IKConfig, _solve_one
 from jaxmotion.planning.trajopt import (TrajOptConfig, TrajOptResult, check_horizon, finish_stages,
                                        linear_seed, optimize_trajectory, prepare_seeds, trajopt_stage, via_seed)
-from jaxmotion.robot.kinematics import check_config_layout, fk_layout_scope, forward_kinematics, layout_for_batch
+from jaxmotion.robot.kinematics import check_config_layout, fk_layout_scope, layout_for_batch, sphere_positions
 from jaxmotion.robot.meshes import CollisionMeshes
 from jaxmotion.robot.model import Robot
 from jaxmotion.world.world import World, stack_worlds
@@ -184,7 +184,7 @@ def _config_status(robot: Robot, world: Optional[World], q, limit_tolerance: flo
     """Status of a configuration as a start: finite, within limits (+ tolerance), collision-free."""
     finite = jnp.all(jnp.isfinite(q))
     in_limits = jnp.all((q >= robot.lower - limit_tolerance) & (q <= robot.upper + limit_tolerance))
-    spheres = forward_kinematics(robot, jnp.where(finite, q, robot.retract)).spheres
+    spheres = sphere_positions(robot, jnp.where(finite, q, robot.retract))
     free = self_collision_distance(spheres, robot.self_collision_pairs, robot.self_collision_buffer) >= 0.0
     if world is not None:
         free &= jnp.all(sphere_world_distance(world, spheres) >= 0.0)
@@ -242,7 +242,7 @@ def _valid_fn(robot: Robot, world: Optional[World]):
         return collision_free_fn(robot, world)
 
     def valid(q):  # no world: self-collision only
-        spheres = forward_kinematics(robot, q).spheres
+        spheres = sphere_positions(robot, q)
         return self_collision_distance(spheres, robot.self_collision_pairs, robot.self_collision_buffer) >= 0.0
     return valid
 

@@ -254,6 +254,13 @@ def _kernel_fk(robot: Robot, q, links, spheres: bool):
     return frames_and_spheres(robot, q, links, spheres, impl="kernel")
 
 
+def _kernel_poses(robot: Robot, q, links, spheres: bool):
+    # the kernel writes poses itself: no XLA matrix_to_quat pass over its rotation outputs
+    from jaxmotion_kernels.kinematics import poses_and_spheres
+
+    return poses_and_spheres(robot, q, links, spheres, impl="kernel")
+
+
 def link_frames(robot: Robot, q, layout: str | None = None):
     """Rotation (..., n_links, 3, 3) and translation (..., n_links, 3) of every link.
 
@@ -304,13 +311,13 @@ def forward_kinematics(robot: Robot, q) -> Kinematics:
     >>> forward_kinematics(robot, robot.retract).spheres.shape
     (61, 4)
     """
-    if fk_layout() == "kernel":
-        R, t, spheres = _kernel_fk(robot, q, None, True)
-    else:
-        R, t = link_frames(robot, q)
-        spheres = _spheres_from_frames(robot, R, t)
-    link_poses = jnp.concatenate([t, matrix_to_quat(R)], axis=-1)
     tools = list(robot.tool_links)
+    if fk_layout() == "kernel":
+        link_poses, spheres = _kernel_poses(robot, q, None, True)
+        return Kinematics(link_poses=link_poses, tool_poses=link_poses[..., tools, :], spheres=spheres)
+    R, t = link_frames(robot, q)
+    spheres = _spheres_from_frames(robot, R, t)
+    link_poses = jnp.concatenate([t, matrix_to_quat(R)], axis=-1)
     return Kinematics(link_poses=link_poses, tool_poses=link_poses[..., tools, :], spheres=spheres)
 
 
@@ -325,8 +332,7 @@ def sphere_positions(robot: Robot, q) -> jax.Array:
 def tool_poses(robot: Robot, q) -> jax.Array:
     """Tool-frame poses (..., n_tools, 7)."""
     if fk_layout() == "kernel":
-        R, t, _ = _kernel_fk(robot, q, robot.tool_links, False)
-        return jnp.concatenate([t, matrix_to_quat(R)], axis=-1)
+        return _kernel_poses(robot, q, robot.tool_links, False)[0]
     R, t = link_frames(robot, q)
     tools = list(robot.tool_links)
     return jnp.concatenate([t[..., tools, :], matrix_to_quat(R[..., tools, :, :])], axis=-1)
