@@ -199,6 +199,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--what", choices=["graph", "graph_batch", "plan", "fk"], default="graph")
     ap.add_argument("--batch", type=int, default=1000, help="fk: configurations per call")
+    ap.add_argument("--fk-max-groups", type=int, default=None, help="fk: the FK kernel's FKKernelConfig.max_groups")
     ap.add_argument("--calls", type=int, default=5, help="traced calls (problems: the first of each scene in turn)")
     ap.add_argument("--top", type=int, default=30)
     ap.add_argument("--limit", type=int, default=None, help="graph_batch: problems per scene (default all 100)")
@@ -244,7 +245,10 @@ def main(argv=None) -> int:
         fn = jax.jit(lambda q: jm.forward_kinematics(robot, q))
         run = lambda i: fn(qs[i % 2])  # noqa: E731
         lower = lambda: fn.lower(qs[0])  # noqa: E731
+        from bench.kinematics import set_fk_max_groups
+
         label = f"jm.forward_kinematics, Franka, batch {args.batch} (FK layout for that batch)"
+        label += set_fk_max_groups(args.fk_max_groups).replace("\n", " ")
     elif args.what == "graph":
         from bench.graph import RESOLUTION
         from jaxmotion.planning import graph as gmod

@@ -55,6 +55,19 @@ def _profiled(fn, args):
     return ["-", "-", "-"] if d is None else [d["span_us"], d["busy_us"], d["kernels"]]
 
 
+def set_fk_max_groups(n) -> str:
+    """Make `FKKernelConfig(max_groups=n)` the FK kernel's default (for programs traced after this);
+    returns a note for the table ('' when n is None)."""
+    if n is None:
+        return ""
+    import dataclasses
+
+    from jaxmotion_kernels import kinematics as K
+
+    K.DEFAULT_FK_CONFIG = dataclasses.replace(K.DEFAULT_FK_CONFIG, max_groups=n)
+    return f"\nFK kernel config: {K.DEFAULT_FK_CONFIG} (--fk-max-groups {n})."
+
+
 def _mjx_model():
     """MuJoCo model of the same Franka URDF, for kinematics only: the URDF's inertias are not
     positive definite for MuJoCo's compiler, so they are rebalanced; static links are kept as bodies."""
@@ -155,8 +168,11 @@ def main(argv=None):
     ap.add_argument("--name", default=None, help="result name (default kinematics[_cpu])")
     ap.add_argument("--layouts", default="dense,linkwise",
                     help="FK layouts timed at every size (of dense, linkwise, elementwise, kernel)")
+    ap.add_argument("--fk-max-groups", type=int, default=None,
+                    help="the FK kernel's FKKernelConfig.max_groups (column groups at small batches; default: the config's)")
     args = ap.parse_args(argv)
     on_cpu = args.quick or args.cpu
+    label = set_fk_max_groups(args.fk_max_groups)
     if args.quick:
         sizes, mjx_sizes = [1, 100, 1000], []
     elif args.cpu:
@@ -168,7 +184,7 @@ def main(argv=None):
     if args.mjx_sizes is not None:
         mjx_sizes = [int(x) for x in args.mjx_sizes.split(",") if x]
     name = args.name or ("kinematics_cpu" if on_cpu else "kinematics")
-    rows = LiveRows(name, TITLE, HEADER, NOTES)
+    rows = LiveRows(name, TITLE, HEADER, NOTES + label)
     layouts = args.layouts.split(",")
     from jaxmotion.robot.kinematics import LAYOUTS
 
@@ -187,7 +203,7 @@ def main(argv=None):
     _pinocchio_rows(rows, 200 if args.quick else 5000)
     if args.elementwise:
         _jaxmotion_rows([1000, 1_000_000] if not on_cpu else [1000], ["elementwise"], rows)
-    write_table(name, TITLE, HEADER, rows, notes=NOTES)
+    write_table(name, TITLE, HEADER, rows, notes=NOTES + label)
 
 
 if __name__ == "__main__":

@@ -102,6 +102,12 @@ class FKKernelConfig:
             programs, so a batch of ~1000 still spreads over many SMs.
         num_warps: warps per program (at most block / 32).
         chunk: columns per output store / cotangent load tile (1 = single strided columns).
+        max_groups: the forward kernel's column groups (a second grid axis): when the batch
+            leaves the grid short of `min_programs` even at `min_block_b`, the output tiles are
+            split into up to this many groups, one program per (block, group); each program runs
+            the chain up to the links its group needs and writes only that group's tiles. A small
+            batch then spreads over more SMs, with shorter programs. 1 (the default until a GPU
+            run measures it): off.
     All are powers of two.
     """
 
@@ -110,9 +116,10 @@ class FKKernelConfig:
     min_programs: int = 256
     num_warps: int = 4
     chunk: int = 32
+    max_groups: int = 1
 
     def __post_init__(self):
-        for name in ("block_b", "min_block_b", "min_programs", "num_warps", "chunk"):
+        for name in ("block_b", "min_block_b", "min_programs", "num_warps", "chunk", "max_groups"):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1 or v & (v - 1):
                 raise ValueError(f"FKKernelConfig.{name} must be a power of two, got {v!r}")
@@ -125,6 +132,16 @@ class FKKernelConfig:
         # no wider than the batch needs, but one warp's 32 lanes (or block_b, if smaller)
         block = max(min(block, pl.next_power_of_2(max(batch, 1))), min(self.block_b, 32))
         return block, max(1, min(self.num_warps, block // 32))
+
+    def groups(self, batch: int, n_tiles: int) -> int:
+        """Column groups of the forward kernel for `batch` configurations and `n_tiles` output
+        tiles: doubled from 1 while the grid is short of `min_programs` (at most `max_groups`,
+        at most one group per tile)."""
+        programs = -(-batch // self.launch(batch)[0])
+        g = 1
+        while 2 * g <= min(self.max_groups, n_tiles) and programs * g < self.min_programs:
+            g *= 2
+        return g
 
 
 DEFAULT_FK_CONFIG = FKKernelConfig()
@@ -292,9 +309,11 @@ def _split_tree(t, n: int, tweaks: bool):
 class _Lanes:
     """The program's `block` configurations: masked column-tile loads / stores of (B, n) refs."""
 
-    def __init__(self, block: int, batch: int, chunk: int, dtype, tweaks: bool):
+    def __init__(self, block: int, batch: int, chunk: int, dtype, tweaks: bool, b0=None):
         self.block, self.chunk, self.dtype, self.tweaks = block, chunk, dtype, tweaks
-        self.b0 = pl.program_id(0) * block
+        # b0: the block's first row, read by the caller outside a `pl.when` (interpret mode
+        # resolves program ids only at the kernel's top level)
+        self.b0 = pl.program_id(0) * block if b0 is None else b0
         self.mask = (self.b0 + jnp.arange(block)) < batch
         self.fence_pred = None
 
@@ -356,18 +375,28 @@ class _Writer:
     """Streams the columns of one output in column order, each once its link's frame exists, and
     stores them a tile at a time (so a column's inputs need not stay live until the end)."""
 
-    def __init__(self, lanes: _Lanes, ref, cols):
+    def __init__(self, lanes: _Lanes, ref, cols, keep=None):
         self.lanes, self.ref, self.cols = lanes, ref, cols  # cols: [(link, fn(frames) -> value)]
         self.tiles = _chunks(len(cols), lanes.chunk)
+        self.keep = set(range(len(self.tiles))) if keep is None else set(keep)  # tiles this program writes
         self.next, self.tile, self.buf = 0, 0, []
 
+    def links(self):
+        """The links whose frames the kept tiles read."""
+        return {self.cols[k][0] for t in self.keep for k in range(self.tiles[t][0], sum(self.tiles[t]))}
+
     def advance(self, frames, done: int):
-        while self.next < len(self.cols) and self.cols[self.next][0] <= done:
-            self.buf.append(self.cols[self.next][1](frames))
+        while self.next < len(self.cols):
+            kept = self.tile in self.keep
+            if kept:  # another group's columns are skipped, whatever their link
+                if self.cols[self.next][0] > done:
+                    break
+                self.buf.append(self.cols[self.next][1](frames))
             self.next += 1
             start, size = self.tiles[self.tile]
-            if len(self.buf) == size:
-                self.lanes.store(self.ref, start, self.buf)
+            if self.next == start + size:
+                if kept:
+                    self.lanes.store(self.ref, start, self.buf)
                 self.buf, self.tile = [], self.tile + 1
 
 
@@ -511,10 +540,43 @@ def _centres(lanes, leaf):
 # ------------------------------------------------------------------------------------ forward
 
 
-def _fk_kernel(*refs, spec: _Spec, block: int, batch: int):
+def _output_columns(spec: _Spec) -> list[int]:
+    """Columns of each forward output, in order (poses or R and t, then spheres)."""
+    n, S = len(spec.links), len(spec.sphere_link)
+    frames = ([7 * n] if spec.poses else [9 * n, 3 * n]) if n else []
+    return frames + ([4 * S] if S else [])
+
+
+def _group_tiles(spec: _Spec, groups: int) -> list[list[set]]:
+    """Per group, per output: the tile indices it writes. The tiles of all outputs, in order, are
+    cut into `groups` contiguous runs of about equal column counts (spheres are stored by link,
+    so a run needs few links)."""
+    tiles = [(o, t, size) for o, n in enumerate(_output_columns(spec))
+             for t, (_, size) in enumerate(_chunks(n, spec.cfg.chunk))]
+    total = sum(size for *_, size in tiles)
+    out = [[set() for _ in _output_columns(spec)] for _ in range(groups)]
+    done = 0
+    for o, t, size in tiles:
+        g = min(groups - 1, (done * groups) // total)
+        out[g][o].add(t)
+        done += size
+    return out
+
+
+def _fk_kernel(*refs, spec: _Spec, block: int, batch: int, groups: int = 1):
+    if groups == 1:
+        return _fk_program(refs, spec, block, batch, None, None)
+    b0, g = pl.program_id(0) * block, pl.program_id(1)
+    for k, keep in enumerate(_group_tiles(spec, groups)):
+        pl.when(g == k)(functools.partial(_fk_program, refs, spec, block, batch, keep, b0))
+
+
+def _fk_program(refs, spec: _Spec, block: int, batch: int, keep, b0):
+    """One program's outputs: every tile (keep None) or, per output, the tile indices in `keep`."""
     q_ref, leaf, outs = _split_refs(spec, refs, block)
-    lanes = _Lanes(block, batch, spec.cfg.chunk, q_ref.dtype, spec.tweaks)
+    lanes = _Lanes(block, batch, spec.cfg.chunk, q_ref.dtype, spec.tweaks, b0)
     q = lanes.load_q(q_ref, spec.dof)
+    keeps = iter(keep if keep is not None else [None] * 3)
     writers = []
     if spec.links and spec.poses:
         P_ref, *outs = outs
@@ -528,15 +590,15 @@ def _fk_kernel(*refs, spec: _Spec, block: int, batch: int):
             return quats[l][c - 3]
 
         writers.append(_Writer(lanes, P_ref, [
-            (l, functools.partial(pose_col, l=l, c=c)) for l in spec.links for c in range(7)]))
+            (l, functools.partial(pose_col, l=l, c=c)) for l in spec.links for c in range(7)], next(keeps)))
     elif spec.links:
         R_ref, t_ref, *outs = outs
         writers.append(_Writer(lanes, R_ref, [
             (l, functools.partial(lambda F, l, r, c: F[l][0][r][c], l=l, r=r, c=c))
-            for l in spec.links for r in range(3) for c in range(3)]))
+            for l in spec.links for r in range(3) for c in range(3)], next(keeps)))
         writers.append(_Writer(lanes, t_ref, [
             (l, functools.partial(lambda F, l, r: F[l][1][r], l=l, r=r))
-            for l in spec.links for r in range(3)]))
+            for l in spec.links for r in range(3)], next(keeps)))
     if spec.spheres:
         (s_ref,) = outs
         centre = _centres(lanes, leaf)
@@ -549,13 +611,20 @@ def _fk_kernel(*refs, spec: _Spec, block: int, batch: int):
 
         writers.append(_Writer(lanes, s_ref, [
             (l, functools.partial(sphere_col, s=s, c=c))
-            for s, l in enumerate(spec.sphere_link) for c in range(4)]))
+            for s, l in enumerate(spec.sphere_link) for c in range(4)], next(keeps)))
 
     def visit(i, frames, ax):
         for w in writers:
             w.advance(frames, i)
 
-    _walk(spec, lanes, q, leaf, visit)
+    only = None
+    if keep is not None:  # the chain up to the links this group's tiles read, and no further
+        only = set()
+        for l in set().union(*(w.links() for w in writers)):
+            while l >= 0 and l not in only:
+                only.add(l)
+                l = spec.parent[l]
+    _walk(spec, lanes, q, leaf, visit, only)
 
 
 def _inputs(spec: _Spec, q2, leaves):
@@ -571,10 +640,11 @@ def _launch_fwd(spec: _Spec, q2, leaves):
     (B, 4 S),) if spheres."""
     B = q2.shape[0]
     block, warps = spec.cfg.launch(B)
+    groups = spec.cfg.groups(B, sum(len(_chunks(n, spec.cfg.chunk)) for n in _output_columns(spec)))
     outs = pl.pallas_call(
-        functools.partial(_fk_kernel, spec=spec, block=block, batch=B),
+        functools.partial(_fk_kernel, spec=spec, block=block, batch=B, groups=groups),
         out_shape=_out_shapes(spec, B, q2.dtype),
-        grid=(pl.cdiv(B, block),), interpret=spec.interpret,
+        grid=(pl.cdiv(B, block),) if groups == 1 else (pl.cdiv(B, block), groups), interpret=spec.interpret,
         compiler_params=_config.compiler_params(num_warps=warps), name="jaxmotion_fk",
     )(*_inputs(spec, q2, leaves))
     return tuple(outs)

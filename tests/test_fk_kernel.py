@@ -236,6 +236,44 @@ def test_triton_code_path_in_interpret_mode(mimic_robot, monkeypatch):
     np.testing.assert_allclose(np.asarray(g_k), np.asarray(g_r), atol=1e-5, rtol=0)
 
 
+def test_column_groups_write_what_one_program_does(mimic_robot, monkeypatch):
+    """`FKKernelConfig.max_groups`: the forward kernel's second grid axis splits the output tiles
+    into groups, each program running the chain only up to its group's links. Frames, poses and
+    spheres equal the one-group kernel's and the reference's to float rounding, every tile belongs to one group,
+    and the group count follows the grid rule."""
+    robot = mimic_robot
+    q = jnp.asarray(_random_q(robot, B, seed=42), jnp.float32)
+    cfg = K.FKKernelConfig(max_groups=4, chunk=4)  # small tiles: the mimic robot's outputs span several
+    tools = robot.tool_links
+
+    def run(q):
+        return (K.frames_and_spheres(robot, q, None, True, impl="kernel", config=cfg),
+                K.poses_and_spheres(robot, q, tools, True, impl="kernel", config=cfg),
+                K.frames_and_spheres(robot, q, None, True, impl="kernel"),
+                K.poses_and_spheres_reference(robot, q, tools, True))
+
+    jaxpr = str(jax.make_jaxpr(run)(q))
+    assert "program_id[axis=1" in jaxpr  # the grouped kernel was traced
+    grouped, grouped_p, one, ref_p = _jit(run)(q)
+    _assert_close(grouped, one, 1e-6, "grouped frames / spheres")  # float rounding: XLA may contract differently
+    _assert_close(grouped, _reference(robot, q, None), 2e-6, "grouped vs reference")
+    np.testing.assert_allclose(_sign_aligned(grouped_p[0], ref_p[0]), np.asarray(ref_p[0]), atol=2e-6, rtol=0)
+    np.testing.assert_allclose(np.asarray(grouped_p[1]), np.asarray(ref_p[1]), atol=2e-6, rtol=0)
+    spec = K._Spec(parent=tuple(robot.parent), joint_type=tuple(robot.joint_type),
+                   joint_source=tuple(robot.joint_source), sphere_link=tuple(np.asarray(robot.sphere_link).tolist()),
+                   dof=robot.dof, links=tuple(range(robot.n_links)), cfg=cfg, interpret=True, tweaks=True)
+    n_tiles = [len(K._chunks(n, cfg.chunk)) for n in K._output_columns(spec)]
+    groups = K._group_tiles(spec, 4)
+    for o, n in enumerate(n_tiles):
+        owners = [g for g in range(4) for t in groups[g][o]]
+        assert sorted(t for g in range(4) for t in groups[g][o]) == list(range(n)), owners
+    assert cfg.groups(B, sum(n_tiles)) == 4 and cfg.groups(10**6, sum(n_tiles)) == 1
+    assert K.FKKernelConfig().groups(B, sum(n_tiles)) == 1  # off by default
+    monkeypatch.setattr(K, "_INTERPRET_TWEAKS", False)  # the code Triton compiles: masked stores, joins
+    untweaked = _jit(lambda q: K.frames_and_spheres(robot, q, None, True, impl="kernel", config=cfg))(q)
+    _assert_close(untweaked, one, 1e-6, "grouped, untweaked")
+
+
 # ------------------------------------------------------------------ the FK layout, shapes, vmap
 
 
