@@ -959,7 +959,7 @@ def poses_and_spheres(robot: Robot, q, links=None, spheres: bool = True, *, impl
     """Forward kinematics as poses: `frames_and_spheres` with each frame written by the kernel as
     a pose [x, y, z, qw, qx, qy, qz] (`matrix_to_quat`'s convention: w >= 0), so that no XLA pass
     converts rotation matrices afterwards (at 1M Franka configurations that conversion and the
-    concatenation took ~1.5 ms next to the kernel's 1.9 ms on an H100, kernel_profile_fk_kernel_1m.md).
+    concatenation took ~2 ms next to the kernel's 1.9 ms on an H100, kernel_profile_fk_kernel_1m.md).
 
     Args / differentiation: as `frames_and_spheres`; the backward pass runs through the frames
     kernel (`_make_poses_fn`).
