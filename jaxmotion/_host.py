@@ -20,3 +20,26 @@ def is_traced(*trees) -> bool:
 def array_module(*trees):
     """jnp when any leaf of the pytrees is traced, else numpy."""
     return jnp if is_traced(*trees) else np
+
+
+_DEVICE_LEAVES: dict = {}
+
+
+def device_leaves(tree):
+    """`tree` with its Python-float leaves as float32 device scalars, made once per distinct tree
+    (a small cache): a Python float passed to a jitted function is copied to the device on every
+    call, one host-to-device copy each, before the program can start (the geometric planner's
+    config has 9 such leaves; kernel_profile_graph_8165.md found 11 host-to-device copies per query).
+    Trees with other leaves, or any call inside a caller's trace, get `tree` back unchanged."""
+    from jax._src import core
+
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    clean = getattr(core, "trace_state_clean", lambda: False)()
+    if not clean or not leaves or not all(type(x) is float for x in leaves):
+        return tree
+    key = (treedef, tuple(leaves))
+    if key not in _DEVICE_LEAVES:
+        if len(_DEVICE_LEAVES) >= 64:  # distinct configs are few; bound it anyway
+            _DEVICE_LEAVES.clear()
+        _DEVICE_LEAVES[key] = jax.tree_util.tree_unflatten(treedef, [jnp.asarray(x, jnp.float32) for x in leaves])
+    return _DEVICE_LEAVES[key]

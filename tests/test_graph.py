@@ -462,6 +462,24 @@ FRANKA_CFG = GraphPlannerConfig(rounds=6, samples=32, k=8, max_waypoints=24, sho
                                 shortcut_candidates=8, post_budget=4096, check_chunk=2048)
 
 
+def test_config_floats_go_to_the_device_once():
+    """plan_path(_batch) pass the config's float leaves as cached device scalars (`device_leaves`):
+    a Python float leaf is a host-to-device copy on every call. Equal configs share one entry; a
+    call inside a caller's trace gets the config back as it was (no tracer is cached)."""
+    from jaxmotion._host import device_leaves
+
+    cfg = GraphPlannerConfig(c_max=1.3)
+    dev = device_leaves(cfg)
+    assert dev is device_leaves(GraphPlannerConfig(c_max=1.3)) and dev is not device_leaves(GraphPlannerConfig())
+    leaves = jax.tree_util.tree_leaves(dev)
+    assert all(isinstance(x, jax.Array) and x.dtype == jnp.float32 for x in leaves)
+    np.testing.assert_allclose([float(x) for x in leaves], jax.tree_util.tree_leaves(cfg), rtol=1e-7)
+    seen = []
+    jax.jit(lambda x: seen.append(device_leaves(cfg) is cfg) or x)(1.0)
+    assert seen == [True]
+    assert device_leaves((1, 2.0)) == (1, 2.0)  # a non-float leaf: unchanged
+
+
 @pytest.fixture(scope="module")
 def franka_case():
     from jaxmotion.costs.collision import in_collision

@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxmotion._host import device_leaves
 from jaxmotion.costs.collision import in_collision
 from jaxmotion.planning.graph_batch import plan_batch_core
 from jaxmotion.planning.graph_core import GraphPlannerConfig, GraphResult, plan_path_core
@@ -53,6 +54,11 @@ def _plan_path_batch(robot, world, start, goal, config, key, goal_mask, margin, 
     return plan_batch_core(lambda w, q: ~in_collision(robot, w, q, margin, self_collision), world,
                            world_batched, robot.lower, robot.upper, start, goal, robot.retract,
                            config, keys, goal_mask, lanes)
+
+
+def _margin(margin):
+    # a Python number: one cached device scalar (no host-to-device copy per call); a traced one as is
+    return device_leaves(float(margin)) if isinstance(margin, (int, float)) else jnp.float32(margin)
 
 
 def _check_shapes(robot, start, goal, batched: bool):
@@ -92,7 +98,7 @@ def plan_path(robot, world, start, goal_q, config: GraphPlannerConfig | None = N
     key = jax.random.PRNGKey(0) if key is None else key
     gm = None if goal_mask is None else jnp.asarray(goal_mask, bool)
     return _plan_path(robot, world, jnp.asarray(start, jnp.float32), jnp.asarray(goal_q, jnp.float32),
-                      config, key, gm, jnp.float32(margin), self_collision)
+                      device_leaves(config), key, gm, _margin(margin), self_collision)
 
 
 def plan_path_batch(robot, world, start, goal_q, config: GraphPlannerConfig | None = None,
@@ -117,8 +123,8 @@ def plan_path_batch(robot, world, start, goal_q, config: GraphPlannerConfig | No
         raise ValueError(f"batched world has {np.shape(world.cuboid_mask)[0]} worlds for {n} queries")
     gm = None if goal_mask is None else jnp.asarray(goal_mask, bool)
     return _plan_path_batch(robot, world, jnp.asarray(start, jnp.float32),
-                            jnp.asarray(goal_q, jnp.float32), config, key, gm, jnp.float32(margin),
-                            self_collision, lanes, world_batched)
+                            jnp.asarray(goal_q, jnp.float32), device_leaves(config), key, gm,
+                            _margin(margin), self_collision, lanes, world_batched)
 
 
 def path_seeds(result: GraphResult, horizon: int) -> jax.Array:
