@@ -25,21 +25,24 @@ def array_module(*trees):
 _DEVICE_LEAVES: dict = {}
 
 
-def device_leaves(tree):
-    """`tree` with its Python-float leaves as float32 device scalars, made once per distinct tree
-    (a small cache): a Python float passed to a jitted function is copied to the device on every
-    call, one host-to-device copy each, before the program can start (the geometric planner's
-    config has 9 such leaves; kernel_profile_graph_8165.md found 11 host-to-device copies per query).
-    Trees with other leaves, or any call inside a caller's trace, get `tree` back unchanged."""
+def device_leaves(tree, dtype=None):
+    """`tree` with its Python-float leaves as device scalars, made once per distinct tree (a small
+    cache): a Python float passed to a jitted function is copied to the device on every call, one
+    host-to-device copy each, before the program can start (the geometric planner's config has 9
+    such leaves; kernel_profile_graph_8165.md found 11 host-to-device copies per query). With
+    `dtype` None the scalars are weakly typed, like the Python floats that a jitted function
+    receives, so the program and its compile are the ones those floats gave; otherwise they have
+    that dtype. Trees with other leaves, and any call inside a caller's trace, get `tree` back
+    unchanged."""
     from jax._src import core
 
     leaves, treedef = jax.tree_util.tree_flatten(tree)
     clean = getattr(core, "trace_state_clean", lambda: False)()
     if not clean or not leaves or not all(type(x) is float for x in leaves):
         return tree
-    key = (treedef, tuple(leaves))
+    key = (treedef, tuple(leaves), bool(jax.config.jax_enable_x64), dtype)
     if key not in _DEVICE_LEAVES:
         if len(_DEVICE_LEAVES) >= 64:  # distinct configs are few; bound it anyway
             _DEVICE_LEAVES.clear()
-        _DEVICE_LEAVES[key] = jax.tree_util.tree_unflatten(treedef, [jnp.asarray(x, jnp.float32) for x in leaves])
+        _DEVICE_LEAVES[key] = jax.tree_util.tree_unflatten(treedef, [jnp.asarray(x, dtype) for x in leaves])
     return _DEVICE_LEAVES[key]

@@ -472,12 +472,14 @@ def test_config_floats_go_to_the_device_once():
     dev = device_leaves(cfg)
     assert dev is device_leaves(GraphPlannerConfig(c_max=1.3)) and dev is not device_leaves(GraphPlannerConfig())
     leaves = jax.tree_util.tree_leaves(dev)
-    assert all(isinstance(x, jax.Array) and x.dtype == jnp.float32 for x in leaves)
+    assert all(isinstance(x, jax.Array) and x.dtype == jnp.float32 and x.weak_type for x in leaves)
     np.testing.assert_allclose([float(x) for x in leaves], jax.tree_util.tree_leaves(cfg), rtol=1e-7)
     seen = []
     jax.jit(lambda x: seen.append(device_leaves(cfg) is cfg) or x)(1.0)
     assert seen == [True]
     assert device_leaves((1, 2.0)) == (1, 2.0)  # a non-float leaf: unchanged
+    m = device_leaves(0.01, jnp.float32)
+    assert m is device_leaves(0.01, jnp.float32) and m.dtype == jnp.float32 and not m.weak_type
 
 
 @pytest.fixture(scope="module")

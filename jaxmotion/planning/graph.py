@@ -57,8 +57,13 @@ def _plan_path_batch(robot, world, start, goal, config, key, goal_mask, margin, 
 
 
 def _margin(margin):
-    # a Python number: one cached device scalar (no host-to-device copy per call); a traced one as is
-    return device_leaves(float(margin)) if isinstance(margin, (int, float)) else jnp.float32(margin)
+    # a Python number: one cached float32 device scalar (no host-to-device copy per call), the
+    # argument that jnp.float32(margin) gave; anything else (traced, an array) as before
+    if isinstance(margin, (int, float)):
+        m = device_leaves(float(margin), jnp.float32)
+        if isinstance(m, jax.Array) and not isinstance(m, jax.core.Tracer):
+            return m
+    return jnp.float32(margin)
 
 
 def _check_shapes(robot, start, goal, batched: bool):

@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxmotion import status as st
+from jaxmotion._host import device_leaves
 from jaxmotion._pytree import pytree_dataclass, static_field
 from jaxmotion.costs.backend import check_impl, self_cost, world_cost
 from jaxmotion.costs.collision import self_collision_distance, sphere_world_distance
@@ -348,7 +349,8 @@ def mpc_step(robot: Robot, world: Optional[World], state: MPCState, q, goal, qd=
         raise ValueError(f"MPCState is for horizon x dof {tuple(state.mean.shape)}, config wants "
                          f"{(config.horizon, robot.dof)}: make it with mpc_init(robot, config)")
     gp, gq, joint_goal = _goal_arrays(robot, goal)
-    return _step_jit(robot, world, state, q, qd, qdd, gp, gq, config, joint_goal)
+    # the config's float leaves as cached device scalars: 23 host-to-device copies a step otherwise
+    return _step_jit(robot, world, state, q, qd, qdd, gp, gq, device_leaves(config), joint_goal)
 
 
 def _rollout(robot, world, q0, gp, gq, key, steps: int, cfg: MPCConfig, joint_goal: bool):
@@ -382,4 +384,4 @@ def mpc_rollout(robot: Robot, world: Optional[World], q0, goal, steps: int, conf
     _check_world(world)
     gp, gq, joint_goal = _goal_arrays(robot, goal)
     key = jax.random.PRNGKey(0) if key is None else key
-    return _rollout_jit(robot, world, q0, gp, gq, key, steps, config, joint_goal)
+    return _rollout_jit(robot, world, q0, gp, gq, key, steps, device_leaves(config), joint_goal)
