@@ -524,6 +524,21 @@ def franka_case():
     return robot, worlds, np.asarray(starts), np.asarray(goals), res, collide
 
 
+def test_warm_batch_call_copies_nothing_to_the_device(franka_case):
+    """A warm plan_path_batch call with device arrays in makes no host-to-device transfer: the
+    config's floats and the margin are cached device scalars (`device_leaves`), not a copy each
+    per call (jax's transfer guard raises on any)."""
+    from jaxmotion.planning.graph import plan_path_batch
+    from jaxmotion.world import stack_worlds
+
+    robot, worlds, starts, goals, res, _ = franka_case
+    world, s, g = stack_worlds(worlds), jnp.asarray(starts), jnp.asarray(goals)
+    key = jax.random.PRNGKey(0)
+    with jax.transfer_guard_host_to_device("disallow"):
+        again = plan_path_batch(robot, world, s, g, FRANKA_CFG, key, lanes=4)
+    np.testing.assert_array_equal(np.asarray(again.status), res.status)
+
+
 def test_franka_statuses_match_independent_checks(franka_case):
     robot, worlds, starts, goals, res, collide = franka_case
     for i, w in enumerate(worlds):
