@@ -184,9 +184,13 @@ def main(argv=None):
 
     # ---- single queries, after warm-up
     keys = jax.random.split(jax.random.PRNGKey(0), n)
+    from bench.plan_launches import capture
+    from jaxmotion.planning import graph as graph_mod
+    seen, originals = capture(graph_mod, ["_plan_path"])  # the program's arguments, for --launches
     t0 = time.perf_counter()
     block(plan_path(robot, worlds[0], starts[0], goals[0], config, keys[0]))
     compile_single = time.perf_counter() - t0
+    graph_mod._plan_path = originals["_plan_path"]  # the timed calls run without the wrapper
     for i in range(min(3, n)):
         block(plan_path(robot, worlds[i], starts[i], goals[i], config, keys[i]))
     single = []
@@ -201,9 +205,7 @@ def main(argv=None):
           flush=True)
     if args.launches:
         from bench.plan_launches import write_launches
-        from jaxmotion.planning import graph as graph_mod
-        write_launches(f"{args.name}_launches", graph_mod._plan_path,
-                       ((robot, worlds[0], starts[0], goals[0], config, keys[0], None, jnp.float32(0.0), True), {}),
+        write_launches(f"{args.name}_launches", originals["_plan_path"], seen["_plan_path"],
                        float(np.median([s["time"] for s in single])) * 1e3, "plan_path, one query",
                        program="plan_path (one query)", what="the geometric planner's program",
                        notes=f"The planner's round loop counts as one round; the median query here used "

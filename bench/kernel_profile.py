@@ -215,6 +215,9 @@ def main(argv=None) -> int:
     from bench.motion_gen import capacity_for, load_dataset, scenes_interleaved
 
     robot = jm.load_robot("franka_panda")
+    # made before any call: a key built inside the timed call would add its own work and copy
+    keys = [jax.random.PRNGKey(i) for i in range(2 + args.calls)]
+    captured = None  # (module, name) of the jitted program a mode's public call runs
     if args.what not in ("graph_batch", "fk"):  # one problem per call: the first of each scene in turn
         problems, allp = load_dataset("mbm", None, cage_fix=True)
         cap = capacity_for(allp)
@@ -234,10 +237,8 @@ def main(argv=None) -> int:
         bg = jnp.asarray([p["goal"] for p in gp], jnp.float32)
         cfg = GraphPlannerConfig(resolution=RESOLUTION)
         lanes = args.lanes or None
-        call_args = lambda i: (robot, bw, bs, bg, cfg, jax.random.PRNGKey(i), None, jnp.float32(0.0), True,  # noqa: E731
-                               lanes, True)
-        run = lambda i: gmod._plan_path_batch(*call_args(i))  # noqa: E731
-        lower = lambda: gmod._plan_path_batch.lower(*call_args(0))  # noqa: E731
+        run = lambda i: gmod.plan_path_batch(robot, bw, bs, bg, cfg, keys[i], lanes=lanes)  # noqa: E731
+        captured = (gmod, "_plan_path_batch")
         label = f"plan_path_batch, {len(gp)} joint-goal problems in one call, lanes={lanes}"
     elif args.what == "fk":  # jm.forward_kinematics (link poses, tool poses, spheres), as bench.kinematics
         qs = [jax.random.uniform(jax.random.PRNGKey(i), (args.batch, robot.dof), minval=robot.lower,
@@ -256,26 +257,29 @@ def main(argv=None) -> int:
 
         cfg = GraphPlannerConfig(resolution=RESOLUTION)
         goals = [jnp.asarray(p["goal"], jnp.float32) for p in order]
-        fn = gmod._plan_path
-        call_args = lambda i: (robot, worlds[i], starts[i], goals[i], cfg, jax.random.PRNGKey(i), None,  # noqa: E731
-                               jnp.float32(0.0), True)
-        run = lambda i: fn(*call_args(i))  # noqa: E731
-        lower = lambda: fn.lower(*call_args(0))  # noqa: E731
+        run = lambda i: gmod.plan_path(robot, worlds[i], starts[i], goals[i], cfg, keys[i])  # noqa: E731
+        captured = (gmod, "_plan_path")
         label = f"plan_path, joint goals, {cfg.rounds} rounds max"
     else:
         from jaxmotion.planning import motion_gen as mg
-        from bench.plan_launches import capture
 
         fk = jax.jit(lambda q: jm.forward_kinematics(robot, q).tool_poses[..., 0, :])
         goals = [fk(jnp.asarray(p["goal"], jnp.float32)) for p in order]
         meshes = jm.load_collision_meshes(robot)
         cfg = jm.PlanConfig()
-        seen, originals = capture(mg, ["_plan_batch_jit"])
-        run = lambda i: jm.plan(robot, worlds[i], starts[i], goals[i], cfg, jax.random.PRNGKey(i), meshes)  # noqa: E731
-        lower = lambda: originals["_plan_batch_jit"].lower(*seen["_plan_batch_jit"][0], **seen["_plan_batch_jit"][1])  # noqa: E731
+        run = lambda i: jm.plan(robot, worlds[i], starts[i], goals[i], cfg, keys[i], meshes)  # noqa: E731
+        captured = (mg, "_plan_batch_jit")
         label = "jm.plan, pose goals, default PlanConfig, mesh check on"
+    if captured is not None:  # the public entry point runs; its jitted program's arguments are kept
+        from bench.plan_launches import capture
+
+        mod, name = captured
+        seen, originals = capture(mod, [name])
     for i in range(2):  # compile, then warm on other data
         jax.block_until_ready(run(i))
+    if captured is not None:  # the traced calls run without the capturing wrapper
+        setattr(mod, name, originals[name])
+        lower = lambda: originals[name].lower(*seen[name][0], **seen[name][1])  # noqa: E731
     text = lower().compile().as_text()
     module = re.search(r"HloModule ([\w.\-]+)", text).group(1)
     sources = hlo_sources(text)
