@@ -547,12 +547,17 @@ def _output_columns(spec: _Spec) -> list[int]:
     return frames + ([4 * S] if S else [])
 
 
+def _tiles(spec: _Spec) -> list[tuple[int, int, int]]:
+    """(output, tile index, columns) of every forward output tile, in order."""
+    return [(o, t, size) for o, n in enumerate(_output_columns(spec))
+            for t, (_, size) in enumerate(_chunks(n, spec.cfg.chunk))]
+
+
 def _group_tiles(spec: _Spec, groups: int) -> list[list[set]]:
     """Per group, per output: the tile indices it writes. The tiles of all outputs, in order, are
     cut into `groups` contiguous runs of about equal column counts (spheres are stored by link,
     so a run needs few links)."""
-    tiles = [(o, t, size) for o, n in enumerate(_output_columns(spec))
-             for t, (_, size) in enumerate(_chunks(n, spec.cfg.chunk))]
+    tiles = _tiles(spec)
     total = sum(size for *_, size in tiles)
     out = [[set() for _ in _output_columns(spec)] for _ in range(groups)]
     done = 0
@@ -640,7 +645,7 @@ def _launch_fwd(spec: _Spec, q2, leaves):
     (B, 4 S),) if spheres."""
     B = q2.shape[0]
     block, warps = spec.cfg.launch(B)
-    groups = spec.cfg.groups(B, sum(len(_chunks(n, spec.cfg.chunk)) for n in _output_columns(spec)))
+    groups = spec.cfg.groups(B, len(_tiles(spec)))
     outs = pl.pallas_call(
         functools.partial(_fk_kernel, spec=spec, block=block, batch=B, groups=groups),
         out_shape=_out_shapes(spec, B, q2.dtype),

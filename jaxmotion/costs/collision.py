@@ -432,8 +432,9 @@ def self_collision_layout() -> str:
     ~S^2 / P times the arithmetic (5.4x for the Franka), no gathers, and (where XLA fuses, as it did
     for the cost on the CPU) nothing of size P or S^2 written. The same results up to float rounding
     (a row-major argmax picks the table's first maximising pair, so the table must be in row-major
-    order without repeats; another table falls back to 'pairs'). Which is faster on a GPU is for
-    `bench.collision` and `bench.motion_gen` to say; 'pairs' stays the default until they have.
+    order without repeats; another table falls back to 'pairs'). On an H200 'dense' was slower:
+    131 against 100 us for trajopt's value and gradient (bench/results/collision_dense_h200.md), and
+    13.26 against 12.73 ms per planner query (graph_ab_8165.md), so 'pairs' is the default.
     """
     v = os.environ.get("JAXMOTION_SELF_COLLISION", "pairs")
     if v not in SELF_COLLISION_LAYOUTS:

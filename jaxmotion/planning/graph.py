@@ -60,8 +60,8 @@ def _margin(margin):
     # a Python number: one cached float32 device scalar (no host-to-device copy per call), the
     # argument that jnp.float32(margin) gave; anything else (traced, an array) as before
     if isinstance(margin, (int, float)):
-        m = device_leaves(float(margin), jnp.float32)
-        if isinstance(m, jax.Array) and not isinstance(m, jax.core.Tracer):
+        m = device_leaves(float(margin), jnp.float32)  # the float itself under a caller's trace
+        if isinstance(m, jax.Array):
             return m
     return jnp.float32(margin)
 

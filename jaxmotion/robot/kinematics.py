@@ -304,20 +304,22 @@ def forward_kinematics(robot: Robot, q) -> Kinematics:
     """Link poses, tool poses and collision spheres for joint positions `q` (..., dof).
 
     Any batch shape; differentiable in `q` and in the robot's dynamic leaves. Outputs are in the
-    base-link frame. Unused outputs cost nothing under jit (XLA removes them).
+    base-link frame. In the XLA layouts unused outputs cost nothing under jit (XLA removes them);
+    the kernel layout writes all of them, so callers that need only some use `sphere_positions` /
+    `tool_poses`.
 
     >>> from jaxmotion import load_robot
     >>> robot = load_robot("franka_panda")
     >>> forward_kinematics(robot, robot.retract).spheres.shape
     (61, 4)
     """
-    tools = list(robot.tool_links)
     if fk_layout() == "kernel":
         link_poses, spheres = _kernel_poses(robot, q, None, True)
-        return Kinematics(link_poses=link_poses, tool_poses=link_poses[..., tools, :], spheres=spheres)
-    R, t = link_frames(robot, q)
-    spheres = _spheres_from_frames(robot, R, t)
-    link_poses = jnp.concatenate([t, matrix_to_quat(R)], axis=-1)
+    else:
+        R, t = link_frames(robot, q)
+        spheres = _spheres_from_frames(robot, R, t)
+        link_poses = jnp.concatenate([t, matrix_to_quat(R)], axis=-1)
+    tools = list(robot.tool_links)
     return Kinematics(link_poses=link_poses, tool_poses=link_poses[..., tools, :], spheres=spheres)
 
 
