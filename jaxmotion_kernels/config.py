@@ -38,6 +38,13 @@ class KernelConfig:
             count rounded up to a power of two is at most this (0 = never: the pair loop). The
             tile kernel is exact (tests) but not yet timed on a GPU, hence off by default.
         self_tile_block_b: configurations per program of the tile kernel.
+        self_gather_max_batch: batches of at most this many configurations use the gather kernel
+            (chunks of the pair table as gathered (pairs, configurations) tiles), for the cost, its
+            gradient and `self_collision_distance`, also under `impl="auto"`. 0 = never, the default
+            until a GPU run measures it; `JAXMOTION_SELF_GATHER_MAX_BATCH` sets the default config's.
+        self_gather_pairs: pairs per chunk of the gather kernel.
+        self_gather_block_b: configurations per program of the gather kernel.
+        self_gather_num_warps: warps per program of the gather kernel.
         world_block: largest lane (sphere-timestep) block of the sphere-vs-world kernels.
         world_num_warps: warps per program of the sphere-vs-world kernels.
         world_min_programs: shrink the world block (down to 32 lanes) until the grid has at
@@ -52,6 +59,10 @@ class KernelConfig:
     self_auto_min_batch: int = 8192
     self_tile_max_spheres: int = 0
     self_tile_block_b: int = 32
+    self_gather_max_batch: int = 0
+    self_gather_pairs: int = 128
+    self_gather_block_b: int = 8
+    self_gather_num_warps: int = 4
     world_block: int = 64
     world_num_warps: int = 1
     world_min_programs: int = 512
@@ -59,7 +70,7 @@ class KernelConfig:
 
     def __post_init__(self):
         for name in ("self_block_b", "self_tile_block_b", "world_block", "self_num_warps",
-                     "world_num_warps"):
+                     "world_num_warps", "self_gather_pairs", "self_gather_block_b", "self_gather_num_warps"):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1 or v & (v - 1):
                 raise ValueError(f"KernelConfig.{name} must be a power of two, got {v!r}")
@@ -76,7 +87,17 @@ def _next_pow2(n: int) -> int:
     return 1 << (int(n) - 1).bit_length()
 
 
-DEFAULT_CONFIG = KernelConfig()
+def _env_int(name: str, default: int) -> int:
+    v = os.environ.get(name, "").strip()
+    if not v:
+        return default
+    try:
+        return int(v)
+    except ValueError:
+        raise ValueError(f"{name} must be an integer, got {v!r}") from None
+
+
+DEFAULT_CONFIG = KernelConfig(self_gather_max_batch=_env_int("JAXMOTION_SELF_GATHER_MAX_BATCH", 0))
 
 
 def on_gpu() -> bool:

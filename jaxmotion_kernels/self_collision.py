@@ -175,9 +175,85 @@ def _self_collision_tile_kernel(sph_ref, allow_ref, cost_ref, *grad_refs, n_sphe
                 ux, uy, uz, ud, dtype)
 
 
+def _self_collision_gather_kernel(sph_ref, pi_ref, pj_ref, val_ref, *grad_refs, n_chunks: int, pc: int,
+                                  block_b: int, distance: bool):
+    """Gather variant, for small batches: one program takes `block_b` configurations and the pair
+    table in `n_chunks` static chunks of `pc` pairs; each chunk is one (pc, block_b) tile whose
+    spheres are gathered by pair index, so every pair of the chunk is evaluated at once (the pair
+    loop walks them one at a time, and a trajopt-sized batch has too few programs to hide that).
+    `sph_ref` is (4, S + 1, B_pad) with r + buffer, disabled spheres and the padding sphere S at
+    -2 FAR_DISTANCE; padded pairs are (S, S). Writes the cost max(0, max pen) (`distance`: the
+    signed distance min(-max pen, FAR_DISTANCE)) and, with `grad_refs`, the first maximising pair
+    and its unit direction."""
+    b0 = pl.program_id(0) * block_b
+    cols = pl.ds(b0, block_b)
+    rows = jnp.arange(pc, dtype=jnp.int32)[:, None]
+    best = bk = None
+    for c in range(n_chunks):
+        ii = pi_ref[pl.ds(c * pc, pc)]
+        jj = pj_ref[pl.ds(c * pc, pc)]
+        dx, dy, dz, rr = (sph_ref[k, ii, cols] + (sph_ref[k, jj, cols] if k == 3 else -sph_ref[k, jj, cols])
+                          for k in range(4))
+        pen = rr - jnp.sqrt(dx * dx + dy * dy + dz * dz)
+        if best is None:
+            best, bk = pen, jnp.broadcast_to(rows, (pc, block_b))
+        else:  # strict: ties keep the earlier chunk's pair
+            better = pen > best
+            best, bk = jnp.where(better, pen, best), jnp.where(better, rows + c * pc, bk)
+    val = jnp.max(best, axis=0)  # (block_b,)
+    if distance:
+        val_ref[cols] = jnp.minimum(-val, FAR_DISTANCE).astype(val_ref.dtype)
+        return
+    val_ref[cols] = jnp.maximum(val, 0.0).astype(val_ref.dtype)
+    if not grad_refs:
+        return
+    k = jnp.min(jnp.where(best == val[None, :], bk, n_chunks * pc), axis=0)  # the first maximising pair
+    gi, gj = pi_ref[k], pj_ref[k]
+    lanes = b0 + jnp.arange(block_b, dtype=jnp.int32)
+    ux, uy, uz = (sph_ref[c, gi, lanes] - sph_ref[c, gj, lanes] for c in range(3))
+    ud = jnp.sqrt(ux * ux + uy * uy + uz * uz)
+    hit = val > 0
+    none = jnp.full((block_b,), -1, jnp.int32)
+    _store_grad(grad_refs, b0, block_b, lanes >= 0, jnp.where(hit, gi, none), jnp.where(hit, gj, none),
+                ux, uy, uz, ud, sph_ref.dtype)
+
+
+def _gather_launch(spheres, buffer, pairs_np, mode: str, cfg: _config.KernelConfig, interpret: bool):
+    """spheres (B, S, 4) -> mode "cost": cost (B,); "grad": cost, pair (2, B) int32, u (3, B);
+    "distance": signed distance (B,)."""
+    B, S, _ = spheres.shape
+    dtype = spheres.dtype
+    block_b = min(cfg.self_gather_block_b, pl.next_power_of_2(max(B, 1)))
+    pc = min(cfg.self_gather_pairs, pl.next_power_of_2(pairs_np.shape[0]))
+    n_chunks = -(-pairs_np.shape[0] // pc)
+    b_pad = -(-B // block_b) * block_b
+    # padded configurations and the padding sphere S have r = 0: disabled, like r <= 0 spheres
+    sph = jnp.pad(spheres, ((0, b_pad - B), (0, 1), (0, 0)))
+    r = sph[..., 3]
+    buf = jnp.concatenate([buffer.astype(dtype), jnp.zeros((1,), dtype)])
+    rb = jnp.where(r > 0, r + buf, -2.0 * FAR_DISTANCE)  # a disabled pair's -pen exceeds FAR_DISTANCE
+    sph_t = jnp.transpose(jnp.concatenate([sph[..., :3], rb[..., None]], axis=-1), (2, 1, 0))  # (4, S+1, B_pad)
+    padded = np.full((n_chunks * pc, 2), S, np.int32)
+    padded[: pairs_np.shape[0]] = pairs_np
+    out_shape = [jax.ShapeDtypeStruct((b_pad,), dtype)]
+    if mode == "grad":
+        out_shape += [jax.ShapeDtypeStruct((2, b_pad), jnp.int32), jax.ShapeDtypeStruct((3, b_pad), dtype)]
+    outs = pl.pallas_call(
+        functools.partial(_self_collision_gather_kernel, n_chunks=n_chunks, pc=pc, block_b=block_b,
+                          distance=mode == "distance"),
+        out_shape=out_shape, grid=(b_pad // block_b,), interpret=interpret,
+        compiler_params=_config.compiler_params(num_warps=cfg.self_gather_num_warps),
+        name="jaxmotion_self_collision_gather",
+    )(sph_t, jnp.asarray(padded[:, 0]), jnp.asarray(padded[:, 1]))
+    outs = [o[..., :B] for o in outs]
+    return outs if mode == "grad" else outs[0]
+
+
 def _launch(spheres, buffer, pairs_np, with_grad: bool, cfg: _config.KernelConfig, interpret: bool):
     """spheres (B, S, 4) -> cost (B,) [, pair (2, B) int32, u (3, B)]."""
     B, S, _ = spheres.shape
+    if B <= cfg.self_gather_max_batch:
+        return _gather_launch(spheres, buffer, pairs_np, "grad" if with_grad else "cost", cfg, interpret)
     dtype = spheres.dtype
     r = spheres[..., 3]
     rb = jnp.where(r > 0, r + buffer.astype(dtype), -FAR_DISTANCE)  # disabled: never penetrates
@@ -255,8 +331,9 @@ def self_collision(spheres: jax.Array, pairs, buffer: jax.Array, *, impl: str = 
         spheres: (..., S, 4) sphere centres xyz and radii (metres), one frame per configuration.
         pairs: (P, 2) static integer table of sphere pairs to check (e.g. Robot.self_collision_pairs).
         buffer: (S,) per-sphere self-collision buffer added to the radius.
-        impl: "auto" (kernel on GPU for batches >= `config.self_auto_min_batch`, see
-            `config.use_kernels`), "kernel" or "reference".
+        impl: "auto" (on a GPU, see `config.use_kernels`: the gather kernel for batches up to
+            `config.self_gather_max_batch`, the pair-loop kernel from `config.self_auto_min_batch`,
+            the reference between), "kernel" or "reference".
         interpret: Pallas interpret mode; None = only when not on a GPU.
         config: block sizes (`KernelConfig`).
 
@@ -279,8 +356,9 @@ def self_collision(spheres: jax.Array, pairs, buffer: jax.Array, *, impl: str = 
     pairs_np = _check_pairs(pairs, S)
     cfg = config or _config.DEFAULT_CONFIG
     batch = spheres.shape[:-2]
+    n = int(np.prod(batch))
     use = _config.resolve_impl(impl)
-    if use == "reference" or (impl == "auto" and int(np.prod(batch)) < cfg.self_auto_min_batch):
+    if use == "reference" or (impl == "auto" and cfg.self_auto_min_batch > n > cfg.self_gather_max_batch):
         return self_collision_reference(spheres, pairs_np, buffer)
     if pairs_np.shape[0] == 0 or int(np.prod(batch)) == 0:
         return jnp.zeros(batch, spheres.dtype)
@@ -290,3 +368,38 @@ def self_collision(spheres: jax.Array, pairs, buffer: jax.Array, *, impl: str = 
     cost = _self_collision_kernel_fn(flat, buffer.astype(spheres.dtype), _costs.PairTable(StaticArray(pairs_np), S), cfg,
                                      _config.resolve_interpret(interpret))
     return cost.reshape(batch)
+
+
+def self_collision_distance(spheres: jax.Array, pairs, buffer: jax.Array, *, impl: str = "auto",
+                            interpret: bool | None = None,
+                            config: _config.KernelConfig | None = None) -> jax.Array:
+    """Smallest signed surface distance over the sphere pairs, as
+    `jaxmotion.costs.collision.self_collision_distance` (the reference): min over pairs of enabled
+    spheres of |c_i - c_j| - (r_i + b_i) - (r_j + b_j), FAR_DISTANCE with none. For validity checks
+    (no gradient).
+
+    Args:
+        spheres: (..., S, 4); pairs: (P, 2) static table; buffer: (S,).
+        impl: "auto" (the gather kernel on a GPU for batches up to `config.self_gather_max_batch`,
+            else the reference), "kernel" (the gather kernel) or "reference".
+    Returns:
+        (...,) distances.
+    """
+    spheres = jnp.asarray(spheres)
+    if spheres.ndim < 2 or spheres.shape[-1] != 4:
+        raise ValueError(f"spheres must be (..., S, 4), got {spheres.shape}")
+    S = spheres.shape[-2]
+    buffer = jnp.asarray(buffer, spheres.dtype)
+    if buffer.shape != (S,):
+        raise ValueError(f"buffer must be ({S},), got {buffer.shape}")
+    pairs_np = _check_pairs(pairs, S)
+    cfg = config or _config.DEFAULT_CONFIG
+    batch = spheres.shape[:-2]
+    n = int(np.prod(batch))
+    if _config.resolve_impl(impl) == "reference" or (impl == "auto" and n > cfg.self_gather_max_batch):
+        return _costs.self_collision_distance(spheres, pairs_np, buffer)
+    if pairs_np.shape[0] == 0 or n == 0:
+        return jnp.full(batch, FAR_DISTANCE, spheres.dtype)
+    d = _gather_launch(spheres.reshape((-1, S, 4)), buffer, pairs_np, "distance", cfg,
+                       _config.resolve_interpret(interpret))
+    return d.reshape(batch)
