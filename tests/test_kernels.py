@@ -94,10 +94,16 @@ def self_fns():
         return jax.jit(f), jax.jit(vg)
 
     return {"reference": make("reference", None), "tile": make("kernel", SMALL),
-            "loop": make("kernel", dataclasses.replace(SMALL, self_tile_max_spheres=0))}
+            "loop": make("kernel", dataclasses.replace(SMALL, self_tile_max_spheres=0)),
+            "gather": make("kernel", GATHER)}
 
 
-@pytest.mark.parametrize("variant", ["tile", "loop"])
+# several pair chunks (45 pairs in chunks of 8, the last one padded) and a partial last block
+GATHER = dataclasses.replace(SMALL, self_gather_max_batch=1 << 30, self_gather_pairs=8, self_gather_block_b=4,
+                             self_gather_num_warps=1)
+
+
+@pytest.mark.parametrize("variant", ["tile", "loop", "gather"])
 @pytest.mark.parametrize("seed,batch", [(0, (37,)), (1, (3, 5)), (2, (1,))])
 def test_self_collision_matches_reference(self_fns, variant, seed, batch):
     sph = _self_inputs(seed, batch)
@@ -112,6 +118,35 @@ def test_self_collision_matches_reference(self_fns, variant, seed, batch):
     _close(gbk, gbr, 1e-5, "d/d buffer")
     assert np.all(np.asarray(gsk)[..., 3, :] == 0) and np.all(np.asarray(gsk)[..., 5, :] == 0), \
         "disabled spheres got a gradient"
+
+
+@pytest.mark.parametrize("seed,batch", [(3, (37,)), (4, (2, 3))])
+def test_self_collision_distance_matches_reference(seed, batch):
+    from jaxmotion.costs.collision import self_collision_distance as reference
+    from jaxmotion_kernels.self_collision import self_collision_distance
+
+    sph = _self_inputs(seed, batch)
+    f = jax.jit(lambda s: self_collision_distance(s, PAIRS, BUFFER, impl="kernel", config=GATHER))
+    d, r = f(sph), reference(sph, PAIRS, BUFFER)
+    assert np.any(np.asarray(r) < 0) and np.any(np.asarray(r) > 0)
+    _close(d, r, 1e-6, "self-collision distance")
+    off = sph.at[..., 3].set(0.0)  # every sphere disabled: FAR_DISTANCE, as the reference
+    _close(f(off), reference(off, PAIRS, BUFFER), 0.0, "distance with every sphere disabled")
+    # the policy: "auto" takes the gather kernel only up to self_gather_max_batch
+    assert kcfg.DEFAULT_CONFIG.self_gather_max_batch == int(
+        __import__("os").environ.get("JAXMOTION_SELF_GATHER_MAX_BATCH", "0") or 0)
+
+
+def test_self_collision_gather_ties_pick_first_pair():
+    # three pairs with the same penetration: the first in table order carries the gradient
+    sph = jnp.array([[[0.0, 0, 0, 0.1], [0.15, 0, 0, 0.1], [0.0, 0.15, 0, 0.1], [0.0, 0, 0.15, 0.1]]])
+    pairs = np.array([[0, 2], [0, 1], [0, 3]])
+    buf = jnp.zeros(4)
+    cfg = dataclasses.replace(GATHER, self_gather_pairs=2)  # the tie spans two chunks
+    gk = jax.grad(lambda s: self_collision(s, pairs, buf, impl="kernel", config=cfg)[0])(sph)
+    gr = jax.grad(lambda s: self_collision(s, pairs, buf, impl="reference")[0])(sph)
+    _close(gk, gr, 1e-6, "tie gradient")
+    assert np.asarray(gk)[0, 2, 1] != 0 and not np.any(np.asarray(gk)[0, 1])
 
 
 def test_self_collision_analytic():
