@@ -676,12 +676,13 @@ def in_collision(robot, world: World, q, margin: float = 0.0, self_collision: bo
     Returns:
         (...) bool.
     """
+    from jaxmotion.costs.backend import self_distance  # (backend imports this module)
     from jaxmotion.robot.kinematics import sphere_positions
 
     spheres = sphere_positions(robot, q)  # (the kernel layout then writes no link frames)
     hit = jnp.any(sphere_world_distance(world, spheres, frames) < margin, axis=-1)
     if self_collision:
-        d_self = self_collision_distance(spheres, robot.self_collision_pairs, robot.self_collision_buffer)
+        d_self = self_distance(spheres, robot.self_collision_pairs, robot.self_collision_buffer)
         hit = hit | (d_self < margin)
     return hit
 

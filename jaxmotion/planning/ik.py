@@ -25,8 +25,8 @@ import numpy as np
 from jaxmotion import status as st
 from jaxmotion._host import is_traced
 from jaxmotion._pytree import pytree_dataclass
-from jaxmotion.costs.backend import check_impl, self_cost, world_cost, world_table
-from jaxmotion.costs.collision import grow_spheres, self_collision_distance, sphere_world_distance
+from jaxmotion.costs.backend import check_impl, self_cost, self_distance, world_cost, world_table
+from jaxmotion.costs.collision import grow_spheres, sphere_world_distance
 from jaxmotion.costs.pose import bound_cost, cspace_distance, pose_cost_rt, pose_errors_rt, relative_rotation
 from jaxmotion.geometry.rotation import quat_normalize, quat_to_matrix
 from jaxmotion.optim import LBFGSConfig, ParticleConfig, lbfgs_minimize, particle_minimize
@@ -234,7 +234,7 @@ def _evaluate(robot: Robot, world: Optional[World], q, goals, cfg: IKConfig):
     free = jnp.array(True)
     if world is not None:
         d_world = jnp.min(sphere_world_distance(world, spheres))
-        d_self = self_collision_distance(spheres, robot.self_collision_pairs, robot.self_collision_buffer)
+        d_self = self_distance(spheres, robot.self_collision_pairs, robot.self_collision_buffer, cfg.collision_impl)
         free = (d_world >= cfg.collision_margin) & (d_self >= 0.0)
     status = jnp.where(~reached, st.POSE_NOT_REACHED,
                        jnp.where(~in_limits, st.JOINT_LIMITS, jnp.where(~free, st.IN_COLLISION, st.SUCCESS)))

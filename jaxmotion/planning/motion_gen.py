@@ -19,7 +19,8 @@ import numpy as np
 from jaxmotion import status as st
 from jaxmotion._host import array_module, is_traced
 from jaxmotion._pytree import pytree_dataclass
-from jaxmotion.costs.collision import self_collision_distance, sphere_world_distance
+from jaxmotion.costs.backend import self_distance
+from jaxmotion.costs.collision import sphere_world_distance
 from jaxmotion.costs.mesh_collision import (DEFAULT_CHUNK, DEFAULT_MARGIN, mesh_world_collision,
                                             trajectory_mesh_collision)
 from jaxmotion.planning.graph import collision_free_fn, path_seeds
@@ -185,7 +186,7 @@ def _config_status(robot: Robot, world: Optional[World], q, limit_tolerance: flo
     finite = jnp.all(jnp.isfinite(q))
     in_limits = jnp.all((q >= robot.lower - limit_tolerance) & (q <= robot.upper + limit_tolerance))
     spheres = sphere_positions(robot, jnp.where(finite, q, robot.retract))
-    free = self_collision_distance(spheres, robot.self_collision_pairs, robot.self_collision_buffer) >= 0.0
+    free = self_distance(spheres, robot.self_collision_pairs, robot.self_collision_buffer) >= 0.0
     if world is not None:
         free &= jnp.all(sphere_world_distance(world, spheres) >= 0.0)
     code = jnp.where(~finite, st.INVALID_START, jnp.where(~in_limits, st.INVALID_START_LIMITS,
@@ -243,7 +244,7 @@ def _valid_fn(robot: Robot, world: Optional[World]):
 
     def valid(q):  # no world: self-collision only
         spheres = sphere_positions(robot, q)
-        return self_collision_distance(spheres, robot.self_collision_pairs, robot.self_collision_buffer) >= 0.0
+        return self_distance(spheres, robot.self_collision_pairs, robot.self_collision_buffer) >= 0.0
     return valid
 
 

@@ -28,8 +28,8 @@ import numpy as np
 from jaxmotion import status as st
 from jaxmotion._host import device_leaves
 from jaxmotion._pytree import pytree_dataclass, static_field
-from jaxmotion.costs.backend import check_impl, self_cost, world_cost
-from jaxmotion.costs.collision import self_collision_distance, sphere_world_distance
+from jaxmotion.costs.backend import check_impl, self_cost, self_distance, world_cost
+from jaxmotion.costs.collision import sphere_world_distance
 from jaxmotion.costs.pose import bound_cost, pose_cost_rt, pose_errors_rt
 from jaxmotion.optim.particle import ParticleConfig, particle_init, particle_shift, particle_update
 from jaxmotion.planning.ik import goal_frames, scaled_pose_error
@@ -278,8 +278,8 @@ def _step(robot: Robot, world: Optional[World], state: MPCState, q, qd, qdd, goa
         hit = jnp.any(sphere_world_distance(world, spheres[0]) < 0.0)
     else:
         dist, hit = jnp.asarray(jnp.inf, jnp.float32), jnp.zeros((), bool)
-    hit = hit | jnp.any(self_collision_distance(spheres[0], robot.self_collision_pairs,
-                                                robot.self_collision_buffer) < 0.0)
+    hit = hit | jnp.any(self_distance(spheres[0], robot.self_collision_pairs, robot.self_collision_buffer,
+                                      cfg.collision_impl) < 0.0)
     out_of_limits = jnp.any(nq < robot.lower - 1e-6) | jnp.any(nq > robot.upper + 1e-6)
     pe, re, je = _current_errors(R_all[0], t_all[0], q_s, gR, gt, gq, cfg, joint_goal)
     at_rest = jnp.max(jnp.abs(qd_s)) <= cfg.speed_tolerance

@@ -27,8 +27,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxmotion._pytree import pytree_dataclass
-from jaxmotion.costs.backend import check_impl, self_cost, swept_cost, world_cost, world_table
-from jaxmotion.costs.collision import grow_spheres, self_collision_distance, sphere_world_distance
+from jaxmotion.costs.backend import check_impl, self_cost, self_distance, swept_cost, world_cost, world_table
+from jaxmotion.costs.collision import grow_spheres, sphere_world_distance
 from jaxmotion.costs.pose import bound_cost, pose_cost_rt, pose_errors_rt
 from jaxmotion.optim import LBFGSConfig, ParticleConfig, lbfgs_minimize, particle_minimize
 from jaxmotion.planning.trajectory import (HOLD, SEED_TIMINGS, held, held_derivatives, hold_ends, interpolate,
@@ -295,8 +295,8 @@ def evaluate_trajectory(traj, dt, robot: Robot, world: Optional[World], goal_pos
     je = jnp.max(jnp.abs(traj[-1] - goal_q))
     reached = (je <= cfg.joint_tolerance) if joint_goal else (
         (pe <= cfg.position_tolerance) & (re <= cfg.rotation_tolerance))
-    free = jnp.all(self_collision_distance(spheres, robot.self_collision_pairs,
-                                           robot.self_collision_buffer) >= 0.0)
+    free = jnp.all(self_distance(spheres, robot.self_collision_pairs, robot.self_collision_buffer,
+                                 cfg.collision_impl) >= 0.0)
     if world is not None:
         free &= jnp.all(sphere_world_distance(world, spheres) >= 0.0)
     within = jnp.all((traj >= robot.lower - 1e-6) & (traj <= robot.upper + 1e-6))
@@ -310,7 +310,7 @@ def samples_feasible(q, robot: Robot, world: Optional[World]):
     them (d0 + d1 >= l) stays clear in between, because the distance is 1-Lipschitz in the centre
     (5 % is added to the chord for the arc)."""
     spheres = tool_frames_and_spheres(robot, q)[2]  # (n, S, 4)
-    free = jnp.all(self_collision_distance(spheres, robot.self_collision_pairs, robot.self_collision_buffer) >= 0.0)
+    free = jnp.all(self_distance(spheres, robot.self_collision_pairs, robot.self_collision_buffer) >= 0.0)
     if world is not None:
         d = sphere_world_distance(world, spheres)  # (n, S)
         step = jnp.sqrt(jnp.sum((spheres[1:, :, :3] - spheres[:-1, :, :3]) ** 2, axis=-1))
