@@ -40,8 +40,11 @@ class KernelConfig:
         self_tile_block_b: configurations per program of the tile kernel.
         self_gather_max_batch: batches of at most this many configurations use the gather kernel
             (chunks of the pair table as gathered (pairs, configurations) tiles), for the cost, its
-            gradient and `self_collision_distance`, also under `impl="auto"`. 0 = never, the default
-            until a GPU run measures it; `JAXMOTION_SELF_GATHER_MAX_BATCH` sets the default config's.
+            gradient and `self_collision_distance`, also under `impl="auto"`; 0 = never.
+            `JAXMOTION_SELF_GATHER_MAX_BATCH` sets the default config's. On an H200 it beat the
+            reference and the pair loop at 384, 2048 and 16384 configurations for the cost's
+            value+grad (9-12 against 14 us at 384, 20 against 63 us at 2048) and matched or beat the
+            reference's distance (bench/results/self_collision.md), hence 16384.
         self_gather_pairs: pairs per chunk of the gather kernel.
         self_gather_block_b: configurations per program of the gather kernel.
         self_gather_num_warps: warps per program of the gather kernel.
@@ -59,7 +62,7 @@ class KernelConfig:
     self_auto_min_batch: int = 8192
     self_tile_max_spheres: int = 0
     self_tile_block_b: int = 32
-    self_gather_max_batch: int = 0
+    self_gather_max_batch: int = 16384
     self_gather_pairs: int = 128
     self_gather_block_b: int = 8
     self_gather_num_warps: int = 4
@@ -97,7 +100,7 @@ def _env_int(name: str, default: int) -> int:
         raise ValueError(f"{name} must be an integer, got {v!r}") from None
 
 
-DEFAULT_CONFIG = KernelConfig(self_gather_max_batch=_env_int("JAXMOTION_SELF_GATHER_MAX_BATCH", 0))
+DEFAULT_CONFIG = KernelConfig(self_gather_max_batch=_env_int("JAXMOTION_SELF_GATHER_MAX_BATCH", 16384))
 
 
 def on_gpu() -> bool:

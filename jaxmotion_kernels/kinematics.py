@@ -106,8 +106,11 @@ class FKKernelConfig:
             leaves the grid short of `min_programs` even at `min_block_b`, the output tiles are
             split into up to this many groups, one program per (block, group); each program runs
             the chain up to the links its group needs and writes only that group's tiles. A small
-            batch then spreads over more SMs, with shorter programs. 1 (the default until a GPU
-            run measures it): off.
+            batch then spreads over more SMs, with shorter programs: 8 groups took the Franka's
+            batch-1000 forward kernel from 20.9 to 12.7 us on an H200
+            (bench/results/kernel_profile_fk_poses_1k*.md). 1: off. Interpret mode with its
+            compile-time tweaks (the CPU) runs one group: the grouping changes how a GPU schedules
+            the work, not what is computed, and would only add compile time there.
     All are powers of two.
     """
 
@@ -116,7 +119,7 @@ class FKKernelConfig:
     min_programs: int = 256
     num_warps: int = 4
     chunk: int = 32
-    max_groups: int = 1
+    max_groups: int = 8
 
     def __post_init__(self):
         for name in ("block_b", "min_block_b", "min_programs", "num_warps", "chunk", "max_groups"):
@@ -645,7 +648,7 @@ def _launch_fwd(spec: _Spec, q2, leaves):
     (B, 4 S),) if spheres."""
     B = q2.shape[0]
     block, warps = spec.cfg.launch(B)
-    groups = spec.cfg.groups(B, len(_tiles(spec)))
+    groups = 1 if spec.interpret and spec.tweaks else spec.cfg.groups(B, len(_tiles(spec)))
     outs = pl.pallas_call(
         functools.partial(_fk_kernel, spec=spec, block=block, batch=B, groups=groups),
         out_shape=_out_shapes(spec, B, q2.dtype),

@@ -5,6 +5,7 @@ differences), the "kernel" FK layout, batch shapes, jit / vmap, robot-leaf gradi
 Each interpret-mode kernel program takes seconds to compile (~20 s for the Franka's forward +
 backward), so every robot / batch combination is compiled once, in a module-scoped fixture."""
 
+import dataclasses
 import functools
 
 import jax
@@ -249,9 +250,15 @@ def test_column_groups_write_what_one_program_does(mimic_robot, monkeypatch):
     def run(q):
         return (K.frames_and_spheres(robot, q, None, True, impl="kernel", config=cfg),
                 K.poses_and_spheres(robot, q, tools, True, impl="kernel", config=cfg),
-                K.frames_and_spheres(robot, q, None, True, impl="kernel"),
+                K.frames_and_spheres(robot, q, None, True, impl="kernel", config=K.FKKernelConfig(max_groups=1)),
                 K.poses_and_spheres_reference(robot, q, tools, True))
 
+    # interpret mode's tweaks run one group (compile time): the grouped code is the untweaked path
+    # (another config than cfg: traces of the kernel functions are cached by their static arguments)
+    tweaked = dataclasses.replace(cfg, min_programs=512)
+    assert "program_id[axis=1" not in str(jax.make_jaxpr(
+        lambda q: K.frames_and_spheres(robot, q, None, True, impl="kernel", config=tweaked))(q))
+    monkeypatch.setattr(K, "_INTERPRET_TWEAKS", False)  # the code Triton compiles: masked stores, joins
     jaxpr = str(jax.make_jaxpr(run)(q))
     assert "program_id[axis=1" in jaxpr  # the grouped kernel was traced
     grouped, grouped_p, one, ref_p = _jit(run)(q)
@@ -268,10 +275,7 @@ def test_column_groups_write_what_one_program_does(mimic_robot, monkeypatch):
         owners = [g for g in range(4) for t in groups[g][o]]
         assert sorted(t for g in range(4) for t in groups[g][o]) == list(range(n)), owners
     assert cfg.groups(B, sum(n_tiles)) == 4 and cfg.groups(10**6, sum(n_tiles)) == 1
-    assert K.FKKernelConfig().groups(B, sum(n_tiles)) == 1  # off by default
-    monkeypatch.setattr(K, "_INTERPRET_TWEAKS", False)  # the code Triton compiles: masked stores, joins
-    untweaked = _jit(lambda q: K.frames_and_spheres(robot, q, None, True, impl="kernel", config=cfg))(q)
-    _assert_close(untweaked, one, 1e-6, "grouped, untweaked")
+    assert K.FKKernelConfig().groups(1000, 64) == 8  # on by default: a batch of 1000 is 32 programs
 
 
 # ------------------------------------------------------------------ the FK layout, shapes, vmap

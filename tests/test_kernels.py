@@ -23,7 +23,7 @@ from jaxmotion_kernels.swept_collision import (obstacle_table, prepare_table, sw
 
 # small blocks so that a few lanes already span several programs and a partial last block
 SMALL = kcfg.KernelConfig(self_block_b=16, self_num_warps=1, self_tile_max_spheres=128,
-                          self_tile_block_b=16, world_block=32, world_num_warps=1)
+                          self_tile_block_b=16, world_block=32, world_num_warps=1, self_gather_max_batch=0)
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -134,7 +134,7 @@ def test_self_collision_distance_matches_reference(seed, batch):
     _close(f(off), reference(off, PAIRS, BUFFER), 0.0, "distance with every sphere disabled")
     # the policy: "auto" takes the gather kernel only up to self_gather_max_batch
     assert kcfg.DEFAULT_CONFIG.self_gather_max_batch == int(
-        __import__("os").environ.get("JAXMOTION_SELF_GATHER_MAX_BATCH", "0") or 0)
+        __import__("os").environ.get("JAXMOTION_SELF_GATHER_MAX_BATCH", "16384") or 16384)
 
 
 def test_self_collision_gather_ties_pick_first_pair():
