@@ -322,6 +322,21 @@ def _check_pairs(pairs, n_spheres: int) -> np.ndarray:
     return arr.astype(np.int32)
 
 
+def _checked(spheres, pairs, buffer):
+    """The public functions' arguments, checked: spheres (..., S, 4) floating (integers as float32),
+    buffer (S,) in the spheres' dtype, pairs as a (P, 2) int32 numpy table."""
+    spheres = jnp.asarray(spheres)
+    if spheres.ndim < 2 or spheres.shape[-1] != 4:
+        raise ValueError(f"spheres must be (..., S, 4), got {spheres.shape}")
+    if not jnp.issubdtype(spheres.dtype, jnp.floating):
+        spheres = spheres.astype(jnp.float32)
+    S = spheres.shape[-2]
+    buffer = jnp.asarray(buffer)
+    if buffer.shape != (S,):
+        raise ValueError(f"buffer must be ({S},), got {buffer.shape}")
+    return spheres, buffer.astype(spheres.dtype), _check_pairs(pairs, S)
+
+
 def self_collision(spheres: jax.Array, pairs, buffer: jax.Array, *, impl: str = "auto",
                    interpret: bool | None = None,
                    config: _config.KernelConfig | None = None) -> jax.Array:
@@ -346,26 +361,18 @@ def self_collision(spheres: jax.Array, pairs, buffer: jax.Array, *, impl: str = 
         >>> round(float(self_collision(s, np.array([[0, 1]]), jnp.zeros(2), impl="reference")), 6)
         0.05
     """
-    spheres = jnp.asarray(spheres)
-    if spheres.ndim < 2 or spheres.shape[-1] != 4:
-        raise ValueError(f"spheres must be (..., S, 4), got {spheres.shape}")
+    spheres, buffer, pairs_np = _checked(spheres, pairs, buffer)
     S = spheres.shape[-2]
-    buffer = jnp.asarray(buffer)
-    if buffer.shape != (S,):
-        raise ValueError(f"buffer must be ({S},), got {buffer.shape}")
-    pairs_np = _check_pairs(pairs, S)
     cfg = config or _config.DEFAULT_CONFIG
     batch = spheres.shape[:-2]
     n = int(np.prod(batch))
     use = _config.resolve_impl(impl)
     if use == "reference" or (impl == "auto" and cfg.self_auto_min_batch > n > cfg.self_gather_max_batch):
         return self_collision_reference(spheres, pairs_np, buffer)
-    if pairs_np.shape[0] == 0 or int(np.prod(batch)) == 0:
+    if pairs_np.shape[0] == 0 or n == 0:
         return jnp.zeros(batch, spheres.dtype)
-    if not jnp.issubdtype(spheres.dtype, jnp.floating):
-        spheres = spheres.astype(jnp.float32)
     flat = spheres.reshape((-1, S, 4))
-    cost = _self_collision_kernel_fn(flat, buffer.astype(spheres.dtype), _costs.PairTable(StaticArray(pairs_np), S), cfg,
+    cost = _self_collision_kernel_fn(flat, buffer, _costs.PairTable(StaticArray(pairs_np), S), cfg,
                                      _config.resolve_interpret(interpret))
     return cost.reshape(batch)
 
@@ -385,14 +392,8 @@ def self_collision_distance(spheres: jax.Array, pairs, buffer: jax.Array, *, imp
     Returns:
         (...,) distances.
     """
-    spheres = jnp.asarray(spheres)
-    if spheres.ndim < 2 or spheres.shape[-1] != 4:
-        raise ValueError(f"spheres must be (..., S, 4), got {spheres.shape}")
+    spheres, buffer, pairs_np = _checked(spheres, pairs, buffer)
     S = spheres.shape[-2]
-    buffer = jnp.asarray(buffer, spheres.dtype)
-    if buffer.shape != (S,):
-        raise ValueError(f"buffer must be ({S},), got {buffer.shape}")
-    pairs_np = _check_pairs(pairs, S)
     cfg = config or _config.DEFAULT_CONFIG
     batch = spheres.shape[:-2]
     n = int(np.prod(batch))

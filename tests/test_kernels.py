@@ -130,6 +130,8 @@ def test_self_collision_distance_matches_reference(seed, batch):
     d, r = f(sph), reference(sph, PAIRS, BUFFER)
     assert np.any(np.asarray(r) < 0) and np.any(np.asarray(r) > 0)
     _close(d, r, 1e-6, "self-collision distance")
+    if len(batch) == 2:  # under vmap (plan_path_batch vmaps its validity checks)
+        _close(jax.vmap(f)(sph), r, 1e-6, "self-collision distance under vmap")
     off = sph.at[..., 3].set(0.0)  # every sphere disabled: FAR_DISTANCE, as the reference
     _close(f(off), reference(off, PAIRS, BUFFER), 0.0, "distance with every sphere disabled")
     # the policy: "auto" takes the gather kernel only up to self_gather_max_batch
