@@ -30,12 +30,14 @@ import numpy as np
 from bench._common import LiveRows, markdown_table, time_fn, write_table
 
 HEADER = ["batch", "block / warps", "err tool R", "err tool t", "err spheres", "err all links",
-          "rel err grad", "kernel fwd us", "linkwise fwd us", "fwd speedup", "kernel fwd+bwd us",
+          "err all poses", "rel err grad", "kernel fwd us", "linkwise fwd us", "fwd speedup", "kernel fwd+bwd us",
           "linkwise fwd+bwd us", "fwd+bwd speedup"]
 TITLE = "FK kernel check: Franka tool frames + 61 spheres, fused Pallas kernel vs XLA"
 NOTES = ("Errors: max |kernel - reference| (reference: jaxmotion.robot.kinematics in the backend's "
          "default layout, float32); 'rel err grad': max |d q kernel - d q reference| / max |d q "
-         "reference| for a fixed random weighted sum of tool frames and spheres. Times: median wall "
+         "reference| for a fixed random weighted sum of tool frames and spheres; 'err all poses': "
+         "poses_and_spheres (what forward_kinematics runs in the kernel layout: every link pose "
+         "[t, quat] written by the kernel) against the reference's poses, quaternions sign-aligned. Times: median wall "
          "time per call (bench._common.time_fn) of frames_and_spheres(robot, q, robot.tool_links) "
          "through the kernel (FKKernelConfig defaults) and through the linkwise layout; fwd+bwd is "
          "the gradient of the weighted sum. Targets (H100): 1M configurations <= 0.5 ms forward; "
@@ -148,7 +150,7 @@ def _fns(robot, cfg, interpret: bool, weights):
     def reference(r, q):
         return K.frames_and_spheres_reference(r, q, tools, True)
 
-    out = {"kernel": (jax.jit(kernel), jax.jit(jax.grad(loss(kernel)))),
+    out = {"config": cfg, "kernel": (jax.jit(kernel), jax.jit(jax.grad(loss(kernel)))),
            "linkwise": (jax.jit(linkwise), jax.jit(jax.grad(loss(linkwise))))}
     # the reference is the default layout: on a GPU the linkwise functions above (no second compile)
     out["reference"] = (out["linkwise"] if kin.default_layout() == "linkwise"
@@ -168,6 +170,14 @@ def _errors(robot, q, fns, interpret: bool):
                                                           interpret=interpret)[:2])(robot, q)
     links_r = jax.jit(lambda r, q: K.frames_and_spheres_reference(r, q, None, False)[:2])(robot, q)
     errs.append(max(float(jnp.max(jnp.abs(a - b))) for a, b in zip(links_k, links_r)))
+    # the configured kernel (column groups included), every link pose [t, quat] written by the kernel
+    cfg = fns["config"]
+    pk, sk = jax.jit(lambda r, q: K.poses_and_spheres(r, q, None, True, impl="kernel", interpret=interpret,
+                                                       config=cfg))(robot, q)
+    pr, sr = jax.jit(lambda r, q: K.poses_and_spheres_reference(r, q, None, True))(robot, q)
+    dq = jnp.minimum(jnp.abs(pk[..., 3:] - pr[..., 3:]), jnp.abs(pk[..., 3:] + pr[..., 3:]))  # q ~ -q
+    errs.append(max(float(jnp.max(jnp.abs(pk[..., :3] - pr[..., :3]))), float(jnp.max(dq)),
+                    float(jnp.max(jnp.abs(sk - sr)))))
     g_k = bwd(q, robot)
     g_r = ref_bwd(q, robot)
     errs.append(float(jnp.max(jnp.abs(g_k - g_r)) / jnp.maximum(jnp.max(jnp.abs(g_r)), 1e-30)))
@@ -192,6 +202,8 @@ def main(argv=None):
                     help="comma-separated batches (default 1,1000,100000,1000000; 'none': no main table)")
     ap.add_argument("--name", default=None, help="result name (default fk_kernel_check[_cpu])")
     ap.add_argument("--sweep-sizes", default="1000,1000000", help="--sweep: batches")
+    ap.add_argument("--fk-max-groups", type=int, default=None,
+                    help="the FK kernel's FKKernelConfig.max_groups (column groups) for the main table")
     args = ap.parse_args(argv)
 
     import jaxmotion as jm
@@ -211,10 +223,13 @@ def main(argv=None):
                jnp.asarray(rng.normal(size=(robot.n_tools, 3)), jnp.float32),
                jnp.asarray(rng.normal(size=(robot.n_spheres, 4)), jnp.float32))
     cfg = K.DEFAULT_FK_CONFIG
+    if args.fk_max_groups is not None:
+        cfg = dataclasses.replace(cfg, max_groups=args.fk_max_groups)
     print(f"interpret={interpret} backend={jax.default_backend()} config={cfg}", flush=True)
     fns = _fns(robot, cfg, interpret, weights)
     name = args.name or ("fk_kernel_check" + ("_cpu" if interpret else ""))
-    rows = LiveRows(name, TITLE, HEADER, NOTES)
+    notes = NOTES + f" Kernel config of the main table: {cfg}."
+    rows = LiveRows(name, TITLE, HEADER, notes)
     for n in sizes:
         row = [n, "%d / %d" % cfg.launch(n)]
         try:
@@ -228,7 +243,7 @@ def main(argv=None):
             row += _errors(robot, q, fns, interpret)
         except Exception as e:  # noqa: BLE001
             traceback.print_exc()
-            row += [_message(e)] + ["-"] * 4
+            row += [_message(e)] + ["-"] * 5
         times = {}
         for impl in ("kernel", "linkwise"):
             try:
@@ -250,8 +265,8 @@ def main(argv=None):
 
         # rewritten after every row: a run cut at its time limit keeps what it measured
         extra = section(_sweep(robot, weights, interpret, sweep_sizes, progress=lambda sw: write_table(
-            name, TITLE, HEADER, rows, notes=NOTES, extra_sections=section(sw), quiet=True)))
-    write_table(name, TITLE, HEADER, rows, notes=NOTES, extra_sections=extra)
+            name, TITLE, HEADER, rows, notes=notes, extra_sections=section(sw), quiet=True)))
+    write_table(name, TITLE, HEADER, rows, notes=notes, extra_sections=extra)
 
 
 if __name__ == "__main__":

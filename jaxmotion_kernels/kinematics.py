@@ -108,7 +108,8 @@ class FKKernelConfig:
             the chain up to the links its group needs and writes only that group's tiles. A small
             batch then spreads over more SMs, with shorter programs: 8 groups took the Franka's
             batch-1000 forward kernel from 20.9 to 12.7 us on an H200
-            (bench/results/kernel_profile_fk_poses_1k*.md). 1: off. Interpret mode with its
+            (bench/results/kernel_profile_fk_poses_1k*.md). 1 (off) stays the default until a GPU
+            run also checks its values (`bench.fk_kernel_check --fk-max-groups 8`). Interpret mode with its
             compile-time tweaks (the CPU) runs one group: the grouping changes how a GPU schedules
             the work, not what is computed, and would only add compile time there.
     All are powers of two.
@@ -119,7 +120,7 @@ class FKKernelConfig:
     min_programs: int = 256
     num_warps: int = 4
     chunk: int = 32
-    max_groups: int = 8
+    max_groups: int = 1
 
     def __post_init__(self):
         for name in ("block_b", "min_block_b", "min_programs", "num_warps", "chunk", "max_groups"):

@@ -275,7 +275,8 @@ def test_column_groups_write_what_one_program_does(mimic_robot, monkeypatch):
         owners = [g for g in range(4) for t in groups[g][o]]
         assert sorted(t for g in range(4) for t in groups[g][o]) == list(range(n)), owners
     assert cfg.groups(B, sum(n_tiles)) == 4 and cfg.groups(10**6, sum(n_tiles)) == 1
-    assert K.FKKernelConfig().groups(1000, 64) == 8  # on by default: a batch of 1000 is 32 programs
+    assert K.FKKernelConfig().groups(B, sum(n_tiles)) == 1  # off by default
+    assert dataclasses.replace(K.FKKernelConfig(), max_groups=8).groups(1000, 64) == 8  # 1000: 32 programs
 
 
 # ------------------------------------------------------------------ the FK layout, shapes, vmap
