@@ -31,9 +31,10 @@ class KernelConfig:
     Attributes:
         self_block_b: configurations per program of the pair-loop self-collision kernel.
         self_num_warps: warps per program of the self-collision kernels.
-        self_auto_min_batch: with `impl="auto"`, self-collision batches smaller than this use the
-            reference: one program walks all P pairs serially, so a few programs cannot fill the
-            GPU (measured: the kernel loses at 384 and 1k configurations, wins at 100k).
+        self_auto_min_batch: with `impl="auto"`, self-collision batches smaller than this and
+            larger than `self_gather_max_batch` use the reference, larger ones the pair-loop kernel:
+            one program walks all P pairs serially, so a few programs cannot fill the GPU
+            (measured: the pair loop loses at 384 and 1k configurations, wins at 100k).
         self_tile_max_spheres: use the dense register-tile self-collision kernel when the sphere
             count rounded up to a power of two is at most this (0 = never: the pair loop). The
             tile kernel is exact (tests) but not yet timed on a GPU, hence off by default.

@@ -223,7 +223,8 @@ def _gather_launch(spheres, buffer, pairs_np, mode: str, cfg: _config.KernelConf
     "distance": signed distance (B,)."""
     B, S, _ = spheres.shape
     dtype = spheres.dtype
-    block_b = min(cfg.self_gather_block_b, pl.next_power_of_2(max(B, 1)))
+    # a small batch is padded to one whole block (the tile shapes timed on the GPU), not shrunk
+    block_b = cfg.self_gather_block_b
     pc = min(cfg.self_gather_pairs, pl.next_power_of_2(pairs_np.shape[0]))
     n_chunks = -(-pairs_np.shape[0] // pc)
     b_pad = -(-B // block_b) * block_b

@@ -67,7 +67,7 @@ def self_distance(spheres, pairs, buffer, impl: str = "auto"):
     """Smallest signed self-collision distance (...) of spheres (..., S, 4) over the pairs, as
     `jaxmotion.costs.collision.self_collision_distance`: for validity checks (no gradient). With
     "auto" / "kernel" the gather kernel runs where `jaxmotion_kernels.self_collision_distance` says
-    (batches up to `KernelConfig.self_gather_max_batch` on a GPU, off by default)."""
+    (on a GPU, batches up to `KernelConfig.self_gather_max_batch`, 16384 by default)."""
     if check_impl(impl) == "reference":
         return _ref.self_collision_distance(spheres, pairs, buffer)
     from jaxmotion_kernels.self_collision import self_collision_distance
