@@ -71,6 +71,13 @@ def self_collision_reference(spheres: jax.Array, pairs, buffer: jax.Array) -> ja
     return _costs.self_collision_cost(spheres, _check_pairs(pairs, jnp.shape(spheres)[-2]), buffer)
 
 
+def self_collision_distance_reference(spheres: jax.Array, pairs, buffer: jax.Array) -> jax.Array:
+    """Plain-jnp self-collision distance, `jaxmotion.costs.collision.self_collision_distance`: the
+    smallest |c_i - c_j| - (r_i + b_i) - (r_j + b_j) over pairs of enabled spheres, FAR_DISTANCE with
+    none. spheres (..., S, 4), pairs (P, 2) static, buffer (S,) -> (...,)."""
+    return _costs.self_collision_distance(spheres, _check_pairs(pairs, jnp.shape(spheres)[-2]), buffer)
+
+
 # -------------------------------------------------------------------------------------- kernel
 
 
@@ -399,7 +406,7 @@ def self_collision_distance(spheres: jax.Array, pairs, buffer: jax.Array, *, imp
     batch = spheres.shape[:-2]
     n = int(np.prod(batch))
     if _config.resolve_impl(impl) == "reference" or (impl == "auto" and n > cfg.self_gather_max_batch):
-        return _costs.self_collision_distance(spheres, pairs_np, buffer)
+        return self_collision_distance_reference(spheres, pairs_np, buffer)
     if pairs_np.shape[0] == 0 or n == 0:
         return jnp.full(batch, FAR_DISTANCE, spheres.dtype)
     d = _gather_launch(spheres.reshape((-1, S, 4)), buffer, pairs_np, "distance", cfg,

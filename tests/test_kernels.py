@@ -122,8 +122,8 @@ def test_self_collision_matches_reference(self_fns, variant, seed, batch):
 
 @pytest.mark.parametrize("seed,batch", [(3, (37,)), (4, (2, 3))])
 def test_self_collision_distance_matches_reference(seed, batch):
-    from jaxmotion.costs.collision import self_collision_distance as reference
-    from jaxmotion_kernels.self_collision import self_collision_distance
+    from jaxmotion_kernels import self_collision_distance
+    from jaxmotion_kernels import self_collision_distance_reference as reference
 
     sph = _self_inputs(seed, batch)
     f = jax.jit(lambda s: self_collision_distance(s, PAIRS, BUFFER, impl="kernel", config=GATHER))
