@@ -16,7 +16,7 @@ slots) are skipped, as in `jaxmotion.costs.collision.self_collision_cost`, which
 Kernel layout: spheres are moved batch-last, `(4, S, B)` with the buffer already added to the
 radius and disabled spheres' radii set to -FAR_DISTANCE (one fused XLA transpose; inside a larger
 jit it fuses into the producer, e.g. forward kinematics), so every load is a coalesced
-`(BLOCK_B,)` row. One program handles `BLOCK_B` configurations. Two kernels compute the same
+`(BLOCK_B,)` row. One program handles `BLOCK_B` configurations. Three kernels compute the same
 thing:
 
 - pair loop (default): a `fori_loop` over the pair table, reading `(i, j)` as scalars and loading
@@ -29,6 +29,12 @@ thing:
   the static allowed-pair mask. ~S * S_pad evaluations instead of P but 4 loads per sphere instead
   of 8 per pair. (Unrolling the pair table at trace time was tried too: Triton took minutes to
   compile 694 unrolled pairs.)
+
+- gather (`KernelConfig.self_gather_max_batch`, the default up to 16384 configurations): a few
+  configurations per program and the pair table in static chunks, each chunk one (pairs,
+  configurations) tile of spheres gathered by pair index (`_self_collision_gather_kernel`). On an
+  H200 it beat the jnp reference from 384 configurations up (bench/results/self_collision.md). It
+  also writes the signed distance (`self_collision_distance`, for validity checks).
 
 The gradient leaves the kernel in factored form -- the pair `(i, j)` and the unit vector `u` per
 configuration, i.e. the whole Jacobian, since it is nonzero on two spheres only -- and the VJP
