@@ -150,7 +150,7 @@ def _fns(robot, cfg, interpret: bool, weights):
     def reference(r, q):
         return K.frames_and_spheres_reference(r, q, tools, True)
 
-    out = {"config": cfg, "kernel": (jax.jit(kernel), jax.jit(jax.grad(loss(kernel)))),
+    out = {"kernel": (jax.jit(kernel), jax.jit(jax.grad(loss(kernel)))),
            "linkwise": (jax.jit(linkwise), jax.jit(jax.grad(loss(linkwise))))}
     # the reference is the default layout: on a GPU the linkwise functions above (no second compile)
     out["reference"] = (out["linkwise"] if kin.default_layout() == "linkwise"
@@ -170,10 +170,9 @@ def _errors(robot, q, fns, interpret: bool):
                                                           interpret=interpret)[:2])(robot, q)
     links_r = jax.jit(lambda r, q: K.frames_and_spheres_reference(r, q, None, False)[:2])(robot, q)
     errs.append(max(float(jnp.max(jnp.abs(a - b))) for a, b in zip(links_k, links_r)))
-    # the configured kernel (column groups included), every link pose [t, quat] written by the kernel
-    cfg = fns["config"]
-    pk, sk = jax.jit(lambda r, q: K.poses_and_spheres(r, q, None, True, impl="kernel", interpret=interpret,
-                                                       config=cfg))(robot, q)
+    # every link pose [t, quat] written by the kernel
+    pk, sk = jax.jit(lambda r, q: K.poses_and_spheres(r, q, None, True, impl="kernel",
+                                                       interpret=interpret))(robot, q)
     pr, sr = jax.jit(lambda r, q: K.poses_and_spheres_reference(r, q, None, True))(robot, q)
     dq = jnp.minimum(jnp.abs(pk[..., 3:] - pr[..., 3:]), jnp.abs(pk[..., 3:] + pr[..., 3:]))  # q ~ -q
     errs.append(max(float(jnp.max(jnp.abs(pk[..., :3] - pr[..., :3]))), float(jnp.max(dq)),
@@ -222,9 +221,10 @@ def main(argv=None):
     weights = (jnp.asarray(rng.normal(size=(robot.n_tools, 3, 3)), jnp.float32),
                jnp.asarray(rng.normal(size=(robot.n_tools, 3)), jnp.float32),
                jnp.asarray(rng.normal(size=(robot.n_spheres, 4)), jnp.float32))
+    from bench.kinematics import set_fk_max_groups
+
+    set_fk_max_groups(args.fk_max_groups)  # the default config: every kernel call of the table runs it
     cfg = K.DEFAULT_FK_CONFIG
-    if args.fk_max_groups is not None:
-        cfg = dataclasses.replace(cfg, max_groups=args.fk_max_groups)
     print(f"interpret={interpret} backend={jax.default_backend()} config={cfg}", flush=True)
     fns = _fns(robot, cfg, interpret, weights)
     name = args.name or ("fk_kernel_check" + ("_cpu" if interpret else ""))

@@ -195,6 +195,15 @@ def device_time(fn, args, n_calls: int = 20) -> dict:
     return {"span_us": float(np.median(spans)), "busy_us": float(np.median(busy)), "kernels": float(np.median(count))}
 
 
+def device_columns(fn, args) -> list:
+    """`device_time` of one call as table cells [kernel span us, device busy us, kernels per call];
+    '-' each off the GPU (the trace has no device lanes)."""
+    from jaxmotion_kernels.config import on_gpu
+
+    d = device_time(fn, args) if on_gpu() else None
+    return ["-", "-", "-"] if d is None else [d["span_us"], d["busy_us"], d["kernels"]]
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--what", choices=["graph", "graph_batch", "plan", "fk"], default="graph")

@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 
 from bench._common import LiveRows, chain_time, loop_time, time_fn, write_table
+from bench.kernel_profile import device_columns
 
 
 def _jaxmotion_rows(sizes, layouts, rows, kernel_sizes=None):
@@ -37,22 +38,9 @@ def _jaxmotion_rows(sizes, layouts, rows, kernel_sizes=None):
             lb = loop_time(lambda q: bwd(q, robot), q)
             cf = chain_time(lambda q: jm.forward_kinematics(robot, q), q) * 1e6 if n <= CHAIN_MAX else "-"
             rows.append([f"jaxmotion ({layout})", n, tf * 1e6, tf / n * 1e9, tb * 1e6, tb / n * 1e9,
-                         lf * 1e6, lf / n * 1e9, lb * 1e6, cf, *_profiled(fwd, (robot, q))])
+                         lf * 1e6, lf / n * 1e9, lb * 1e6, cf, *device_columns(fwd, (robot, q))])
     os.environ.pop("JAXMOTION_FK_LAYOUT", None)
     return rows
-
-
-def _profiled(fn, args):
-    """The profiler's device time of one call (`bench.kernel_profile.device_time`): kernel span and
-    device busy time (us), kernels per call; '-' off the GPU (the trace has no device lanes)."""
-    from jaxmotion_kernels.config import on_gpu
-
-    if not on_gpu():
-        return ["-", "-", "-"]
-    from bench.kernel_profile import device_time
-
-    d = device_time(fn, args)
-    return ["-", "-", "-"] if d is None else [d["span_us"], d["busy_us"], d["kernels"]]
 
 
 def set_fk_max_groups(n) -> str:
@@ -102,7 +90,7 @@ def _mjx_rows(sizes, rows):
         lt = loop_time(fk, qpos)
         ct = chain_time(fk, qpos) * 1e6 if n <= CHAIN_MAX else "-"
         rows.append([f"mjx.kinematics ({m.nbody} bodies, link frames only)", n, t * 1e6, t / n * 1e9, "-", "-",
-                     lt * 1e6, lt / n * 1e9, "-", ct, *_profiled(fk, (qpos,))])
+                     lt * 1e6, lt / n * 1e9, "-", ct, *device_columns(fk, (qpos,))])
     return rows
 
 

@@ -29,6 +29,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench._common import LiveRows, time_fn, write_table  # noqa: E402
+from bench.kernel_profile import device_columns  # noqa: E402
 from jaxmotion.robot import forward_kinematics, load_robot  # noqa: E402
 from jaxmotion_kernels import config as kcfg  # noqa: E402
 from jaxmotion_kernels.self_collision import self_collision, self_collision_distance  # noqa: E402
@@ -42,15 +43,6 @@ GATHER = {  # label -> (pairs per chunk, configurations per program, warps)
     "gather 128x4/2": (128, 4, 2),
     "gather 32x32/4": (32, 32, 4),
 }
-
-
-def _device(fn, args):
-    if not kcfg.on_gpu():
-        return ["-", "-", "-"]
-    from bench.kernel_profile import device_time
-
-    d = device_time(fn, args)
-    return ["-", "-", "-"] if d is None else [d["busy_us"], d["span_us"], d["kernels"]]
 
 
 def variants(gather: dict) -> dict:
@@ -98,7 +90,8 @@ def main(argv=None):
                 ref.setdefault(what, flat)
                 err = float(jnp.max(jnp.abs(flat - ref[what])))
                 wall = time_fn(fn, sph, **timing)["median"] * 1e6
-                rows.append([what, label, B, *_device(fn, (sph,)), wall, err])
+                span, busy, kernels = device_columns(fn, (sph,))
+                rows.append([what, label, B, busy, span, kernels, wall, err])
     notes = ("Franka Panda, 61 spheres, 694 pairs, uniform random configurations; fraction with a "
              "nonzero cost: " + ", ".join(f"{v:.2f} at {k}" for k, v in hit.items()) + ". Device columns "
              "from a profiler trace of 20 calls (median); '-' off the GPU. The reference is the jnp "
