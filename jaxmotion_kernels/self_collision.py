@@ -188,6 +188,14 @@ def _self_collision_tile_kernel(sph_ref, allow_ref, cost_ref, *grad_refs, n_sphe
                 ux, uy, uz, ud, dtype)
 
 
+def _batch_last(spheres, buffer, disabled: float):
+    """spheres (B, S, 4), buffer (S,) -> the kernels' (4, S, B) input: centres and r + buffer, with
+    `disabled` as the radius of spheres with r <= 0 (one fused XLA transpose)."""
+    r = spheres[..., 3]
+    rb = jnp.where(r > 0, r + buffer, disabled)
+    return jnp.transpose(jnp.concatenate([spheres[..., :3], rb[..., None]], axis=-1), (2, 1, 0))
+
+
 def _self_collision_gather_kernel(sph_ref, pi_ref, pj_ref, val_ref, *grad_refs, n_chunks: int, pc: int,
                                   block_b: int, distance: bool):
     """Gather variant, for small batches: one program takes `block_b` configurations and the pair
@@ -242,11 +250,9 @@ def _gather_launch(spheres, buffer, pairs_np, mode: str, cfg: _config.KernelConf
     n_chunks = -(-pairs_np.shape[0] // pc)
     b_pad = -(-B // block_b) * block_b
     # padded configurations and the padding sphere S have r = 0: disabled, like r <= 0 spheres
-    sph = jnp.pad(spheres, ((0, b_pad - B), (0, 1), (0, 0)))
-    r = sph[..., 3]
-    buf = jnp.concatenate([buffer.astype(dtype), jnp.zeros((1,), dtype)])
-    rb = jnp.where(r > 0, r + buf, -2.0 * FAR_DISTANCE)  # a disabled pair's -pen exceeds FAR_DISTANCE
-    sph_t = jnp.transpose(jnp.concatenate([sph[..., :3], rb[..., None]], axis=-1), (2, 1, 0))  # (4, S+1, B_pad)
+    # (4, S+1, B_pad); disabled spheres at -2 FAR_DISTANCE, so that a disabled pair's -pen exceeds FAR_DISTANCE
+    sph_t = _batch_last(jnp.pad(spheres, ((0, b_pad - B), (0, 1), (0, 0))),
+                        jnp.concatenate([buffer.astype(dtype), jnp.zeros((1,), dtype)]), -2.0 * FAR_DISTANCE)
     padded = np.full((n_chunks * pc, 2), S, np.int32)
     padded[: pairs_np.shape[0]] = pairs_np
     out_shape = [jax.ShapeDtypeStruct((b_pad,), dtype)]
@@ -269,10 +275,7 @@ def _launch(spheres, buffer, pairs_np, with_grad: bool, cfg: _config.KernelConfi
     if B <= cfg.self_gather_max_batch:
         return _gather_launch(spheres, buffer, pairs_np, "grad" if with_grad else "cost", cfg, interpret)
     dtype = spheres.dtype
-    r = spheres[..., 3]
-    rb = jnp.where(r > 0, r + buffer.astype(dtype), -FAR_DISTANCE)  # disabled: never penetrates
-    sph_t = jnp.transpose(jnp.concatenate([spheres[..., :3], rb[..., None]], axis=-1),
-                          (2, 1, 0))  # (4, S, B)
+    sph_t = _batch_last(spheres, buffer.astype(dtype), -FAR_DISTANCE)  # (4, S, B); disabled: never penetrates
     s_pad = pl.next_power_of_2(S)
     tile = s_pad <= cfg.self_tile_max_spheres
     block_b = min(cfg.self_tile_block_b if tile else cfg.self_block_b, pl.next_power_of_2(max(B, 1)))
