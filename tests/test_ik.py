@@ -148,15 +148,25 @@ def test_collision_free_ik_never_collides_and_goal_sets(franka, shelf, shelf_ik)
     assert np.all(np.asarray(res.status)[bad] != st.SUCCESS)
 
 
-def test_collision_phase_on_some_of_the_seeds(franka, shelf, shelf_ik):
+@pytest.fixture(scope="module")
+def shelf_ik_all(franka, shelf, shelf_ik):
+    """The shelf goal sets solved with the collision phase on 4 of the 16 seeds of every problem
+    (collision_skip_at=0: never skipped, one vmapped call): (config, result)."""
+    import dataclasses
+
+    sets = shelf_ik[0]
+    cfg = dataclasses.replace(CFG, collision_seeds=4, collision_skip_at=0, return_seeds=True)
+    return cfg, jm.solve_ik(franka, jnp.asarray(sets), shelf, config=cfg, goal_set=True, key=jax.random.PRNGKey(5))
+
+
+def test_collision_phase_on_some_of_the_seeds(franka, shelf, shelf_ik, shelf_ik_all):
     """IKConfig.collision_seeds: the collision phase's L-BFGS runs on 4 of the 16 seeds (its loop
     carries (B, 4, dof) iterates, not (B, 16, dof)), the rest keep their pose-phase result; the solutions stay collision-free and
     the goal sets' answers right."""
     import dataclasses
 
     sets, flip, _ = shelf_ik
-    # (collision_skip_at=0: every problem's phase in the one vmapped call, whose carries are checked)
-    cfg = dataclasses.replace(CFG, collision_seeds=4, collision_skip_at=0, return_seeds=True)
+    cfg, res = shelf_ik_all
     with pytest.raises(ValueError, match="collision_seeds"):
         dataclasses.replace(CFG, collision_seeds=-1)
     jaxpr = jax.make_jaxpr(lambda g: jm.solve_ik(franka, g, shelf, cfg, goal_set=True).q)(jnp.asarray(sets))
@@ -165,7 +175,6 @@ def test_collision_phase_on_some_of_the_seeds(franka, shelf, shelf_ik):
                if e.primitive.name == "scan" and e.params["length"] == n_rest for v in e.outvars}
     B = len(sets)
     assert (B, 4, 7) in carries and (B, 16, 7) not in carries, sorted(carries)
-    res = jm.solve_ik(franka, jnp.asarray(sets), shelf, config=cfg, goal_set=True, key=jax.random.PRNGKey(5))
     ok = np.asarray(res.success)
     assert ok.mean() >= 0.8 and res.seeds.shape == (B, 16, 7)
     assert not np.any(np.asarray(_IN_COLLISION(franka, shelf, res.q)) & ok)
@@ -174,12 +183,12 @@ def test_collision_phase_on_some_of_the_seeds(franka, shelf, shelf_ik):
     assert not np.any(seed_hit & np.asarray(res.seed_success))
 
 
-def test_collision_phase_skipped_when_enough_seeds_succeed(franka, shelf, shelf_ik):
+def test_collision_phase_skipped_when_enough_seeds_succeed(franka, shelf, shelf_ik, shelf_ik_all):
     """IKConfig.collision_skip_at: a problem with that many successful seeds after the pose phase keeps
     the pose phase's seeds (those of the same solve without a world), the others get the collision
     phase; solutions stay collision-free, goal sets' answers right. The batch's needing problems are
-    gathered into calls of ceil(B x collision_batch_fraction) problems (several loop trips here), with
-    the results of the one vmapped phase (collision_batch_fraction=0)."""
+    gathered into calls of ceil(B x collision_batch_fraction) problems (several loop trips here), and
+    get what the one vmapped phase over every problem gives them (shelf_ik_all, never skipped)."""
     import dataclasses
 
     sets, flip, _ = shelf_ik
@@ -215,13 +224,17 @@ def test_collision_phase_skipped_when_enough_seeds_succeed(franka, shelf, shelf_
     assert ok.mean() >= 0.8
     assert not np.any(np.asarray(_IN_COLLISION(franka, shelf, res.q)) & ok)
     np.testing.assert_array_equal(np.asarray(res.goal_index)[ok], flip[ok].astype(int))
-    # the same solve with the phase vmapped over the whole batch
-    vm = jm.solve_ik(franka, g, shelf, config=dataclasses.replace(cfg, collision_batch_fraction=0.0), goal_set=True,
-                     key=key)
+    # the problems that needed the phase: as in the one vmapped phase over every problem (same keys;
+    # programs of other batch sizes round differently)
+    vm = shelf_ik_all[1]
+    need = ~skipped
     for name in ("success", "status", "goal_index"):
-        np.testing.assert_array_equal(np.asarray(getattr(res, name)), np.asarray(getattr(vm, name)), err_msg=name)
-    np.testing.assert_allclose(np.asarray(res.seeds)[skipped], np.asarray(vm.seeds)[skipped], atol=1e-6)
-    np.testing.assert_allclose(np.asarray(res.q), np.asarray(vm.q), atol=0.02)
+        np.testing.assert_array_equal(np.asarray(getattr(res, name))[need], np.asarray(getattr(vm, name))[need],
+                                      err_msg=name)
+    np.testing.assert_allclose(np.asarray(res.seeds)[need], np.asarray(vm.seeds)[need], atol=0.02)
+    np.testing.assert_allclose(np.asarray(res.q)[need], np.asarray(vm.q)[need], atol=0.02)
+    # the skipped ones succeed on the pose phase's seeds alone
+    assert np.all(np.asarray(res.success)[skipped])
 
 
 def test_clearance_grows_the_spheres_of_the_world_cost(franka, shelf):

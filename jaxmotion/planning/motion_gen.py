@@ -551,11 +551,16 @@ def _scoped(fn):
 
 _t_prepare = jax.jit(_scoped(_prepare), static_argnames=("cfg", "joint_goal", "layout"))
 _t_ik = jax.jit(_scoped(_ik_targets), static_argnames=("cfg", "joint_goal", "layout"))
-_t_seeds = jax.jit(_scoped(lambda robot, world, start, targets, target_ok, attempt, k_graph, cfg: prepare_seeds(
-    _seeds(robot, world, start, targets, target_ok, attempt, k_graph, cfg)[0], cfg.trajopt.seed_timing)),
-    static_argnames=("cfg", "layout"))
-_t_graph_ok = jax.jit(_scoped(lambda robot, world, start, targets, target_ok, attempt, k_graph, cfg: _seeds(
-    robot, world, start, targets, target_ok, attempt, k_graph, cfg)[1]), static_argnames=("cfg", "layout"))
+
+
+def _prepared_seeds(robot, world, start, targets, target_ok, attempt, k_graph, cfg: PlanConfig):
+    """The seeding stage for `trajopt_stage`: (seeds on the held layout (N, T, dof), graph path found
+    ()), in one program, so the geometric planner (when configured) compiles and runs once."""
+    seeds, graph_ok = _seeds(robot, world, start, targets, target_ok, attempt, k_graph, cfg)
+    return prepare_seeds(seeds, cfg.trajopt.seed_timing), graph_ok
+
+
+_t_seeds = jax.jit(_scoped(_prepared_seeds), static_argnames=("cfg", "layout"))
 _t_stage = jax.jit(_scoped(trajopt_stage), static_argnames=("cfg", "joint_goal", "layout"))
 _t_finish = jax.jit(_scoped(finish_stages), static_argnames=("cfg", "joint_goal", "layout"))
 _t_mesh = jax.jit(_scoped(_mesh_check), static_argnames=("cfg", "layout"))
@@ -585,10 +590,9 @@ def _staged_attempt(robot, world, start_c, goal_pose, goal_q, key, i: int, parts
     parts = parts | ik_parts
     add("ik", dt)
     attempt = jnp.int32(i)
-    traj, dt = _timed(_t_seeds, robot, world, start_c, targets, target_ok, attempt, k_graph, cfg=cfg, layout=lay)
+    (traj, graph_ok), dt = _timed(_t_seeds, robot, world, start_c, targets, target_ok, attempt, k_graph, cfg=cfg,
+                                  layout=lay)
     add("seeding", dt)
-    graph_ok = (_t_graph_ok(robot, world, start_c, targets, target_ok, attempt, k_graph, cfg=cfg, layout=lay)
-                if cfg.graph_seeds_after >= 0 else jnp.asarray(False))
     dts = jnp.full((traj.shape[0],), tc.initial_dt, traj.dtype)
     last, last_dt = traj, dts
     for s in range(tc.stages):
