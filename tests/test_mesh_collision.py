@@ -181,19 +181,19 @@ def test_trajectory_check_under_jit_and_vmap(franka, meshes):
     traj = (a + s * (b - a)).astype(np.float32)
     zeros = np.zeros_like(traj)
     free = np.repeat(a[None], 10, 0).astype(np.float32)
-    fns = [jax.jit(jax.vmap(lambda q, n, on, blk=blk: trajectory_mesh_collision(
-        meshes, franka, w, q, zeros, zeros, 0.025, n, active=on, block=blk))) for blk in (1024, 16)]  # 1 and 15 blocks
+    # meshes, robot and world are arguments (vmapped over q, length and active only), as in plan: closed
+    # over, XLA folds them into the program as constants and compiles much longer
+    fns = [jax.jit(jax.vmap(lambda m, r, ww, q, n, on, blk=blk, pp=pp: trajectory_mesh_collision(
+        m, r, ww, q, zeros, zeros, 0.025, n, active=on, block=blk, per_part=pp), in_axes=(None, None, None, 0, 0, 0)))
+        for blk, pp in ((1024, False), (16, False), (1024, True))]  # 1 and 15 blocks, per part
     direct = np.asarray(CHECK(meshes, franka, w, jnp.asarray(traj), 0.0))
     assert not direct[0] and direct[-1]
     first = int(np.argmax(direct))
     qs = jnp.asarray(np.stack([traj, traj, traj, free]))
-    got, got_blocks = (np.asarray(fn(qs, jnp.asarray([10, first, 10, 10]), jnp.asarray([True, True, False, True])))
-                       for fn in fns)
+    got, got_blocks, got_parts = (np.asarray(fn(meshes, franka, w, qs, jnp.asarray([10, first, 10, 10]),
+                                                jnp.asarray([True, True, False, True]))) for fn in fns)
     np.testing.assert_array_equal(got, got_blocks)
-    per_part = jax.jit(jax.vmap(lambda q, n, on: trajectory_mesh_collision(
-        meshes, franka, w, q, zeros, zeros, 0.025, n, active=on, per_part=True)))
-    np.testing.assert_array_equal(np.asarray(per_part(qs, jnp.asarray([10, first, 10, 10]), jnp.asarray(
-        [True, True, False, True]))).any(-1), got)
+    np.testing.assert_array_equal(got_parts.any(-1), got)
     # cut before its first colliding sample: only the grid up to sample `first - 1` counts
     x, valid = fine_samples(jnp.asarray(traj), jnp.asarray(zeros), jnp.asarray(zeros), 0.025, first)
     expect_cut = bool(np.any(np.asarray(CHECK(meshes, franka, w, x[np.asarray(valid)], 0.0))))
