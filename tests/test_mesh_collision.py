@@ -182,7 +182,7 @@ def test_trajectory_check_under_jit_and_vmap(franka, meshes):
     zeros = np.zeros_like(traj)
     free = np.repeat(a[None], 10, 0).astype(np.float32)
     # meshes, robot and world are arguments (vmapped over q, length and active only), as in plan: closed
-    # over, XLA folds them into the program as constants and compiles longer (46 against 34 s here)
+    # over, XLA folds them into the program as constants (the test alone: 46 s closed over, 34 s so)
     fns = [jax.jit(jax.vmap(lambda m, r, ww, q, n, on, blk=blk, pp=pp: trajectory_mesh_collision(
         m, r, ww, q, zeros, zeros, 0.025, n, active=on, block=blk, per_part=pp), in_axes=(None, None, None, 0, 0, 0)))
         for blk, pp in ((1024, False), (16, False), (1024, True))]  # 1 and 15 blocks, per part
