@@ -19,11 +19,13 @@ jit it fuses into the producer, e.g. forward kinematics), so every load is a coa
 `(BLOCK_B,)` row. One program handles `BLOCK_B` configurations. Three kernels compute the same
 thing:
 
-- pair loop (default): a `fori_loop` over the pair table, reading `(i, j)` as scalars and loading
-  both spheres per pair; the running maximum, its pair and its unnormalised direction stay in
-  registers. Measured on H100/H200 (bench/results/collision.md): ~10 ns per configuration at
-  batch 100k (value), but a few programs per small batch leave the GPU idle, so `impl="auto"`
-  uses the reference below `KernelConfig.self_auto_min_batch` configurations.
+- pair loop (batches above `KernelConfig.self_gather_max_batch`): a `fori_loop` over the pair
+  table, reading `(i, j)` as scalars and loading both spheres per pair; the running maximum, its
+  pair and its unnormalised direction stay in registers. Measured on H100/H200
+  (bench/results/collision.md): ~10 ns per configuration at batch 100k (value), but a few programs
+  per small batch leave the GPU idle, so `impl="auto"` runs it only from
+  `KernelConfig.self_auto_min_batch` configurations (the reference between the two thresholds,
+  an empty range with the defaults).
 - dense tile (`KernelConfig.self_tile_max_spheres`): all spheres of the block in registers as
   `(S_pad, BLOCK_B)` tiles, a loop over spheres i compares row i against every row at once under
   the static allowed-pair mask. ~S * S_pad evaluations instead of P but 4 loads per sphere instead
