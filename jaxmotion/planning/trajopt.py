@@ -84,9 +84,10 @@ class TrajOptConfig:
     retime_margin: float = 1.02  # final dt = ratio * margin: limits are met with 2 % to spare
     # 40 L-BFGS iterations per stage (was 60): on an H100, 105 MotionBenchMaker pose goals one per
     # call, median plan 26.2 ms against 31.2 / 31.6 ms and 98th 48.8 against 58.8 / 61.3 ms, 105/105
-    # validated either way, attempts 1.04 against 1.03 (bench/results/motion_gen_latency_s35_it40.md);
-    # 30 lost a problem (motion_gen_latency_s35_it30.md). On the CPU, 40 matched 60 on the 7 hard
-    # problems (motion_gen_cpu_trajopt40.md). The GPU plan is launch-bound: time scales with iterations.
+    # validated either way, attempts 1.04 against 1.03, motion time 1.659 against 1.665 s
+    # (bench/results/motion_gen_latency_s35_it40.md); 30 lost a problem (..._s35_it30.md). An older
+    # CPU run (f091c20, motion_gen_cpu_trajopt40.md) matched 60 on the 7 hard problems but retried 4
+    # of 27 easy ones against 1. The GPU plan is launch-bound: its time scales with iterations.
     lbfgs: LBFGSConfig = LBFGSConfig(max_iterations=40, fixed_iterations=True, history=6,
                                      gradient_tol=1e-9, cost_delta_tol=0.0,
                                      line_search_scales=(0.01, 0.1, 0.3, 0.6, 1.0), step_clamp=0.2)
