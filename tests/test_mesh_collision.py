@@ -206,8 +206,11 @@ def mesh_plans(franka, meshes):
 
     table = read_scene("franka_table", capacity=CAP)
     p = table.problems[0]
-    starts = jnp.asarray([p["start"]] * 2, jnp.float32)
-    goals = jnp.asarray([_pose(p)] * 2, jnp.float32)
+    # one problem per call: the unvmapped program of `plan`, compiled at level 0 (tests/conftest.py);
+    # two identical rows took 111 s here at level 2, most of it compiling (2-core CPU). The mesh check
+    # under vmap is test_trajectory_check_under_jit_and_vmap's
+    starts = jnp.asarray([p["start"]], jnp.float32)
+    goals = jnp.asarray([_pose(p)], jnp.float32)
     from jaxmotion.planning.motion_gen import compile_count
 
     c0 = compile_count()

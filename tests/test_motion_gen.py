@@ -163,9 +163,12 @@ def test_deterministic_and_one_compile_per_shape(franka, empty, pose_batch):
 
 def test_compacted_retries_match_one_vmapped_loop(franka, table, empty, pose_batch):
     """plan_batch retrying only the failed problems (here the unreachable goal, row 2, in a call of
-    ceil(4 x 0.5) = 2 problems) returns what the one vmapped attempts loop returned (pose_batch)."""
+    ceil(4 x 0.25) = 1 problem) returns what the one vmapped attempts loop returned (pose_batch)."""
     starts, goals, res = pose_batch
-    cfg = dataclasses.replace(CFG, retry_fraction=0.5, retry_min_batch=2)
+    # a retry call of one problem, not two: its program compiles at level 0 (tests/conftest.py), in 35
+    # s of tracing and compiling where the 2-problem one took 90 s at level 2 (2-core CPU); the
+    # unvmapped program of one problem is the one `plan` runs
+    cfg = dataclasses.replace(CFG, retry_fraction=0.25, retry_min_batch=2)
     assert cfg == CFG  # host-side fields: the same compiled first-attempt program
     n0 = compile_count()
     res2 = jm.plan_batch(franka, _batch_worlds(table, empty), jnp.asarray(starts), jnp.asarray(goals), cfg)
@@ -174,7 +177,7 @@ def test_compacted_retries_match_one_vmapped_loop(franka, table, empty, pose_bat
     for k in ("status", "attempts", "success"):
         np.testing.assert_array_equal(np.asarray(getattr(res2, k)), np.asarray(getattr(res, k)), err_msg=k)
     # the rows done in attempt 1 come from the same program: identical; the retried row's failed,
-    # best-effort trajectory comes from a 2-problem program, whose rounding the optimiser amplifies
+    # best-effort trajectory comes from a 1-problem program, whose rounding the optimiser amplifies
     for k in ("q", "length", "motion_time", "position_error", "seed_source", "goal_q"):
         np.testing.assert_array_equal(np.asarray(getattr(res2, k))[[0, 1, 3]], np.asarray(getattr(res, k))[[0, 1, 3]],
                                       err_msg=k)

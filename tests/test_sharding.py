@@ -110,6 +110,15 @@ def _worker(out_path: str, dump_dir: str) -> None:
     facts["errors"] = errors
 
     lap('planning: 6')
+    # the planning checks below compare floats within tolerances, so their programs compile at level 0
+    # (the suite's level, tests/conftest.py): 44 s where XLA's default level took 69 s (2-core CPU). The
+    # IK checks above are bitwise and keep the default level, at which that identity holds
+    from jaxmotion.parallel import sharding as _sh
+    from jaxmotion.planning import motion_gen as _mg
+
+    _sh._plan_batch_jit = _mg._plan_batch_jit = jax.jit(
+        _mg._plan_batch, static_argnames=("cfg", "joint_goal", "batched_world"),
+        compiler_options={"xla_backend_optimization_level": 0})
     # ---- planning: 6 problems on 4 devices (padded to 8); joint goals, no world: the smallest planning program
     # (compiles dominate this test on the CPU). The batched world's placement is checked without a solve.
     cap = jm.WorldCapacity(cuboids=8, cylinders=4, capsules=2, spheres=2)
@@ -188,7 +197,8 @@ def facts(tmp_path_factory):
     env = dict(os.environ)
     env["JAX_PLATFORMS"] = "cpu"
     # conftest's optimisation level 0 is left out: the bitwise identity of sharded and single-device
-    # results checked here holds for XLA's default code generation (what users run), not at level 0
+    # IK results checked here holds for XLA's default code generation (what users run), not at level 0
+    # (the planning programs, compared within tolerances, take level 0 in the worker)
     flags = [f for f in env.get("XLA_FLAGS", "").split() if f.startswith("--")
              and not f.startswith(("--xla_force_host_platform_device_count", "--xla_dump",
                                    "--xla_backend_optimization_level"))]
