@@ -165,9 +165,9 @@ def test_compacted_retries_match_one_vmapped_loop(franka, table, empty, pose_bat
     """plan_batch retrying only the failed problems (here the unreachable goal, row 2, in a call of
     ceil(4 x 0.25) = 1 problem) returns what the one vmapped attempts loop returned (pose_batch)."""
     starts, goals, res = pose_batch
-    # a retry call of one problem, not two: its program compiles at level 0 (tests/conftest.py), in 35
-    # s of tracing and compiling where the 2-problem one took 90 s at level 2 (2-core CPU); the
-    # unvmapped program of one problem is the one `plan` runs
+    # a retry call of one problem, not two: its program compiles at level 0 (tests/conftest.py), in
+    # under 40 s of tracing and compiling where the 2-problem one took 90 s at level 2 (2-core CPU);
+    # the unvmapped program of one problem is the one `plan` runs
     cfg = dataclasses.replace(CFG, retry_fraction=0.25, retry_min_batch=2)
     assert cfg == CFG  # host-side fields: the same compiled first-attempt program
     n0 = compile_count()
