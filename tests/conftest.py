@@ -17,8 +17,7 @@ if os.environ.get("JAXMOTION_TEST_BATCH_OPT", "1") != "0":
     # tests/test_ik.py's 1000-goal round trip compiled in 4 s and ran in 85 s at level 0, 8 s and 15 s
     # at level 2 (2-core CPU). A single plan with the geometric planner (GRAPH_CFG there) runs once
     # and compiled 2x longer at level 2, so smaller batches keep level 0, as do calls inside a user's
-    # jit (where a nested jit cannot take compiler options). The static argument names repeat the
-    # library's: a change there fails these tests loudly
+    # jit (where a nested jit cannot take compiler options)
     import jax  # noqa: E402
 
     from jaxmotion.planning import ik as _ik  # noqa: E402
@@ -44,9 +43,9 @@ if os.environ.get("JAXMOTION_TEST_BATCH_OPT", "1") != "0":
         def __getattr__(self, name):  # lower, ... (bench helpers)
             return getattr(self._lib, name)
 
-    _mg._plan_batch_jit = _BatchesOptimised(_mg._plan_batch_jit, _mg._plan_batch,
-                                            ("cfg", "joint_goal", "batched_world"), batch_arg=2, min_batch=2)
-    _ik._solve_shaped_jit = _BatchesOptimised(_ik._solve_shaped_jit, _ik._solve_shaped, ("cfg", "batch"),
+    _mg._plan_batch_jit = _BatchesOptimised(_mg._plan_batch_jit, _mg._plan_batch, _mg._PLAN_BATCH_STATIC,
+                                            batch_arg=2, min_batch=2)
+    _ik._solve_shaped_jit = _BatchesOptimised(_ik._solve_shaped_jit, _ik._solve_shaped, _ik._SOLVE_SHAPED_STATIC,
                                               batch_arg=2, min_batch=256)
 
 import pytest

@@ -117,7 +117,7 @@ def _worker(out_path: str, dump_dir: str) -> None:
     from jaxmotion.planning import motion_gen as _mg
 
     _sh._plan_batch_jit = _mg._plan_batch_jit = jax.jit(
-        _mg._plan_batch, static_argnames=("cfg", "joint_goal", "batched_world"),
+        _mg._plan_batch, static_argnames=_mg._PLAN_BATCH_STATIC,
         compiler_options={"xla_backend_optimization_level": 0})
     # ---- planning: 6 problems on 4 devices (padded to 8); joint goals, no world: the smallest planning program
     # (compiles dominate this test on the CPU). The batched world's placement is checked without a solve.

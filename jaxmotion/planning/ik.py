@@ -539,7 +539,8 @@ def _solve_shaped(robot, world, goals, key, seeds, retract, valid, cfg: IKConfig
     return jax.tree_util.tree_map(lambda a: a.reshape(batch + a.shape[1:]), res)
 
 
-_solve_shaped_jit = jax.jit(_solve_shaped, static_argnames=("cfg", "batch"))
+_SOLVE_SHAPED_STATIC = ("cfg", "batch")  # also the tests' re-jit of _solve_shaped
+_solve_shaped_jit = jax.jit(_solve_shaped, static_argnames=_SOLVE_SHAPED_STATIC)
 
 
 def solve_ik(robot: Robot, goal, world: Optional[World] = None, config: IKConfig = IKConfig(), key=None,

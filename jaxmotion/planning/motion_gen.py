@@ -393,7 +393,8 @@ def _plan_batch(robot, worlds, starts, goal_poses, goal_qs, keys, cfg: PlanConfi
                                                                                 keys)
 
 
-_plan_batch_jit = jax.jit(_plan_batch, static_argnames=("cfg", "joint_goal", "batched_world"))
+_PLAN_BATCH_STATIC = ("cfg", "joint_goal", "batched_world")  # also the tests' re-jits of _plan_batch
+_plan_batch_jit = jax.jit(_plan_batch, static_argnames=_PLAN_BATCH_STATIC)
 
 
 def compile_count() -> int:
