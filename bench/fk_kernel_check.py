@@ -54,10 +54,16 @@ SWEEP_NOTES = ("Outputs 'tool+spheres': frames_and_spheres(robot, q, robot.tool_
                "writes an array of the same size (one fused XLA loop): the achievable write bandwidth.")
 
 
-def _variants():
-    """FKKernelConfigs of the sweep: block size x warps x column-tile width (valid combinations)."""
+def _variants(spec=None):
+    """FKKernelConfigs of the sweep: block size x warps x column-tile width (valid combinations), or
+    the ones `spec` names ("chunk=4;block_b=256,chunk=4": ';' between configs, fields of the default
+    overridden by 'name=int' pairs)."""
     from jaxmotion_kernels import kinematics as K
 
+    if spec:
+        return [dataclasses.replace(K.DEFAULT_FK_CONFIG, **{k: int(v) for k, v in
+                                                            (kv.split("=") for kv in one.split(",") if kv)})
+                for one in spec.split(";")]
     out = [K.DEFAULT_FK_CONFIG, dataclasses.replace(K.DEFAULT_FK_CONFIG, chunk=1)]
     for b in (128, 256):
         for w in (2, 4, 8):
@@ -68,8 +74,11 @@ def _variants():
     return out
 
 
-def _sweep(robot, weights, interpret: bool, sizes, progress=None):
-    """Rows of SWEEP_HEADER: every variant at every size, both output sets, plus the XLA write floor."""
+def _sweep(robot, weights, interpret: bool, sizes, progress=None, variants=None, outputs=None, bwd=True,
+           device=True):
+    """Rows of SWEEP_HEADER: every variant at every size, both output sets (or those `outputs`
+    names), plus the XLA write floor; `variants`: see `_variants`; bwd False: forward only; device
+    False: no chained-loop device time for the kernels (GB/s from the wall time)."""
     from bench._common import loop_time
     from jaxmotion_kernels import kinematics as K
 
@@ -78,19 +87,21 @@ def _sweep(robot, weights, interpret: bool, sizes, progress=None):
     for n in sizes:
         q = jax.random.uniform(jax.random.PRNGKey(n), (n, robot.dof), minval=robot.lower,
                                maxval=robot.upper)
-        for outputs, links, floats in (("tool+spheres", robot.tool_links, 12 * n_tools + 4 * robot.n_spheres),
+        for outputs_name, links, floats in (("tool+spheres", robot.tool_links, 12 * n_tools + 4 * robot.n_spheres),
                                        ("all links", None, 12 * robot.n_links + 4 * robot.n_spheres)):
+            if outputs and outputs_name not in outputs:
+                continue
             floor = jax.jit(lambda q, f=floats: jnp.broadcast_to(jnp.sin(q[:, :1]), (q.shape[0], f)) * 1.5)
             try:
                 tf = time_fn(floor, q)["median"]
                 td = loop_time(floor, q)
-                rows.append([n, outputs, "XLA write floor", "-", tf * 1e6, td * 1e6, "-",
+                rows.append([n, outputs_name, "XLA write floor", "-", tf * 1e6, td * 1e6, "-",
                              n * floats * 4 / td / 1e9])
             except Exception as e:  # noqa: BLE001
-                rows.append([n, outputs, "XLA write floor", "-", _message(e), "-", "-", "-"])
+                rows.append([n, outputs_name, "XLA write floor", "-", _message(e), "-", "-", "-"])
             print("sweep:", " | ".join(str(x) for x in rows[-1]), flush=True)
             seen = set()
-            for v in _variants():
+            for v in _variants(variants):
                 key = (v.launch(n), v.chunk)
                 if key in seen:  # the same kernel as one timed already
                     continue
@@ -100,16 +111,18 @@ def _sweep(robot, weights, interpret: bool, sizes, progress=None):
                     fwd = jax.jit(lambda r, q, v=v, links=links: K.frames_and_spheres(
                         r, q, links, True, impl="kernel", interpret=interpret, config=v))
                     tf = time_fn(fwd, robot, q)["median"]
-                    td = loop_time(lambda q, fwd=fwd: fwd(robot, q), q)
+                    # the chained loop lowers (and Triton-compiles) the kernel a second time; at
+                    # large batches the dispatch is a small part of the wall time, which stands in
+                    td = loop_time(lambda q, fwd=fwd: fwd(robot, q), q) if device else tf
                     tb = "-"
-                    if links is not None:
-                        bwd = _fns(robot, v, interpret, weights)["kernel"][1]
-                        tb = time_fn(bwd, q, robot)["median"] * 1e6
-                    rows.append([n, outputs, label, "%d / %d" % v.launch(n), tf * 1e6, td * 1e6, tb,
-                                 n * floats * 4 / td / 1e9])
+                    if links is not None and bwd:
+                        bwd_fn = _fns(robot, v, interpret, weights)["kernel"][1]
+                        tb = time_fn(bwd_fn, q, robot)["median"] * 1e6
+                    rows.append([n, outputs_name, label, "%d / %d" % v.launch(n), tf * 1e6,
+                                 td * 1e6 if device else "-", tb, n * floats * 4 / td / 1e9])
                 except Exception as e:  # noqa: BLE001
                     traceback.print_exc()
-                    rows.append([n, outputs, label, "%d / %d" % v.launch(n), _message(e), "-", "-", "-"])
+                    rows.append([n, outputs_name, label, "%d / %d" % v.launch(n), _message(e), "-", "-", "-"])
                 print("sweep:", " | ".join(str(x) for x in rows[-1]), flush=True)
                 if progress:
                     progress(rows)
@@ -203,6 +216,12 @@ def main(argv=None):
     ap.add_argument("--sweep-sizes", default="1000,1000000", help="--sweep: batches")
     ap.add_argument("--fk-max-groups", type=int, default=None,
                     help="the FK kernel's FKKernelConfig.max_groups (column groups) for the main table")
+    ap.add_argument("--sweep-variants", default=None,
+                    help="--sweep: these FKKernelConfigs only, e.g. 'chunk=32;chunk=4;block_b=256,chunk=4'")
+    ap.add_argument("--sweep-outputs", default=None, help="--sweep: 'tool+spheres' or 'all links' only")
+    ap.add_argument("--sweep-no-bwd", action="store_true", help="--sweep: forward timings only")
+    ap.add_argument("--sweep-wall-only", action="store_true",
+                    help="--sweep: no chained-loop device time for the kernels (one Triton compile each)")
     args = ap.parse_args(argv)
 
     import jaxmotion as jm
@@ -265,7 +284,9 @@ def main(argv=None):
 
         # rewritten after every row: a run cut at its time limit keeps what it measured
         extra = section(_sweep(robot, weights, interpret, sweep_sizes, progress=lambda sw: write_table(
-            name, TITLE, HEADER, rows, notes=notes, extra_sections=section(sw), quiet=True)))
+            name, TITLE, HEADER, rows, notes=notes, extra_sections=section(sw), quiet=True),
+            variants=args.sweep_variants, outputs=args.sweep_outputs and [args.sweep_outputs],
+            bwd=not args.sweep_no_bwd, device=not args.sweep_wall_only))
     write_table(name, TITLE, HEADER, rows, notes=notes, extra_sections=extra)
 
 
