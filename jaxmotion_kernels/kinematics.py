@@ -55,8 +55,7 @@ compiles it, not what it computes: after every link and before every tile store 
 through a `lax.cond` XLA cannot fold (`_fence`; XLA's CPU pipeline drops optimization barriers,
 and without a boundary the unrolled chain fused into ~1 MB-of-LLVM-IR loops that took minutes to
 compile), stores are unmasked (interpret mode pads the ref and drops the rows past the batch
-itself), the leaf arrays are read whole instead of as scalars (`_Leaf`), and joins / splits are
-`jnp.stack` / `jnp.unstack` (one op each). A program with the Franka's forward + backward kernels
+itself), and the leaf arrays are read whole instead of as scalars (`_Leaf`). A program with the Franka's forward + backward kernels
 still takes ~25 s of CPU to compile (~12 s with `compiler_options={"xla_backend_optimization_level":
 0}`, as tests/test_fk_kernel.py does); the tests also run the untweaked (Triton) code path on a
 small robot (`_INTERPRET_TWEAKS`).
@@ -83,7 +82,7 @@ from jaxmotion.robot.model import FIXED, PRISMATIC, REVOLUTE, Robot
 from jaxmotion_kernels import config as _config
 
 # Interpret mode's compile-time tweaks (module docstring); tests switch them off to run the exact
-# Triton code path (masked stores, concatenate / split joins, scalar leaf loads) in interpret mode.
+# Triton code path (masked stores, scalar leaf loads) in interpret mode.
 _INTERPRET_TWEAKS = True
 
 # the Robot leaves FK reads, in kernel-input order
@@ -273,23 +272,20 @@ def _chunks(n: int, chunk: int) -> list[tuple[int, int]]:
 
 
 def _join2(a, b, tweaks: bool):
-    """(...,) x 2 -> (..., 2). Triton: the 2-argument last-axis concatenate of [..., 1] arrays,
-    lowered to `tt.join` (in registers) by every jax we target; interpret mode: `jnp.stack`,
-    one op (the Triton rule for `stack` is recent, hence not relied on)."""
-    if tweaks:
-        return jnp.stack([a, b], axis=-1)
-    nd = a.ndim
-    return lax.concatenate([lax.expand_dims(a, (nd,)), lax.expand_dims(b, (nd,))], nd)
+    """(...,) x 2 -> (..., 2): `jnp.stack` on the last axis (the `stack` primitive), which Pallas'
+    Triton lowering turns into one `tt.join` (in registers). The older spelling, a concatenate of
+    [..., 1] arrays, lowered to expand_dims + reshape + join, and Triton then routed every joined
+    vector through a shared-memory layout conversion: ~480 of them per program at chunk=64 for the
+    Franka, against ~8 with `stack` (Triton 3.6's TTGIR), and the 1M forward ran at about half the
+    HBM write bandwidth (bench/results/fk_variants_*.md). `tweaks` is unused (both paths agree)."""
+    del tweaks
+    return jnp.stack([a, b], axis=-1)
 
 
 def _unjoin2(t, tweaks: bool):
-    """(..., 2) -> two (...,): `jnp.unstack` in interpret mode, else a 2-way `lax.split`
-    (Triton: `tt.split`) and squeezes."""
-    if tweaks:
-        return tuple(jnp.unstack(t, axis=-1))
-    last = t.ndim - 1
-    a, b = lax.split(t, (1, 1), axis=last)
-    return lax.squeeze(a, (last,)), lax.squeeze(b, (last,))
+    """(..., 2) -> two (...,): `jnp.unstack` on the last axis (Triton: one `tt.split`)."""
+    del tweaks
+    return tuple(jnp.unstack(t, axis=-1))
 
 
 def _join_tree(vals, tweaks: bool):

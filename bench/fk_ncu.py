@@ -1,0 +1,41 @@
+"""Run the FK kernel (tool frames + spheres) a few times at one batch, for a profiler to attach to.
+
+    ncu --clock-control none -k regex:jaxmotion_fk -c 1 --section SpeedOfLight ... \
+        python -m bench.fk_ncu --batch 1000000 --config chunk=64
+
+`--config`: FKKernelConfig fields overridden as 'name=int' pairs (comma-separated).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+
+import jax
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--batch", type=int, default=1_000_000)
+    ap.add_argument("--config", default="")
+    ap.add_argument("--calls", type=int, default=3)
+    ap.add_argument("--all-links", action="store_true", help="every link frame instead of the tool frames")
+    args = ap.parse_args(argv)
+
+    import jaxmotion as jm
+    from jaxmotion_kernels import kinematics as K
+
+    cfg = dataclasses.replace(K.DEFAULT_FK_CONFIG, **{k: int(v) for k, v in
+                                                      (kv.split("=") for kv in args.config.split(",") if kv)})
+    robot = jm.load_robot("franka_panda")
+    q = jax.random.uniform(jax.random.PRNGKey(0), (args.batch, robot.dof), minval=robot.lower,
+                           maxval=robot.upper)
+    links = None if args.all_links else robot.tool_links
+    f = jax.jit(lambda r, q: K.frames_and_spheres(r, q, links, True, impl="kernel", config=cfg))
+    for _ in range(args.calls):
+        jax.block_until_ready(f(robot, q))
+    print(f"ran {args.calls} calls at batch {args.batch}, {cfg}, launch {cfg.launch(args.batch)}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,120 @@
+"""What limits the FK kernel at large batches: the forward kernel (tool frames + 61 spheres) timed
+with one change at a time, each patched in for its own trace (the library code is unchanged).
+
+    python -m bench.fk_variants --batch 1000000 --config chunk=64 --name fk_variants
+
+Variants ('+' joins changes):
+- base: the kernel as it is;
+- leaf_evict_last: the robot-leaf scalar loads with `eviction_policy="evict_last"` (the same ~440
+  scalars per program, kept in L1 while the outputs stream past);
+- store_evict_first: the output tile stores with `eviction_policy="evict_first"`;
+- const_leaves: the robot's leaves as compile-time constants (no leaf loads at all): the ceiling
+  of any cheaper way to read them, not a usable kernel (one compile per robot value).
+Times: device time per call (bench._common.loop_time: 32 chained calls in one jitted loop) and the
+wall time of one call (time_fn); 'GB/s' = bytes written / device time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import types
+
+import jax
+import numpy as np
+
+from bench._common import loop_time, time_fn, write_table
+
+HEADER = ["batch", "variant", "config", "block / warps", "fwd wall us", "fwd device us", "GB/s written",
+          "max |err| vs base"]
+
+
+def _patched(K, changes, robot):
+    """Context: the kernel module K with `changes` patched in; restores on exit."""
+    import contextlib
+
+    from jax.experimental.pallas import triton as pltriton
+
+    @contextlib.contextmanager
+    def ctx():
+        saved_call, saved_pl = K._Leaf.__call__, K.pltriton
+        try:
+            if "const_leaves" in changes:
+                arrays = {"rot": robot.joint_origin_rot, "pos": robot.joint_origin_pos, "axis": robot.joint_axis,
+                          "mult": robot.joint_multiplier, "off": robot.joint_offset,
+                          "cen": robot.sphere_centers, "rad": robot.sphere_radii}
+                arrays = {k: np.asarray(v, np.float64) for k, v in arrays.items()}
+                K._Leaf.__call__ = lambda self, name, *idx: float(arrays[name][idx])
+            else:
+                hint = {"eviction_policy": "evict_last"} if "leaf_evict_last" in changes else None
+                if hint:
+                    def call(self, name, *idx, hint=hint):
+                        key = (name,) + idx
+                        if key not in self.cache:
+                            self.cache[key] = pltriton.load(self.refs[name].at[idx], **hint)
+                        return self.cache[key]
+                    K._Leaf.__call__ = call
+            if "store_evict_first" in changes:
+                ns = types.SimpleNamespace(**{k: getattr(pltriton, k) for k in dir(pltriton) if not k.startswith("__")})
+                ns.store = lambda *a, **kw: pltriton.store(*a, eviction_policy="evict_first", **kw)
+                K.pltriton = ns
+            yield
+        finally:
+            K._Leaf.__call__, K.pltriton = saved_call, saved_pl
+
+    return ctx()
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--batch", type=int, default=1_000_000)
+    ap.add_argument("--config", default="", help="FKKernelConfig fields, 'name=int' pairs")
+    ap.add_argument("--variants", default="base,leaf_evict_last,store_evict_first,leaf_evict_last+store_evict_first,"
+                                          "const_leaves")
+    ap.add_argument("--name", default="fk_variants")
+    args = ap.parse_args(argv)
+
+    import jaxmotion as jm
+    from jaxmotion_kernels import config as kcfg
+    from jaxmotion_kernels import kinematics as K
+
+    interpret = not kcfg.on_gpu()
+    cfg = dataclasses.replace(K.DEFAULT_FK_CONFIG, **{k: int(v) for k, v in
+                                                      (kv.split("=") for kv in args.config.split(",") if kv)})
+    robot = jm.load_robot("franka_panda")
+    n = args.batch
+    q = jax.random.uniform(jax.random.PRNGKey(0), (n, robot.dof), minval=robot.lower, maxval=robot.upper)
+    floats = 12 * robot.n_tools + 4 * robot.n_spheres
+    rows, base = [], None
+    notes = (__doc__.split("\n\n", 2)[2].strip() + f"\n\nRobot: Franka Panda (15 links, {robot.n_spheres} spheres); "
+             f"{floats} floats written per configuration; interpret={interpret}.")
+    for v in args.variants.split(","):
+        changes = set(v.split("+"))
+        try:
+            with _patched(K, changes, robot):
+                # the robot is closed over (not an argument) so that const_leaves can bake it in
+                fwd = jax.jit(lambda q: K.frames_and_spheres(robot, q, robot.tool_links, True, impl="kernel",
+                                                             interpret=interpret, config=cfg))
+                out = jax.block_until_ready(fwd(q))
+                tw = time_fn(fwd, q)["median"]
+                td = loop_time(fwd, q)
+            flat = np.concatenate([np.asarray(o).reshape(n, -1) for o in out], axis=1)
+            if base is None:
+                base = flat
+            err = float(np.max(np.abs(flat - base)))
+            rows.append([n, v, str(cfg).replace("FKKernelConfig", ""), "%d / %d" % cfg.launch(n), tw * 1e6, td * 1e6,
+                         n * floats * 4 / td / 1e9, err])
+        except Exception as e:  # noqa: BLE001 - report and go on
+            import traceback
+
+            traceback.print_exc()
+            rows.append([n, v, str(cfg), "-", f"{type(e).__name__}: {str(e).splitlines()[0][:100] if str(e) else ''}",
+                         "-", "-", "-"])
+        print("row:", " | ".join(str(x) for x in rows[-1]), flush=True)
+        write_table(args.name, "FK kernel at a large batch: one change at a time", HEADER, rows, notes=notes,
+                    quiet=True)
+    write_table(args.name, "FK kernel at a large batch: one change at a time", HEADER, rows, notes=notes)
+
+
+if __name__ == "__main__":
+    main()
