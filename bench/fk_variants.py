@@ -9,7 +9,13 @@ Variants ('+' joins changes):
   scalars per program, kept in L1 while the outputs stream past);
 - store_evict_first: the output tile stores with `eviction_policy="evict_first"`;
 - const_leaves: the robot's leaves as compile-time constants (no leaf loads at all): the ceiling
-  of any cheaper way to read them, not a usable kernel (one compile per robot value).
+  of any cheaper way to read them, not a usable kernel (one compile per robot value);
+- no_chain: every link frame made of q entries instead of the joint chain (no matmuls, no sin /
+  cos): the outputs' cost (sphere transforms, tile assembly, stores) without the chain; wrong
+  values by design (its error column is not a check).
+`--config` sets the FKKernelConfig of every variant; `min_programs=65536,min_block_b=128,max_groups=4`
+forces 4 column groups at 1M (each program runs the chain up to its group's links and writes a
+quarter of the tiles).
 Times: device time per call (bench._common.loop_time: 32 chained calls in one jitted loop) and the
 wall time of one call (time_fn); 'GB/s' = bytes written / device time.
 """
@@ -37,7 +43,7 @@ def _patched(K, changes, robot):
 
     @contextlib.contextmanager
     def ctx():
-        saved_call, saved_pl = K._Leaf.__call__, K.pltriton
+        saved_call, saved_pl, saved_walk = K._Leaf.__call__, K.pltriton, K._walk
         try:
             if "const_leaves" in changes:
                 arrays = {"rot": robot.joint_origin_rot, "pos": robot.joint_origin_pos, "axis": robot.joint_axis,
@@ -54,13 +60,25 @@ def _patched(K, changes, robot):
                             self.cache[key] = pltriton.load(self.refs[name].at[idx], **hint)
                         return self.cache[key]
                     K._Leaf.__call__ = call
+            if "no_chain" in changes:
+                def walk(spec, lanes, q, leaf, visit, only=None):
+                    frames = {}
+                    for i in range(spec.n_links):
+                        if only is not None and i not in only:
+                            continue
+                        d = len(q)
+                        frames[i] = ([[q[(i + 3 * a + b) % d] for b in range(3)] for a in range(3)],
+                                     [q[(i + k) % d] for k in range(3)])
+                        visit(i, frames, None)
+                    return frames
+                K._walk = walk
             if "store_evict_first" in changes:
                 ns = types.SimpleNamespace(**{k: getattr(pltriton, k) for k in dir(pltriton) if not k.startswith("__")})
                 ns.store = lambda *a, **kw: pltriton.store(*a, eviction_policy="evict_first", **kw)
                 K.pltriton = ns
             yield
         finally:
-            K._Leaf.__call__, K.pltriton = saved_call, saved_pl
+            K._Leaf.__call__, K.pltriton, K._walk = saved_call, saved_pl, saved_walk
 
     return ctx()
 
