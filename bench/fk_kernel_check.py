@@ -61,17 +61,26 @@ def _variants(spec=None):
     from jaxmotion_kernels import kinematics as K
 
     if spec:
-        return [dataclasses.replace(K.DEFAULT_FK_CONFIG, **{k: int(v) for k, v in
-                                                            (kv.split("=") for kv in one.split(",") if kv)})
-                for one in spec.split(";")]
-    out = [K.DEFAULT_FK_CONFIG, dataclasses.replace(K.DEFAULT_FK_CONFIG, chunk=1)]
+        return [parse_fk_config(one) for one in spec.split(";")]
+    out = [K.DEFAULT_FK_CONFIG, dataclasses.replace(K.DEFAULT_FK_CONFIG, chunk=1, large_chunk=1)]
     for b in (128, 256):
         for w in (2, 4, 8):
             if w * 32 > b:
                 continue
             for c in (8, 16, 32, 64):
-                out.append(K.FKKernelConfig(block_b=b, num_warps=w, chunk=c))
+                out.append(K.FKKernelConfig(block_b=b, num_warps=w, chunk=c, large_chunk=c))
     return out
+
+
+def parse_fk_config(spec: str):
+    """The default FKKernelConfig with 'name=int' pairs (comma-separated) overridden; a `chunk`
+    given without `large_chunk` holds at every batch (large_chunk = chunk)."""
+    from jaxmotion_kernels import kinematics as K
+
+    fields = {k: int(v) for k, v in (kv.split("=") for kv in spec.split(",") if kv)}
+    if "chunk" in fields:
+        fields.setdefault("large_chunk", fields["chunk"])
+    return dataclasses.replace(K.DEFAULT_FK_CONFIG, **fields)
 
 
 def _sweep(robot, weights, interpret: bool, sizes, progress=None, variants=None, outputs=None, bwd=True,
@@ -102,11 +111,11 @@ def _sweep(robot, weights, interpret: bool, sizes, progress=None, variants=None,
             print("sweep:", " | ".join(str(x) for x in rows[-1]), flush=True)
             seen = set()
             for v in _variants(variants):
-                key = (v.launch(n), v.chunk)
+                key = (v.launch(n), v.forward(n).chunk)
                 if key in seen:  # the same kernel as one timed already
                     continue
                 seen.add(key)
-                label = f"block_b={v.block_b} warps={v.num_warps} chunk={v.chunk}"
+                label = f"block_b={v.block_b} warps={v.num_warps} chunk={v.forward(n).chunk}"
                 try:
                     fwd = jax.jit(lambda r, q, v=v, links=links: K.frames_and_spheres(
                         r, q, links, True, impl="kernel", interpret=interpret, config=v))

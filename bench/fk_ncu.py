@@ -9,7 +9,6 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 
 import jax
 
@@ -23,10 +22,10 @@ def main(argv=None):
     args = ap.parse_args(argv)
 
     import jaxmotion as jm
+    from bench.fk_kernel_check import parse_fk_config
     from jaxmotion_kernels import kinematics as K
 
-    cfg = dataclasses.replace(K.DEFAULT_FK_CONFIG, **{k: int(v) for k, v in
-                                                      (kv.split("=") for kv in args.config.split(",") if kv)})
+    cfg = parse_fk_config(args.config)
     robot = jm.load_robot("franka_panda")
     q = jax.random.uniform(jax.random.PRNGKey(0), (args.batch, robot.dof), minval=robot.lower,
                            maxval=robot.upper)

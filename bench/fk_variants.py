@@ -23,7 +23,6 @@ wall time of one call (time_fn); 'GB/s' = bytes written / device time.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import types
 
 import jax
@@ -94,11 +93,11 @@ def main(argv=None):
 
     import jaxmotion as jm
     from jaxmotion_kernels import config as kcfg
+    from bench.fk_kernel_check import parse_fk_config
     from jaxmotion_kernels import kinematics as K
 
     interpret = not kcfg.on_gpu()
-    cfg = dataclasses.replace(K.DEFAULT_FK_CONFIG, **{k: int(v) for k, v in
-                                                      (kv.split("=") for kv in args.config.split(",") if kv)})
+    cfg = parse_fk_config(args.config)
     robot = jm.load_robot("franka_panda")
     n = args.batch
     q = jax.random.uniform(jax.random.PRNGKey(0), (n, robot.dof), minval=robot.lower, maxval=robot.upper)

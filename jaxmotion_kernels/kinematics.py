@@ -101,6 +101,12 @@ class FKKernelConfig:
             programs, so a batch of ~1000 still spreads over many SMs.
         num_warps: warps per program (at most block / 32).
         chunk: columns per output store / cotangent load tile (1 = single strided columns).
+        large_batch, large_chunk: from `large_batch` configurations on, the forward kernel stores
+            `large_chunk`-column tiles instead: at 1M Franka configurations (tool frames + spheres,
+            H100) 64 columns took 763 us of device time against 32 columns' 922 us
+            (bench/results/fk_chunk_sweep_stack.md). Small batches (the planners' FK) and the
+            backward kernel keep `chunk`: the wider tile needs more registers (216 against 160 per
+            thread, Triton 3.6), which the sweep did not time at those sizes.
         max_groups: the forward kernel's column groups (a second grid axis): when the batch
             leaves the grid short of `min_programs` even at `min_block_b`, the output tiles are
             split into up to this many groups, one program per (block, group); each program runs
@@ -111,7 +117,7 @@ class FKKernelConfig:
             run also checks its values (`bench.fk_kernel_check --fk-max-groups 8`). Interpret mode with its
             compile-time tweaks (the CPU) runs one group: the grouping changes how a GPU schedules
             the work, not what is computed, and would only add compile time there.
-    All are powers of two.
+    All but `large_batch` are powers of two.
     """
 
     block_b: int = 128
@@ -119,13 +125,18 @@ class FKKernelConfig:
     min_programs: int = 256
     num_warps: int = 4
     chunk: int = 32
+    large_batch: int = 65536
+    large_chunk: int = 64
     max_groups: int = 1
 
     def __post_init__(self):
-        for name in ("block_b", "min_block_b", "min_programs", "num_warps", "chunk", "max_groups"):
+        for name in ("block_b", "min_block_b", "min_programs", "num_warps", "chunk", "large_chunk",
+                     "max_groups"):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1 or v & (v - 1):
                 raise ValueError(f"FKKernelConfig.{name} must be a power of two, got {v!r}")
+        if not isinstance(self.large_batch, int) or self.large_batch < 1:
+            raise ValueError(f"FKKernelConfig.large_batch must be a positive int, got {self.large_batch!r}")
 
     def launch(self, batch: int) -> tuple[int, int]:
         """(block, num_warps) for `batch` configurations."""
@@ -135,6 +146,13 @@ class FKKernelConfig:
         # no wider than the batch needs, but one warp's 32 lanes (or block_b, if smaller)
         block = max(min(block, pl.next_power_of_2(max(batch, 1))), min(self.block_b, 32))
         return block, max(1, min(self.num_warps, block // 32))
+
+    def forward(self, batch: int) -> "FKKernelConfig":
+        """The config the forward kernel runs at `batch` configurations (`large_chunk` tiles from
+        `large_batch` on)."""
+        if batch >= self.large_batch and self.large_chunk != self.chunk:
+            return dataclasses.replace(self, chunk=self.large_chunk)
+        return self
 
     def groups(self, batch: int, n_tiles: int) -> int:
         """Column groups of the forward kernel for `batch` configurations and `n_tiles` output
@@ -644,6 +662,7 @@ def _launch_fwd(spec: _Spec, q2, leaves):
     """q2 (B, dof) -> (R (B, 9 n), t (B, 3 n)) if links (spec.poses: (poses (B, 7 n),)), + (spheres
     (B, 4 S),) if spheres."""
     B = q2.shape[0]
+    spec = dataclasses.replace(spec, cfg=spec.cfg.forward(B))
     block, warps = spec.cfg.launch(B)
     groups = 1 if spec.interpret and spec.tweaks else spec.cfg.groups(B, len(_tiles(spec)))
     outs = pl.pallas_call(

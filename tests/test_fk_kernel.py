@@ -224,7 +224,7 @@ def test_symbolic_zero_cotangents_and_single_columns(mimic_robot):
 
 def test_triton_code_path_in_interpret_mode(mimic_robot, monkeypatch):
     """Without interpret mode's compile tweaks the kernels run the code Triton compiles (masked
-    stores, concatenate / split joins, scalar leaf loads, no fences); same values and gradient."""
+    stores, stack / unstack joins, scalar leaf loads, no fences); same values and gradient."""
     monkeypatch.setattr(K, "_INTERPRET_TWEAKS", False)
     robot = mimic_robot
     q = jnp.asarray(_random_q(robot, B, seed=40), jnp.float32)
@@ -277,6 +277,24 @@ def test_column_groups_write_what_one_program_does(mimic_robot, monkeypatch):
     assert cfg.groups(B, sum(n_tiles)) == 4 and cfg.groups(10**6, sum(n_tiles)) == 1
     assert K.FKKernelConfig().groups(B, sum(n_tiles)) == 1  # off by default
     assert dataclasses.replace(K.FKKernelConfig(), max_groups=8).groups(1000, 64) == 8  # 1000: 32 programs
+
+
+def test_large_batches_store_wider_tiles(mimic_robot, monkeypatch):
+    """`FKKernelConfig.large_batch` / `large_chunk`: from `large_batch` configurations on the forward
+    kernel stores `large_chunk`-column tiles (the backward kernel keeps `chunk`); the wider tiles
+    write the same values (here on the Triton code path, with the threshold lowered to the test batch)."""
+    cfg = K.FKKernelConfig()
+    assert cfg.forward(cfg.large_batch - 1) is cfg and cfg.forward(10**6).chunk == cfg.large_chunk == 64
+    assert K.FKKernelConfig(chunk=16, large_chunk=16).forward(10**6).chunk == 16
+    monkeypatch.setattr(K, "_INTERPRET_TWEAKS", False)
+    robot = mimic_robot
+    q = jnp.asarray(_random_q(robot, B, seed=44), jnp.float32)
+    wide = K.FKKernelConfig(chunk=2, large_batch=B, large_chunk=8)
+    narrow = K.FKKernelConfig(chunk=2, large_batch=2 * B, large_chunk=8)
+    got = _jit(lambda q: [K.frames_and_spheres(robot, q, None, True, impl="kernel", config=c)
+                          for c in (wide, narrow)])(q)
+    _assert_close(got[0], got[1], 1e-6, "large_chunk tiles vs chunk tiles")
+    _assert_close(got[0], _reference(robot, q, None), 2e-6, "large_chunk tiles vs reference")
 
 
 # ------------------------------------------------------------------ the FK layout, shapes, vmap
