@@ -292,10 +292,10 @@ def _chunks(n: int, chunk: int) -> list[tuple[int, int]]:
 def _join2(a, b, tweaks: bool):
     """(...,) x 2 -> (..., 2): `jnp.stack` on the last axis (the `stack` primitive), which Pallas'
     Triton lowering turns into one `tt.join` (in registers). The older spelling, a concatenate of
-    [..., 1] arrays, lowered to expand_dims + reshape + join, and Triton then routed every joined
-    vector through a shared-memory layout conversion: ~480 of them per program at chunk=64 for the
-    Franka, against ~8 with `stack` (Triton 3.6's TTGIR), and the 1M forward ran at about half the
-    HBM write bandwidth (bench/results/fk_variants_*.md). `tweaks` is unused (both paths agree)."""
+    [..., 1] arrays, lowers to expand_dims + reshape + join; Triton 3.6 (on the CPU) then routed
+    every joined vector through a shared-memory layout conversion, ~420 per program at 64-column
+    tiles for the Franka against 8 with `stack`. On the H100 image's Triton the change took the
+    1M forward from 802 to 763 us (bench/results/fk_chunk_sweep_*.md). `tweaks` is unused."""
     del tweaks
     return jnp.stack([a, b], axis=-1)
 
