@@ -60,9 +60,9 @@ def time_fn(fn, *args, warmup: int = 3, repeat: int = 20, min_time: float = 0.2)
 
 
 def _fed_back(x, out):
-    """x (batch, ...) plus 1e-30 x the first column of `out`'s first leaf: the next chained call's input,
-    so that calls depend on each other and cannot be merged or hoisted."""
-    leaf = jax.tree_util.tree_leaves(out)[0]
+    """x (batch, ...) plus 1e-30 x the first column of `out`'s first non-empty leaf: the next chained
+    call's input, so that calls depend on each other and cannot be merged or hoisted."""
+    leaf = next(a for a in jax.tree_util.tree_leaves(out) if a.size)
     col = leaf.reshape(leaf.shape[0], -1)[:, :1].reshape((leaf.shape[0],) + (1,) * (x.ndim - 1))
     return x + 1e-30 * col.astype(x.dtype)
 

@@ -3,7 +3,8 @@
     ncu --clock-control none -k regex:jaxmotion_fk -c 1 --section SpeedOfLight ... \
         python -m bench.fk_ncu --batch 1000000 --config chunk=64
 
-`--config`: FKKernelConfig fields overridden as 'name=int' pairs (comma-separated).
+`--config`: FKKernelConfig fields overridden as 'name=int' pairs (comma-separated); `--variant`: one
+of bench.fk_variants' variants ('+'-joined changes: const_leaves, no_chain, spheres_only, pad64, ...).
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ def main(argv=None):
     ap.add_argument("--config", default="")
     ap.add_argument("--calls", type=int, default=3)
     ap.add_argument("--all-links", action="store_true", help="every link frame instead of the tool frames")
+    ap.add_argument("--variant", default="base", help="a bench.fk_variants variant")
     args = ap.parse_args(argv)
 
     import jaxmotion as jm
@@ -26,14 +28,21 @@ def main(argv=None):
     from jaxmotion_kernels import kinematics as K
 
     cfg = parse_fk_config(args.config)
+    from bench.fk_variants import _padded, _patched
+
+    changes = set(args.variant.split("+"))
     robot = jm.load_robot("franka_panda")
+    if "pad64" in changes:
+        robot = _padded(robot, 64)
     q = jax.random.uniform(jax.random.PRNGKey(0), (args.batch, robot.dof), minval=robot.lower,
                            maxval=robot.upper)
-    links = None if args.all_links else robot.tool_links
-    f = jax.jit(lambda r, q: K.frames_and_spheres(r, q, links, True, impl="kernel", config=cfg))
-    for _ in range(args.calls):
-        jax.block_until_ready(f(robot, q))
-    print(f"ran {args.calls} calls at batch {args.batch}, {cfg}, launch {cfg.launch(args.batch)}")
+    links = () if "spheres_only" in changes else None if args.all_links else robot.tool_links
+    with _patched(K, changes, robot):  # the robot closed over, as bench.fk_variants does
+        f = jax.jit(lambda q: K.frames_and_spheres(robot, q, links, True, impl="kernel", config=cfg))
+        for _ in range(args.calls):
+            jax.block_until_ready(f(q))
+    print(f"ran {args.calls} calls at batch {args.batch}, {cfg.forward(args.batch)}, variant {args.variant}, "
+          f"launch {cfg.launch(args.batch)}")
 
 
 if __name__ == "__main__":

@@ -12,7 +12,12 @@ Variants ('+' joins changes):
   of any cheaper way to read them, not a usable kernel (one compile per robot value);
 - no_chain: every link frame made of q entries instead of the joint chain (no matmuls, no sin /
   cos): the outputs' cost (sphere transforms, tile assembly, stores) without the chain; wrong
-  values by design (its error column is not a check).
+  values by design (its error column is not a check);
+- spheres_only: no frame outputs (links=(), what `sphere_positions` runs): the tool frames'
+  narrow (9- and 3-column) arrays left out;
+- pad64: 3 zero spheres appended (64 spheres, 256-float rows of 1024 bytes, so every row starts on
+  a 128-byte line; the Franka's 244-float rows start mid-sector on odd rows): what the row stride's
+  misalignment costs.
 `--config` sets the FKKernelConfig of every variant; `min_programs=65536,min_block_b=128,max_groups=4`
 forces 4 column groups at 1M (each program runs the chain up to its group's links and writes a
 quarter of the tiles).
@@ -30,8 +35,26 @@ import numpy as np
 
 from bench._common import loop_time, time_fn, write_table
 
-HEADER = ["batch", "variant", "config", "block / warps", "fwd wall us", "fwd device us", "GB/s written",
-          "max |err| vs base"]
+HEADER = ["batch", "variant", "config (forward)", "block / warps", "floats / config", "fwd wall us", "fwd device us",
+          "GB/s written", "max |err| vs the first variant with the same outputs"]
+
+
+def _padded(robot, n_spheres: int):
+    """`robot` with zero-radius spheres at the origin of its last sphere link appended, up to n_spheres."""
+    import dataclasses as dc
+
+    import jax.numpy as jnp
+
+    from jaxmotion._pytree import StaticArray
+
+    extra = n_spheres - robot.n_spheres
+    links = np.asarray(robot.sphere_link.array)
+    return dc.replace(
+        robot, sphere_centers=jnp.concatenate([robot.sphere_centers, jnp.zeros((extra, 3), robot.sphere_centers.dtype)]),
+        sphere_radii=jnp.concatenate([robot.sphere_radii, jnp.zeros((extra,), robot.sphere_radii.dtype)]),
+        self_collision_buffer=jnp.concatenate([robot.self_collision_buffer,
+                                               jnp.zeros((extra,), robot.self_collision_buffer.dtype)]),
+        sphere_link=StaticArray(np.concatenate([links, np.full(extra, links.max())])))
 
 
 def _patched(K, changes, robot):
@@ -92,8 +115,8 @@ def main(argv=None):
     args = ap.parse_args(argv)
 
     import jaxmotion as jm
-    from jaxmotion_kernels import config as kcfg
     from bench.fk_kernel_check import parse_fk_config
+    from jaxmotion_kernels import config as kcfg
     from jaxmotion_kernels import kinematics as K
 
     interpret = not kcfg.on_gpu()
@@ -101,31 +124,34 @@ def main(argv=None):
     robot = jm.load_robot("franka_panda")
     n = args.batch
     q = jax.random.uniform(jax.random.PRNGKey(0), (n, robot.dof), minval=robot.lower, maxval=robot.upper)
-    floats = 12 * robot.n_tools + 4 * robot.n_spheres
-    rows, base = [], None
-    notes = (__doc__.split("\n\n", 2)[2].strip() + f"\n\nRobot: Franka Panda (15 links, {robot.n_spheres} spheres); "
-             f"{floats} floats written per configuration; interpret={interpret}.")
+    rows, bases = [], {}
+    notes = (__doc__.split("\n\n", 2)[2].strip() + f"\n\nRobot: Franka Panda (15 links, {robot.n_spheres} spheres, "
+             f"{12 * robot.n_tools + 4 * robot.n_spheres} floats written per configuration with the tool frames); "
+             f"interpret={interpret}.")
     for v in args.variants.split(","):
         changes = set(v.split("+"))
+        rv = _padded(robot, 64) if "pad64" in changes else robot
+        links = () if "spheres_only" in changes else rv.tool_links
+        floats = 12 * len(links) + 4 * rv.n_spheres
         try:
-            with _patched(K, changes, robot):
+            with _patched(K, changes, rv):
                 # the robot is closed over (not an argument) so that const_leaves can bake it in
-                fwd = jax.jit(lambda q: K.frames_and_spheres(robot, q, robot.tool_links, True, impl="kernel",
-                                                             interpret=interpret, config=cfg))
+                fwd = jax.jit(lambda q, rv=rv, links=links: K.frames_and_spheres(
+                    rv, q, links, True, impl="kernel", interpret=interpret, config=cfg))
                 out = jax.block_until_ready(fwd(q))
                 tw = time_fn(fwd, q)["median"]
                 td = loop_time(fwd, q)
             flat = np.concatenate([np.asarray(o).reshape(n, -1) for o in out], axis=1)
-            if base is None:
-                base = flat
+            # against the first variant with the same outputs (the same robot and frame set)
+            base = bases.setdefault(("pad64" in changes, "spheres_only" in changes), flat)
             err = float(np.max(np.abs(flat - base)))
-            rows.append([n, v, str(cfg).replace("FKKernelConfig", ""), "%d / %d" % cfg.launch(n), tw * 1e6, td * 1e6,
-                         n * floats * 4 / td / 1e9, err])
+            rows.append([n, v, str(cfg.forward(n)).replace("FKKernelConfig", ""), "%d / %d" % cfg.launch(n), floats,
+                         tw * 1e6, td * 1e6, n * floats * 4 / td / 1e9, err])
         except Exception as e:  # noqa: BLE001 - report and go on
             import traceback
 
             traceback.print_exc()
-            rows.append([n, v, str(cfg), "-", f"{type(e).__name__}: {str(e).splitlines()[0][:100] if str(e) else ''}",
+            rows.append([n, v, str(cfg), "-", floats, f"{type(e).__name__}: {str(e).splitlines()[0][:100] if str(e) else ''}",
                          "-", "-", "-"])
         print("row:", " | ".join(str(x) for x in rows[-1]), flush=True)
         write_table(args.name, "FK kernel at a large batch: one change at a time", HEADER, rows, notes=notes,
