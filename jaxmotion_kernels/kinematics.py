@@ -55,10 +55,10 @@ compiles it, not what it computes: after every link and before every tile store 
 through a `lax.cond` XLA cannot fold (`_fence`; XLA's CPU pipeline drops optimization barriers,
 and without a boundary the unrolled chain fused into ~1 MB-of-LLVM-IR loops that took minutes to
 compile), stores are unmasked (interpret mode pads the ref and drops the rows past the batch
-itself), and the leaf arrays are read whole instead of as scalars (`_Leaf`). A program with the Franka's forward + backward kernels
-still takes ~25 s of CPU to compile (~12 s with `compiler_options={"xla_backend_optimization_level":
-0}`, as tests/test_fk_kernel.py does); the tests also run the untweaked (Triton) code path on a
-small robot (`_INTERPRET_TWEAKS`).
+itself), and the leaf arrays are read whole instead of as scalars (`_Leaf`). A program with the
+Franka's forward + backward kernels still takes ~25 s of CPU to compile (~12 s with
+`compiler_options={"xla_backend_optimization_level": 0}`, as tests/test_fk_kernel.py does); the
+tests also run the untweaked (Triton) code path on a small robot (`_INTERPRET_TWEAKS`).
 
 Limits: reverse mode only (no jvp / jacfwd through the custom_vjp); one Triton compile per batch
 size (the batch is static: the grid and the row mask).
