@@ -120,8 +120,9 @@ def _sweep(robot, weights, interpret: bool, sizes, progress=None, variants=None,
                     fwd = jax.jit(lambda r, q, v=v, links=links: K.frames_and_spheres(
                         r, q, links, True, impl="kernel", interpret=interpret, config=v))
                     tf = time_fn(fwd, robot, q)["median"]
-                    # the chained loop lowers (and Triton-compiles) the kernel a second time; at
-                    # large batches the dispatch is a small part of the wall time, which stands in
+                    # the chained loop lowers (and Triton-compiles) the kernel a second time; without
+                    # it the wall time stands in (dispatch and sync included: at 1M on an H100 it
+                    # ran ~0.3-0.5 ms over the device time, bench/results/fk_chunk_sweep_device.md)
                     td = loop_time(lambda q, fwd=fwd: fwd(robot, q), q) if device else tf
                     tb = "-"
                     if links is not None and bwd:
