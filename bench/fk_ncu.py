@@ -28,15 +28,12 @@ def main(argv=None):
     from jaxmotion_kernels import kinematics as K
 
     cfg = parse_fk_config(args.config)
-    from bench.fk_variants import _padded, _patched
+    from bench.fk_variants import _outputs, _patched
 
     changes = set(args.variant.split("+"))
-    robot = jm.load_robot("franka_panda")
-    if "pad64" in changes:
-        robot = _padded(robot, 64)
+    robot, links = _outputs(jm.load_robot("franka_panda"), changes, args.all_links)
     q = jax.random.uniform(jax.random.PRNGKey(0), (args.batch, robot.dof), minval=robot.lower,
                            maxval=robot.upper)
-    links = () if "spheres_only" in changes else None if args.all_links else robot.tool_links
     with _patched(K, changes, robot):  # the robot closed over, as bench.fk_variants does
         f = jax.jit(lambda q: K.frames_and_spheres(robot, q, links, True, impl="kernel", config=cfg))
         for _ in range(args.calls):

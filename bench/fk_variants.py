@@ -57,6 +57,13 @@ def _padded(robot, n_spheres: int):
         sphere_link=StaticArray(np.concatenate([links, np.full(extra, links.max())])))
 
 
+def _outputs(robot, changes, all_links: bool = False):
+    """(the robot a variant runs, the frame links it writes): pad64's padded robot; no frames for
+    spheres_only, else the tool frames (every link with all_links)."""
+    rv = _padded(robot, 64) if "pad64" in changes else robot
+    return rv, () if "spheres_only" in changes else None if all_links else rv.tool_links
+
+
 def _patched(K, changes, robot):
     """Context: the kernel module K with `changes` patched in; restores on exit."""
     import contextlib
@@ -130,8 +137,7 @@ def main(argv=None):
              f"interpret={interpret}.")
     for v in args.variants.split(","):
         changes = set(v.split("+"))
-        rv = _padded(robot, 64) if "pad64" in changes else robot
-        links = () if "spheres_only" in changes else rv.tool_links
+        rv, links = _outputs(robot, changes)
         floats = 12 * len(links) + 4 * rv.n_spheres
         try:
             with _patched(K, changes, rv):

@@ -8,7 +8,7 @@ python - --no-ompl --no-batch --limit 20 --name graph_s37_concat <<'PY'
 import sys, runpy
 from jax import lax
 import jaxmotion_kernels.kinematics as K
-def join2(a, b, tweaks):  # the spelling before dbe0779: concatenate of [..., 1] arrays
+def join2(a, b):  # the spelling before dbe0779: concatenate of [..., 1] arrays
     nd = a.ndim
     return lax.concatenate([lax.expand_dims(a, (nd,)), lax.expand_dims(b, (nd,))], nd)
 K._join2 = join2

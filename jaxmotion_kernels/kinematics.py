@@ -289,38 +289,36 @@ def _chunks(n: int, chunk: int) -> list[tuple[int, int]]:
     return out
 
 
-def _join2(a, b, tweaks: bool):
+def _join2(a, b):
     """(...,) x 2 -> (..., 2): `jnp.stack` on the last axis (the `stack` primitive), which Pallas'
     Triton lowering turns into one `tt.join` (in registers). The older spelling, a concatenate of
     [..., 1] arrays, lowers to expand_dims + reshape + join; Triton 3.6 (on the CPU) then routed
     every joined vector through a shared-memory layout conversion, ~420 per program at 64-column
     tiles for the Franka against 8 with `stack`. On the H100 image's Triton the change took the
-    1M forward from 802 to 763 us (bench/results/fk_chunk_sweep_*.md). `tweaks` is unused."""
-    del tweaks
+    1M forward from 802 to 763 us (bench/results/fk_chunk_sweep_*.md)."""
     return jnp.stack([a, b], axis=-1)
 
 
-def _unjoin2(t, tweaks: bool):
+def _unjoin2(t):
     """(..., 2) -> two (...,): `jnp.unstack` on the last axis (Triton: one `tt.split`)."""
-    del tweaks
     return tuple(jnp.unstack(t, axis=-1))
 
 
-def _join_tree(vals, tweaks: bool):
+def _join_tree(vals):
     """n = 2^k vectors (block,) -> (block, 2, ..., 2) whose row-major flattening is `vals`: each
     level joins on a new last axis, so the last join picks the fastest-varying index."""
     if len(vals) == 1:
         return vals[0]
-    return _join2(_join_tree(vals[0::2], tweaks), _join_tree(vals[1::2], tweaks), tweaks)
+    return _join2(_join_tree(vals[0::2]), _join_tree(vals[1::2]))
 
 
-def _split_tree(t, n: int, tweaks: bool):
+def _split_tree(t, n: int):
     """Inverse of `_join_tree`: (block, 2, ..., 2) -> n vectors (block,)."""
     if n == 1:
         return [t]
-    a, b = _unjoin2(t, tweaks)
+    a, b = _unjoin2(t)
     out = [None] * n
-    out[0::2], out[1::2] = _split_tree(a, n // 2, tweaks), _split_tree(b, n // 2, tweaks)
+    out[0::2], out[1::2] = _split_tree(a, n // 2), _split_tree(b, n // 2)
     return out
 
 
@@ -367,7 +365,7 @@ class _Lanes:
             pltriton.store(ref.at[rows, jnp.int32(start)], vals[0],
                            mask=None if self.tweaks else self.mask)
             return
-        tile = _join_tree(vals, self.tweaks).reshape(self.block, n)
+        tile = _join_tree(vals).reshape(self.block, n)
         if self.tweaks:
             tile = _fence(tile, self.fence_pred)
         # int32 starts: a Python int becomes int64 under jax_enable_x64, and interpret mode's
@@ -381,8 +379,7 @@ class _Lanes:
             return [pltriton.load(ref.at[rows, jnp.int32(start)], mask=self.mask, other=0.0)]
         tile = pltriton.load(ref.at[rows, pl.ds(jnp.int32(start), n)], mask=self._mask2(n),
                              other=0.0)
-        return _split_tree(tile.reshape((self.block,) + (2,) * (n.bit_length() - 1)), n,
-                           self.tweaks)
+        return _split_tree(tile.reshape((self.block,) + (2,) * (n.bit_length() - 1)), n)
 
     def store_all(self, ref, vals):
         for start, size in _chunks(len(vals), self.chunk):
