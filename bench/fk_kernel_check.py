@@ -73,11 +73,14 @@ def _variants(spec=None):
 
 
 def parse_fk_config(spec: str):
-    """The default FKKernelConfig with 'name=int' pairs (comma-separated) overridden; a `chunk`
-    given without `large_chunk` holds at every batch (large_chunk = chunk)."""
+    """The default FKKernelConfig with 'name=value' pairs (comma-separated; ints, True / False for
+    `aligned_rows`) overridden; a `chunk` given without `large_chunk` holds at every batch
+    (large_chunk = chunk)."""
+    from bench._common import typed_override
     from jaxmotion_kernels import kinematics as K
 
-    fields = {k: int(v) for k, v in (kv.split("=") for kv in spec.split(",") if kv)}
+    d = K.DEFAULT_FK_CONFIG
+    fields = {k: typed_override(getattr(d, k), v, spec) for k, v in (kv.split("=") for kv in spec.split(",") if kv)}
     if "chunk" in fields:
         fields.setdefault("large_chunk", fields["chunk"])
     return dataclasses.replace(K.DEFAULT_FK_CONFIG, **fields)

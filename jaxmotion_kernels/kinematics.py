@@ -117,7 +117,14 @@ class FKKernelConfig:
             run also checks its values (`bench.fk_kernel_check --fk-max-groups 8`). Interpret mode with its
             compile-time tweaks (the CPU) runs one group: the grouping changes how a GPU schedules
             the work, not what is computed, and would only add compile time there.
-    All but `large_batch` are powers of two.
+        aligned_rows: an output whose rows are 8 k + 4 float32 columns wide (the spheres of a
+            robot with an odd sphere count: the Franka's 244) has every odd row start mid-way
+            through a 32-byte sector, so every tile store of such a row writes partial sectors.
+            With this on (the Triton code path) odd rows store their tiles 4 columns earlier,
+            from a sector boundary (`_row_shift`). At 1M Franka configurations on an H200 the
+            same kernel with 3 zero spheres appended (1024-byte rows) took 512 against 621 us
+            (bench/results/fk_variants_s38.md).
+    All but `large_batch` and `aligned_rows` are powers of two.
     """
 
     block_b: int = 128
@@ -128,6 +135,7 @@ class FKKernelConfig:
     large_batch: int = 65536
     large_chunk: int = 64
     max_groups: int = 1
+    aligned_rows: bool = True
 
     def __post_init__(self):
         for name in ("block_b", "min_block_b", "min_programs", "num_warps", "chunk", "large_chunk",
@@ -135,6 +143,8 @@ class FKKernelConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1 or v & (v - 1):
                 raise ValueError(f"FKKernelConfig.{name} must be a power of two, got {v!r}")
+        if not isinstance(self.aligned_rows, bool):
+            raise ValueError(f"FKKernelConfig.aligned_rows must be a bool, got {self.aligned_rows!r}")
         if not isinstance(self.large_batch, int) or self.large_batch < 1:
             raise ValueError(f"FKKernelConfig.large_batch must be a positive int, got {self.large_batch!r}")
 
@@ -325,8 +335,10 @@ def _split_tree(t, n: int):
 class _Lanes:
     """The program's `block` configurations: masked column-tile loads / stores of (B, n) refs."""
 
-    def __init__(self, block: int, batch: int, chunk: int, dtype, tweaks: bool, b0=None):
+    def __init__(self, block: int, batch: int, chunk: int, dtype, tweaks: bool, b0=None,
+                 interpret: bool = False):
         self.block, self.chunk, self.dtype, self.tweaks = block, chunk, dtype, tweaks
+        self.batch, self.interpret = batch, interpret
         # b0: the block's first row, read by the caller outside a `pl.when` (interpret mode
         # resolves program ids only at the kernel's top level)
         self.b0 = pl.program_id(0) * block if b0 is None else b0
@@ -373,6 +385,27 @@ class _Lanes:
         pltriton.store(ref.at[rows, pl.ds(jnp.int32(start), n)], tile,
                        mask=None if self.tweaks else self._mask2(n))
 
+    def store_shifted(self, ref, start: int, even, odd, width: int, shift: int):
+        """One `len(even)`-column tile of a `width`-column output: even rows take columns
+        start + j (values `even`), odd rows start - shift + j (values `odd`); columns outside
+        [0, width) are masked. Element offsets are explicit (block, n) index arrays."""
+        n = len(even)
+        r = self.b0 + jnp.arange(self.block, dtype=jnp.int32)
+        is_odd = (r & 1) == 1
+        tile = _join_tree([lax.select(is_odd, self.vec(o), self.vec(e)) for e, o in zip(even, odd)])
+        tile = tile.reshape(self.block, n)
+        col0 = jnp.int32(start) - jnp.where(is_odd, jnp.int32(shift), jnp.int32(0))
+        cols = col0[:, None] + jnp.arange(n, dtype=jnp.int32)[None, :]
+        mask = self.mask[:, None] & (cols >= 0) & (cols < width)
+        rows = jnp.broadcast_to(r[:, None], (self.block, n))
+        if self.interpret:
+            # interpret mode's store is a scatter of every lane (masked lanes write back what they
+            # read): a masked lane must not alias a stored one, so it goes past the last row, where
+            # the scatter drops it. Triton never dereferences masked lanes (and a lane-dependent
+            # row would hide the columns' contiguity from its vectoriser).
+            rows = jnp.where(mask, rows, jnp.int32(self.batch))
+        pltriton.store(ref.at[rows, cols], tile, mask=mask)
+
     def load(self, ref, start: int, n: int):
         rows = pl.ds(self.b0, self.block)
         if n == 1:
@@ -386,33 +419,66 @@ class _Lanes:
             self.store(ref, start, vals[start:start + size])
 
 
+def _out_tiles(n: int, chunk: int, shift: int) -> list[tuple[int, int]]:
+    """Tiles (start, size) of an n-column output: `_chunks`, or with an odd-row `shift`, uniform
+    `chunk`-wide tiles (masked past the row's end) whose odd-row windows start `shift` earlier."""
+    if not shift:
+        return _chunks(n, chunk)
+    return [(k * chunk, chunk) for k in range(-(-(n + shift) // chunk))]
+
+
+def _row_shift(spec: "_Spec", n: int) -> int:
+    """Odd rows' tile offset (columns) of an n-column float32 output (`FKKernelConfig.aligned_rows`):
+    with n = 8 k + 4, row b starts 16 bytes into a 32-byte sector when b is odd, and tiles that
+    start 4 columns earlier there start on a sector boundary. Only on the Triton code path
+    (interpret mode's tweaked stores are unmasked slices); the values written are the same."""
+    ok = spec.cfg.aligned_rows and not spec.tweaks and spec.cfg.chunk >= 8 and n % 8 == 4
+    return 4 if ok else 0
+
+
 class _Writer:
     """Streams the columns of one output in column order, each once its link's frame exists, and
     stores them a tile at a time (so a column's inputs need not stay live until the end)."""
 
-    def __init__(self, lanes: _Lanes, ref, cols, keep=None):
-        self.lanes, self.ref, self.cols = lanes, ref, cols  # cols: [(link, fn(frames) -> value)]
-        self.tiles = _chunks(len(cols), lanes.chunk)
+    def __init__(self, lanes: _Lanes, ref, cols, keep=None, shift: int = 0):
+        self.lanes, self.ref, self.cols, self.shift = lanes, ref, cols, shift  # cols: [(link, fn(frames) -> value)]
+        self.tiles = _out_tiles(len(cols), lanes.chunk, shift)
         self.keep = set(range(len(self.tiles))) if keep is None else set(keep)  # tiles this program writes
-        self.next, self.tile, self.buf = 0, 0, []
+        self.need = set().union(*(self._span(t) for t in self.keep))  # columns those tiles read
+        self.next, self.tile, self.vals = 0, 0, {}
+
+    def _span(self, t: int) -> range:
+        """The columns tile t stores (any row)."""
+        start, size = self.tiles[t]
+        return range(max(0, start - self.shift), min(start + size, len(self.cols)))
 
     def links(self):
         """The links whose frames the kept tiles read."""
-        return {self.cols[k][0] for t in self.keep for k in range(self.tiles[t][0], sum(self.tiles[t]))}
+        return {self.cols[k][0] for k in self.need}
 
     def advance(self, frames, done: int):
         while self.next < len(self.cols):
-            kept = self.tile in self.keep
-            if kept:  # another group's columns are skipped, whatever their link
+            if self.next in self.need:  # another group's columns are skipped, whatever their link
                 if self.cols[self.next][0] > done:
                     break
-                self.buf.append(self.cols[self.next][1](frames))
+                self.vals[self.next] = self.cols[self.next][1](frames)
             self.next += 1
-            start, size = self.tiles[self.tile]
-            if self.next == start + size:
-                if kept:
-                    self.lanes.store(self.ref, start, self.buf)
-                self.buf, self.tile = [], self.tile + 1
+            while self.tile < len(self.tiles) and self.next >= self._span(self.tile).stop:
+                if self.tile in self.keep:
+                    self._store(self.tile)
+                self.tile += 1
+                lo = self._span(self.tile).start if self.tile < len(self.tiles) else len(self.cols)
+                self.vals = {k: v for k, v in self.vals.items() if k >= lo}
+
+    def _store(self, t: int):
+        start, size = self.tiles[t]
+        if not self.shift:
+            self.lanes.store(self.ref, start, [self.vals[k] for k in range(start, start + size)])
+            return
+        n = len(self.cols)
+        get = lambda k: self.vals[k] if 0 <= k < n else 0.0  # noqa: E731  (masked columns)
+        self.lanes.store_shifted(self.ref, start, [get(start + j) for j in range(size)],
+                                 [get(start - self.shift + j) for j in range(size)], n, self.shift)
 
 
 class _Reader:
@@ -565,7 +631,7 @@ def _output_columns(spec: _Spec) -> list[int]:
 def _tiles(spec: _Spec) -> list[tuple[int, int, int]]:
     """(output, tile index, columns) of every forward output tile, in order."""
     return [(o, t, size) for o, n in enumerate(_output_columns(spec))
-            for t, (_, size) in enumerate(_chunks(n, spec.cfg.chunk))]
+            for t, (_, size) in enumerate(_out_tiles(n, spec.cfg.chunk, _row_shift(spec, n)))]
 
 
 def _group_tiles(spec: _Spec, groups: int) -> list[list[set]]:
@@ -594,9 +660,10 @@ def _fk_kernel(*refs, spec: _Spec, block: int, batch: int, groups: int = 1):
 def _fk_program(refs, spec: _Spec, block: int, batch: int, keep, b0):
     """One program's outputs: every tile (keep None) or, per output, the tile indices in `keep`."""
     q_ref, leaf, outs = _split_refs(spec, refs, block)
-    lanes = _Lanes(block, batch, spec.cfg.chunk, q_ref.dtype, spec.tweaks, b0)
+    lanes = _Lanes(block, batch, spec.cfg.chunk, q_ref.dtype, spec.tweaks, b0, spec.interpret)
     q = lanes.load_q(q_ref, spec.dof)
     keeps = iter(keep if keep is not None else [None] * 3)
+    writer = lambda ref, cols: _Writer(lanes, ref, cols, next(keeps), _row_shift(spec, len(cols)))  # noqa: E731
     writers = []
     if spec.links and spec.poses:
         P_ref, *outs = outs
@@ -609,16 +676,16 @@ def _fk_program(refs, spec: _Spec, block: int, batch: int, keep, b0):
                 quats[l] = _quat(F[l][0], lanes.vec)
             return quats[l][c - 3]
 
-        writers.append(_Writer(lanes, P_ref, [
-            (l, functools.partial(pose_col, l=l, c=c)) for l in spec.links for c in range(7)], next(keeps)))
+        writers.append(writer(P_ref, [
+            (l, functools.partial(pose_col, l=l, c=c)) for l in spec.links for c in range(7)]))
     elif spec.links:
         R_ref, t_ref, *outs = outs
-        writers.append(_Writer(lanes, R_ref, [
+        writers.append(writer(R_ref, [
             (l, functools.partial(lambda F, l, r, c: F[l][0][r][c], l=l, r=r, c=c))
-            for l in spec.links for r in range(3) for c in range(3)], next(keeps)))
-        writers.append(_Writer(lanes, t_ref, [
+            for l in spec.links for r in range(3) for c in range(3)]))
+        writers.append(writer(t_ref, [
             (l, functools.partial(lambda F, l, r: F[l][1][r], l=l, r=r))
-            for l in spec.links for r in range(3)], next(keeps)))
+            for l in spec.links for r in range(3)]))
     if spec.spheres:
         (s_ref,) = outs
         centre = _centres(lanes, leaf)
@@ -629,9 +696,9 @@ def _fk_program(refs, spec: _Spec, block: int, batch: int, keep, b0):
             R, t = F[spec.sphere_link[s]]
             return _add(_dot(R[c], centre(s)), t[c])
 
-        writers.append(_Writer(lanes, s_ref, [
+        writers.append(writer(s_ref, [
             (l, functools.partial(sphere_col, s=s, c=c))
-            for s, l in enumerate(spec.sphere_link) for c in range(4)], next(keeps)))
+            for s, l in enumerate(spec.sphere_link) for c in range(4)]))
 
     def visit(i, frames, ax):
         for w in writers:

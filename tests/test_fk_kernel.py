@@ -15,6 +15,7 @@ import pytest
 from test_kinematics import MIMIC_URDF, _random_q
 
 import jaxmotion as jm
+from jaxmotion._pytree import StaticArray
 from jaxmotion.robot import kinematics as kin
 from jaxmotion.validate import numpy_link_frames
 from jaxmotion_kernels import kinematics as K
@@ -295,6 +296,40 @@ def test_large_batches_store_wider_tiles(mimic_robot, monkeypatch):
                           for c in (wide, narrow)])(q)
     _assert_close(got[0], got[1], 1e-6, "large_chunk tiles vs chunk tiles")
     _assert_close(got[0], _reference(robot, q, None), 2e-6, "large_chunk tiles vs reference")
+
+
+def test_odd_rows_store_from_sector_boundaries(mimic_robot, monkeypatch):
+    """`FKKernelConfig.aligned_rows`: outputs of 8 k + 4 columns (7 spheres: 28; every link frame's
+    R: 36) store odd rows' tiles 4 columns earlier, so each row's tiles start on a 32-byte sector.
+    Every column of every row is in exactly one tile window; the values equal the unshifted
+    kernel's and the reference's, with a masked last block (B = 37) and both tile widths."""
+    for n in (4, 12, 28, 36, 244):
+        for chunk in (8, 32, 64):
+            tiles = K._out_tiles(n, chunk, 4)
+            for odd in (0, 1):
+                cols = [s - 4 * odd + j for s, size in tiles for j in range(size)]
+                cols = [c for c in cols if 0 <= c < n]
+                assert sorted(cols) == list(range(n)), (n, chunk, odd)
+                # flat float offset of every window start (row 1 of n columns starts at n)
+                assert all((odd * n + s - 4 * odd) % 8 == 0 for s, _ in tiles), (n, chunk)
+    monkeypatch.setattr(K, "_INTERPRET_TWEAKS", False)
+    r = mimic_robot
+    robot = dataclasses.replace(r, sphere_centers=r.sphere_centers[:7], sphere_radii=r.sphere_radii[:7],
+                                self_collision_buffer=r.self_collision_buffer[:7],
+                                sphere_link=StaticArray(np.asarray(r.sphere_link.array)[:7]))
+    q = jnp.asarray(_random_q(robot, B, seed=46), jnp.float32)
+    cfgs = [K.FKKernelConfig(chunk=c, aligned_rows=a) for c in (8, 32) for a in (True, False)]
+    spec = K._Spec(parent=tuple(robot.parent), joint_type=(), joint_source=(), sphere_link=(0,) * 7, dof=robot.dof,
+                   links=tuple(range(robot.n_links)), cfg=cfgs[0], interpret=True, tweaks=False)
+    assert [K._row_shift(spec, n) for n in K._output_columns(spec)] == [4 if n % 8 == 4 else 0
+                                                                       for n in K._output_columns(spec)]
+    assert K._row_shift(spec, 28) == 4 and K._row_shift(dataclasses.replace(spec, tweaks=True), 28) == 0
+    got = _jit(lambda q: [K.frames_and_spheres(robot, q, None, True, impl="kernel", config=c) for c in cfgs])(q)
+    want = _reference(robot, q, None)
+    for c, g in zip(cfgs, got):
+        _assert_close(g, want, 2e-6, f"{c} vs reference")
+    with pytest.raises(ValueError, match="aligned_rows"):
+        K.FKKernelConfig(aligned_rows=1)
 
 
 # ------------------------------------------------------------------ the FK layout, shapes, vmap
