@@ -114,11 +114,12 @@ def _sweep(robot, weights, interpret: bool, sizes, progress=None, variants=None,
             print("sweep:", " | ".join(str(x) for x in rows[-1]), flush=True)
             seen = set()
             for v in _variants(variants):
-                key = (v.launch(n), v.forward(n).chunk)
+                key = (v.launch(n), v.forward(n).chunk, v.aligned_rows)
                 if key in seen:  # the same kernel as one timed already
                     continue
                 seen.add(key)
                 label = f"block_b={v.block_b} warps={v.num_warps} chunk={v.forward(n).chunk}"
+                label += "" if v.aligned_rows else " aligned_rows=False"
                 try:
                     fwd = jax.jit(lambda r, q, v=v, links=links: K.frames_and_spheres(
                         r, q, links, True, impl="kernel", interpret=interpret, config=v))
