@@ -102,11 +102,12 @@ class FKKernelConfig:
         num_warps: warps per program (at most block / 32).
         chunk: columns per output store / cotangent load tile (1 = single strided columns).
         large_batch, large_chunk: from `large_batch` configurations on, the forward kernel stores
-            `large_chunk`-column tiles instead: at 1M Franka configurations (tool frames + spheres,
-            H100) 64 columns took 763 us of device time against 32 columns' 922 us
-            (bench/results/fk_chunk_sweep_stack.md). Small batches (the planners' FK) and the
-            backward kernel keep `chunk`: the wider tile needs more registers (216 against 160 per
-            thread, Triton 3.6), which the sweep did not time at those sizes.
+            `large_chunk`-column tiles instead. At 1M Franka configurations (tool frames +
+            spheres) on an H200, with `aligned_rows`, 16 columns took 578 us of device time
+            against 32 columns' 595 us and 64 columns' 694 us; without it 32 columns took 740 us
+            and 64 columns 605 us (bench/results/fk_aligned_rows_s38.md, one run). Small batches
+            (the planners' FK) and the backward kernel keep `chunk`: narrower tiles were not
+            timed there.
         max_groups: the forward kernel's column groups (a second grid axis): when the batch
             leaves the grid short of `min_programs` even at `min_block_b`, the output tiles are
             split into up to this many groups, one program per (block, group); each program runs
@@ -133,7 +134,7 @@ class FKKernelConfig:
     num_warps: int = 4
     chunk: int = 32
     large_batch: int = 65536
-    large_chunk: int = 64
+    large_chunk: int = 16
     max_groups: int = 1
     aligned_rows: bool = True
 

@@ -280,12 +280,12 @@ def test_column_groups_write_what_one_program_does(mimic_robot, monkeypatch):
     assert dataclasses.replace(K.FKKernelConfig(), max_groups=8).groups(1000, 64) == 8  # 1000: 32 programs
 
 
-def test_large_batches_store_wider_tiles(mimic_robot, monkeypatch):
+def test_large_batches_store_large_chunk_tiles(mimic_robot, monkeypatch):
     """`FKKernelConfig.large_batch` / `large_chunk`: from `large_batch` configurations on the forward
-    kernel stores `large_chunk`-column tiles (the backward kernel keeps `chunk`); the wider tiles
+    kernel stores `large_chunk`-column tiles (the backward kernel keeps `chunk`); the other tiles
     write the same values (here on the Triton code path, with the threshold lowered to the test batch)."""
     cfg = K.FKKernelConfig()
-    assert cfg.forward(cfg.large_batch - 1) is cfg and cfg.forward(10**6).chunk == cfg.large_chunk == 64
+    assert cfg.forward(cfg.large_batch - 1) is cfg and cfg.forward(10**6).chunk == cfg.large_chunk == 16
     assert K.FKKernelConfig(chunk=16, large_chunk=16).forward(10**6).chunk == 16
     monkeypatch.setattr(K, "_INTERPRET_TWEAKS", False)
     robot = mimic_robot
