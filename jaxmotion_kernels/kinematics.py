@@ -26,7 +26,10 @@ coalesce the store; the backward kernel reads cotangent tiles the same way (2-wa
 Triton lowering needs power-of-two tile shapes: a row count that is not a multiple of `block` is
 masked (never padded in memory), and a column count that is not a multiple of `chunk` is cut into
 power-of-two pieces (244 sphere columns = 7 x 32 + 16 + 4). `chunk=1` stores / loads single
-(strided) columns, with no joins.
+(strided) columns, with no joins. An output of 8 k + 4 columns (244) starts every odd row 16 bytes
+into a 32-byte sector; with `FKKernelConfig.aligned_rows` its tiles are uniform `chunk`-wide windows,
+4 columns earlier on odd rows, stored through explicit element offsets with the columns outside the
+row masked, so each tile row starts on a sector boundary (`_row_shift`, `_Lanes.store_shifted`).
 
 Poses (`poses_and_spheres`, what `forward_kinematics` runs in the kernel layout): the same kernel
 writes each frame as a pose (B, 7 n) [t, quat wxyz] instead of R (B, 9 n) and t (B, 3 n), the
