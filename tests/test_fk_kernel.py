@@ -302,7 +302,8 @@ def test_odd_rows_store_from_sector_boundaries(mimic_robot, monkeypatch):
     """`FKKernelConfig.aligned_rows`: outputs of 8 k + 4 columns (7 spheres: 28; every link frame's
     R: 36) store odd rows' tiles 4 columns earlier, so each row's tiles start on a 32-byte sector.
     Every column of every row is in exactly one tile window; the values equal the unshifted
-    kernel's and the reference's, with a masked last block (B = 37) and both tile widths."""
+    kernel's and the reference's, with a masked last block (B = 37), two tile widths and column
+    groups."""
     for n in (4, 12, 28, 36, 244):
         for chunk in (8, 32, 64):
             tiles = K._out_tiles(n, chunk, 4)
@@ -319,12 +320,15 @@ def test_odd_rows_store_from_sector_boundaries(mimic_robot, monkeypatch):
                                 sphere_link=StaticArray(np.asarray(r.sphere_link.array)[:7]))
     q = jnp.asarray(_random_q(robot, B, seed=46), jnp.float32)
     cfgs = [K.FKKernelConfig(chunk=c, aligned_rows=a) for c in (8, 32) for a in (True, False)]
+    cfgs.append(K.FKKernelConfig(chunk=8, max_groups=4))  # column groups: tiles share edge columns
     spec = K._Spec(parent=tuple(robot.parent), joint_type=(), joint_source=(), sphere_link=(0,) * 7, dof=robot.dof,
                    links=tuple(range(robot.n_links)), cfg=cfgs[0], interpret=True, tweaks=False)
     assert [K._row_shift(spec, n) for n in K._output_columns(spec)] == [4 if n % 8 == 4 else 0
                                                                        for n in K._output_columns(spec)]
     assert K._row_shift(spec, 28) == 4 and K._row_shift(dataclasses.replace(spec, tweaks=True), 28) == 0
-    got = _jit(lambda q: [K.frames_and_spheres(robot, q, None, True, impl="kernel", config=c) for c in cfgs])(q)
+    run = lambda q: [K.frames_and_spheres(robot, q, None, True, impl="kernel", config=c) for c in cfgs]  # noqa: E731
+    assert "program_id[axis=1" in str(jax.make_jaxpr(run)(q))  # the grouped kernel was traced
+    got = _jit(run)(q)
     want = _reference(robot, q, None)
     for c, g in zip(cfgs, got):
         _assert_close(g, want, 2e-6, f"{c} vs reference")
