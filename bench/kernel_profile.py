@@ -6,7 +6,8 @@ device events reports, per call: the wall time, the kernels run, the time the de
 the busy share of the wall time (a low share: launch- or sync-bound; a high one: the kernels
 themselves). Then the ops by total device time, each with the jaxmotion source lines that made it
 (from the program's optimised HLO, as `bench.plan_launches`), and the device's idle time summed by
-the op that ran before each gap (a loop condition or predicate followed by a host round trip).
+the op that ran before each gap (a loop condition or predicate followed by a host round trip), and
+the host events open during the long gaps (what the host did while the device waited).
 
     python -m bench.kernel_profile --what graph --calls 5     # plan_path, joint goals
     python -m bench.kernel_profile --what plan --calls 5      # jm.plan, pose goals, mesh check
@@ -132,6 +133,39 @@ def idle_gaps(events: list[dict], calls, t0_us: float, sources: dict, module: st
     for name, (g, cnt, mx) in sorted(by.items(), key=lambda kv: -kv[1][0])[:top]:
         rows.append([name, _source(name, sources)[1], round(g / n, 1), round(cnt / n, 1), round(mx, 1)])
     return rows
+
+
+def host_in_gaps(events: list[dict], lanes: list[dict], calls, t0_us: float, module: str,
+                 min_gap_us: float = 200.0, top: int = 20):
+    """What the host does while the device waits: for each gap of at least `min_gap_us` between
+    consecutive kernels of a call (as `idle_gaps`), the host events (complete events off the device
+    lanes) that overlap it, summed by name. Nested host spans each count (a parent and its child
+    both cover the gap), so the rows say which spans were open, not a partition of the time.
+    Rows: host event, overlap us per call, events per call, gaps it overlaps per call."""
+    lane_ids = {id(e) for e in lanes}
+    host = sorted((e for e in events if e.get("ph") == "X" and "dur" in e and id(e) not in lane_ids),
+                  key=lambda e: e["ts"])
+    gaps = []
+    for _, _, ev in _per_call(_module_events(lanes, module), calls, t0_us):
+        end = None
+        for e in ev:
+            if end is not None and e["ts"] - end >= min_gap_us:
+                gaps.append((end, e["ts"]))
+            end = e["ts"] + e["dur"] if end is None else max(end, e["ts"] + e["dur"])
+    by = collections.defaultdict(lambda: [0.0, 0, set()])
+    for g, (a, b) in enumerate(gaps):
+        for e in host:
+            if e["ts"] >= b:
+                break
+            o = min(b, e["ts"] + e["dur"]) - max(a, e["ts"])
+            if o > 0:
+                rec = by[str(e.get("name", "?"))]
+                rec[0] += o
+                rec[1] += 1
+                rec[2].add(g)
+    n = max(len(calls), 1)
+    return [[name, round(o / n, 1), round(c / n, 1), round(len(gs) / n, 1)]
+            for name, (o, c, gs) in sorted(by.items(), key=lambda kv: -kv[1][0])[:top]]
 
 
 def _union(iv: list[tuple[float, float]]) -> float:
@@ -300,12 +334,17 @@ def main(argv=None) -> int:
     lanes = dev or [e for e in events if e.get("ph") == "X" and "hlo_op" in e.get("args", {})]  # CPU: host lanes
     rows, ops = summarise(lanes, calls, t0_us, sources, module.split(".")[0], args.top)
     gaps = idle_gaps(lanes, calls, t0_us, sources, module.split(".")[0], 20)
+    host_rows = host_in_gaps(events, lanes, calls, t0_us, module.split(".")[0]) if dev else []
     ops_lines = (["### ops by device time (per call)", "",
                   "| op | opcode | source (innermost jaxmotion frames) | us per call | runs per call | share |",
                   "|---|---|---|---|---|---|"] + ["| " + " | ".join(str(c) for c in r) + " |" for r in ops] + [""]
                  + ["### device idle, by the op before the gap (per call)", "",
                     "| op before the gap | source | idle us per call | gaps per call | largest gap (us) |",
-                    "|---|---|---|---|---|"] + ["| " + " | ".join(str(c) for c in r) + " |" for r in gaps] + [""])
+                    "|---|---|---|---|---|"] + ["| " + " | ".join(str(c) for c in r) + " |" for r in gaps] + [""]
+                 + ["### host events during device gaps of 200 us or more (per call)", "",
+                    "Nested host spans each count: the rows say which spans were open during the gaps.", "",
+                    "| host event | overlap us per call | events per call | gaps per call |",
+                    "|---|---|---|---|"] + ["| " + " | ".join(str(c) for c in r) + " |" for r in host_rows] + [""])
     write_table(args.name or f"kernel_profile_{args.what}", f"Device time by kernel: {label}",
                 ["call", "wall ms", "kernels", "kernel span ms", "device busy ms", "busy / wall"], rows,
                 f"{label}; " + ("uniform random configurations (two sets, alternating)" if args.what == "fk" else

@@ -40,3 +40,27 @@ def test_launch_counts_scale_with_trips_and_locate_loops():
     three = launch_counts(_program(6, 4), dynamic_trips=3)
     assert three["launches"] - base["launches"] == 2 * dyn["per_trip"]
     assert three["syncs"] - base["syncs"] == 2
+
+
+def test_kernel_profile_gaps_and_the_host_events_inside_them():
+    """bench.kernel_profile on a synthetic trace: the device idle between kernels is charged to
+    the kernel before each gap, and the host spans open during a long gap are summed by name."""
+    from bench.kernel_profile import device_events, host_in_gaps, idle_gaps
+
+    meta = [{"ph": "M", "name": "process_name", "pid": 1, "args": {"name": "/device:GPU:0"}},
+            {"ph": "M", "name": "process_name", "pid": 2, "args": {"name": "/host:CPU"}}]
+
+    def ev(pid, name, ts, dur, **args):
+        return {"ph": "X", "pid": pid, "tid": 0, "name": name, "ts": ts, "dur": dur, "args": args}
+
+    kernels = [ev(1, "k1", 0, 10, hlo_op="k1", hlo_module="m"), ev(1, "k2", 500, 10, hlo_op="k2", hlo_module="m"),
+               ev(1, "k3", 520, 10, hlo_op="k3", hlo_module="m"), ev(1, "z", 100, 50, hlo_op="z", hlo_module="other")]
+    host = [ev(2, "Execute", 0, 600), ev(2, "GraphUpdate", 100, 300), ev(2, "late", 505, 15)]
+    events = meta + kernels + host
+    dev = device_events({"traceEvents": events})
+    assert {e["name"] for e in dev} == {"k1", "k2", "k3", "z"}
+    calls = [(0.0, 0.001)]  # one call: trace time 0 to 1000 us
+    gaps = idle_gaps(dev, calls, 0.0, {}, "m", 10)
+    assert gaps[0][0] == "k1" and gaps[0][2] == 490.0 and gaps[0][3] == 1  # the other module's kernel is not ours
+    rows = {r[0]: r[1:] for r in host_in_gaps(events, dev, calls, 0.0, "m", min_gap_us=200)}
+    assert rows == {"Execute": [490.0, 1, 1], "GraphUpdate": [300.0, 1, 1]}  # the 10 us gap is below the bar
