@@ -12,6 +12,7 @@ baseline with the flags the process was started with, all in the same run.
         --variant "command buffers=--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUSTOM_CALL,WHILE,CONDITIONAL"
     python -m bench.loop_latency --preset command-buffers --ik    # the GPU run's variants
     python -m bench.loop_latency --preset compile --compile=ik    # XLA:GPU compile parallelism
+    python -m bench.loop_latency --preset cmdbuf-update --plan    # command-buffer update modes
 
 Writes bench/results/loop_latency.md (or --name).
 """
@@ -33,8 +34,17 @@ CMDBUF = "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUD
 PARALLEL = "--xla_gpu_enable_llvm_module_compilation_parallelism"
 # (the parallelism flag is unknown to the jax 0.11.2 image's XLA, which aborts on it: bench/results/
 # loop_latency_compile.md)
+UPDATE_NEVER = "--xla_gpu_command_buffer_update_mode=NEVER_UPDATE"
+UNROLL = "--xla_gpu_command_buffer_unroll_loops=true"
+CMDBUF_NEVER, CMDBUF_UNROLL = "graphs never updated (VA remapping)", "known-trip loops unrolled into graphs"
 PRESETS = {"command-buffers": ["default=", f"command buffers with while/conditional={CMDBUF}",
                                f"same, graphs of any size={CMDBUF} --xla_gpu_graph_min_graph_size=1"],
+           # command buffers are re-recorded / updated on the host when the buffers they reference move
+           # (a plan's inputs and outputs do every call): NEVER_UPDATE keeps their addresses stable by
+           # virtual-address remapping instead; unroll_loops records known-trip loops into one graph.
+           # Both flags parse in jaxlib 0.10.2 (the CPU); not yet run on the GPU image.
+           "cmdbuf-update": ["default=", f"{CMDBUF_NEVER}={UPDATE_NEVER}", f"{CMDBUF_UNROLL}={UNROLL}",
+                             f"{CMDBUF_NEVER} + {CMDBUF_UNROLL}={UPDATE_NEVER} {UNROLL}"],
            # XLA:GPU compiles a program's kernels as one LLVM module unless told to split it over threads
            "compile": [f"one LLVM module={PARALLEL}=false", f"modules in parallel={PARALLEL}=true",
                        f"modules in parallel, 16 parts={PARALLEL}=true --xla_gpu_force_compilation_parallelism=16"]}
