@@ -57,7 +57,7 @@ SWEEP_NOTES = ("Outputs 'tool+spheres': frames_and_spheres(robot, q, robot.tool_
 def _variants(spec=None):
     """FKKernelConfigs of the sweep: block size x warps x column-tile width (valid combinations), or
     the ones `spec` names ("chunk=4;block_b=256,chunk=4": ';' between configs, fields of the default
-    overridden by 'name=int' pairs)."""
+    overridden by 'name=value' pairs, see `parse_fk_config`)."""
     from jaxmotion_kernels import kinematics as K
 
     if spec:

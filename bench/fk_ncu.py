@@ -3,7 +3,7 @@
     ncu --clock-control none -k regex:jaxmotion_fk -c 1 --section SpeedOfLight ... \
         python -m bench.fk_ncu --batch 1000000 --config chunk=64
 
-`--config`: FKKernelConfig fields overridden as 'name=int' pairs (comma-separated); `--variant`: one
+`--config`: FKKernelConfig fields overridden as 'name=value' pairs (comma-separated, `bench.fk_kernel_check.parse_fk_config`); `--variant`: one
 of bench.fk_variants' variants ('+'-joined changes: const_leaves, no_chain, spheres_only, pad64, ...).
 """
 

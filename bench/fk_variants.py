@@ -17,7 +17,8 @@ Variants ('+' joins changes):
   narrow (9- and 3-column) arrays left out;
 - pad64: 3 zero spheres appended (64 spheres, 256-float rows of 1024 bytes, so every row starts on
   a 128-byte line; the Franka's 244-float rows start mid-sector on odd rows): what the row stride's
-  misalignment costs.
+  misalignment costs (since FKKernelConfig.aligned_rows the base kernel stores odd rows from a sector
+  boundary; `--config aligned_rows=False` compares against the unshifted stores).
 `--config` sets the FKKernelConfig of every variant; `min_programs=65536,min_block_b=128,max_groups=4`
 forces 4 column groups at 1M (each program runs the chain up to its group's links and writes a
 quarter of the tiles).
@@ -115,7 +116,7 @@ def _patched(K, changes, robot):
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--batch", type=int, default=1_000_000)
-    ap.add_argument("--config", default="", help="FKKernelConfig fields, 'name=int' pairs")
+    ap.add_argument("--config", default="", help="FKKernelConfig fields, 'name=value' pairs (bench.fk_kernel_check.parse_fk_config)")
     ap.add_argument("--variants", default="base,leaf_evict_last,store_evict_first,leaf_evict_last+store_evict_first,"
                                           "const_leaves")
     ap.add_argument("--name", default="fk_variants")

@@ -299,8 +299,8 @@ def test_large_batches_store_large_chunk_tiles(mimic_robot, monkeypatch):
 
 
 def test_odd_rows_store_from_sector_boundaries(mimic_robot, monkeypatch):
-    """`FKKernelConfig.aligned_rows`: outputs of 8 k + 4 columns (7 spheres: 28; every link frame's
-    R: 36) store odd rows' tiles 4 columns earlier, so each row's tiles start on a 32-byte sector.
+    """`FKKernelConfig.aligned_rows`: outputs of 8 k + 4 columns (7 spheres: 28 columns) store odd
+    rows' tiles 4 columns earlier, so each row's tiles start on a 32-byte sector.
     Every column of every row is in exactly one tile window; the values equal the unshifted
     kernel's and the reference's, with a masked last block (B = 37), two tile widths and column
     groups."""
@@ -323,8 +323,8 @@ def test_odd_rows_store_from_sector_boundaries(mimic_robot, monkeypatch):
     cfgs.append(K.FKKernelConfig(chunk=8, max_groups=4))  # column groups: tiles share edge columns
     spec = K._Spec(parent=tuple(robot.parent), joint_type=(), joint_source=(), sphere_link=(0,) * 7, dof=robot.dof,
                    links=tuple(range(robot.n_links)), cfg=cfgs[0], interpret=True, tweaks=False)
-    assert [K._row_shift(spec, n) for n in K._output_columns(spec)] == [4 if n % 8 == 4 else 0
-                                                                       for n in K._output_columns(spec)]
+    # R (45) and t (15) of the 5 links keep the plain tiles, the spheres (28) take the shifted ones
+    assert [(n, K._row_shift(spec, n)) for n in K._output_columns(spec)] == [(45, 0), (15, 0), (28, 4)]
     assert K._row_shift(spec, 28) == 4 and K._row_shift(dataclasses.replace(spec, tweaks=True), 28) == 0
     run = lambda q: [K.frames_and_spheres(robot, q, None, True, impl="kernel", config=c) for c in cfgs]  # noqa: E731
     assert "program_id[axis=1" in str(jax.make_jaxpr(run)(q))  # the grouped kernel was traced
