@@ -2,7 +2,7 @@
 # Run benchmarks on the GPU machine, each under its own time limit, logs and result tables to $OUT.
 # Usage (device run, after `source bench/device_prelude.sh`): bash bench/gpu_run.sh "kinematics:90" "ik:150 --x"
 # Each argument is "[VAR=value ]<module>:<seconds> [args...]" for `python -m bench.<module>`;
-# XLA_EXTRA=--one_xla_flag appends that flag to XLA_FLAGS for that module only.
+# XLA_EXTRA=--one_xla_flag appends that flag to XLA_FLAGS for that module only (repeat it for more flags).
 # The device brings back only a few files, so the benchmarks write into a scratch folder and, after
 # each module, everything they wrote is packed into $OUT/results_<tag>.tgz (tag: $GPU_RUN_TAG).
 set -u
@@ -46,7 +46,7 @@ for spec in "$@"; do
   t0=$(date +%s)
   # shellcheck disable=SC2086
   extra=""
-  for e in "${envs[@]}"; do [[ "$e" == XLA_EXTRA=* ]] && extra="${e#XLA_EXTRA=}"; done
+  for e in "${envs[@]}"; do [[ "$e" == XLA_EXTRA=* ]] && extra="$extra ${e#XLA_EXTRA=}"; done
   env "${envs[@]}" XLA_FLAGS="${XLA_FLAGS:-} $extra" OUT="$RAW" timeout --signal=INT --kill-after=10 "$secs" python -m "bench.$mod" $rest >> "$OUT/log.txt" 2>&1
   echo "=== bench.$mod rc=$? in $(( $(date +%s) - t0 )) s" | tee -a "$OUT/log.txt"
   tar czf "$OUT/results_$TAG.tgz" -C "$RAW" . 2>/dev/null
