@@ -22,13 +22,13 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
-def parse_variant(spec: str):
-    """'name=field=value,field=value' -> (name, overrides typed as GraphPlannerConfig's fields,
-    `bench._common.typed_override`)."""
+def parse_variant(spec: str, base=None):
+    """'name=field=value,field=value' -> (name, overrides typed as the fields of `base` (default
+    GraphPlannerConfig()), `bench._common.typed_override`)."""
     from bench._common import typed_override
     from jaxmotion.planning.graph_core import GraphPlannerConfig
 
-    base = GraphPlannerConfig()
+    base = GraphPlannerConfig() if base is None else base
     name, _, rest = spec.partition("=")
     kw = {}
     for item in filter(None, rest.split(",")):
@@ -72,26 +72,30 @@ def main(argv=None) -> int:
     starts = [jnp.asarray(p["start"], jnp.float32) for p in problems]
     goals = [jnp.asarray(p["goal"], jnp.float32) for p in problems]
     valid = problem_validity(robot, stack_worlds(worlds), jnp.stack(starts), jnp.stack(goals))
-    rows = []
+    rows, first_paths = [], None
     for spec, (name, kw) in zip(args.variant, variants):
         cfg = dataclasses.replace(GraphPlannerConfig(), **kw)
         t0 = time.perf_counter()
         jax.block_until_ready(jm.plan_path(robot, worlds[0], starts[0], goals[0], cfg, jax.random.PRNGKey(0)))
         compile_s = time.perf_counter() - t0
-        ok, times, lengths = [], [], []
+        ok, times, lengths, paths = [], [], [], []
         for i in range(len(problems)):
             key = jax.random.fold_in(jax.random.PRNGKey(args.seed), i)
             t0 = time.perf_counter()
             r = jax.block_until_ready(jm.plan_path(robot, worlds[i], starts[i], goals[i], cfg, key))
             times.append(time.perf_counter() - t0)
             ok.append(bool(r.success))
+            paths.append((int(r.status), int(r.n_waypoints), np.asarray(r.waypoints)))
             if r.success:
                 lengths.append(float(r.length))
+        first_paths = first_paths if rows else paths
+        same = sum(a[0] == b[0] and a[1] == b[1] and np.allclose(a[2], b[2], atol=1e-5)
+                   for a, b in zip(paths, first_paths))
         ok = np.array(ok)
         n_valid = int(valid.sum())
         rows.append([name, spec.partition("=")[2] or "(default as is)", f"{int((ok & valid).sum())}/{n_valid}",
                      f"{np.median(times) * 1e3:.4g}", f"{np.mean(lengths):.3f}" if lengths else "-",
-                     f"{cfg.node_capacity(1)}", f"{compile_s:.0f}"])
+                     f"{cfg.node_capacity(1)}", f"{compile_s:.0f}", f"{same}/{len(problems)}"])
         print(rows[-1], flush=True)
     on_cpu = jax.default_backend() == "cpu"
     notes = (f"Measured on {device_name()}. Franka Panda, 61 spheres + self-collision, joint goals; "
@@ -100,11 +104,12 @@ def main(argv=None) -> int:
              f"One `plan_path` call per problem after a warm-up call, key fold_in(PRNGKey({args.seed}), i) for "
              "problem i in every variant. Success over valid problems; time per query (median, the warm-up "
              "excluded); path length (rad, L2) mean over successes; node capacity for one goal; compile: the "
-             "warm-up call's wall time." + (" CPU times: this machine's, not the targets' hardware." if on_cpu else ""))
+             "warm-up call's wall time; same result: problems whose status and waypoints (to 1e-5) equal the first "
+             "variant's." + (" CPU times: this machine's, not the targets' hardware." if on_cpu else ""))
     write_table(args.name or ("graph_variants_cpu" if on_cpu else "graph_variants"),
                 "Geometric-planner variants on MotionBenchMaker",
                 ["variant", "overrides", "success (valid)", "time / query median (ms)", "path length mean (rad)",
-                 "node capacity", "compile (s)"], rows, notes)
+                 "node capacity", "compile (s)", "same result as the first variant"], rows, notes)
     return 0
 
 

@@ -142,9 +142,6 @@ def host_in_gaps(events: list[dict], lanes: list[dict], calls, t0_us: float, mod
     lanes) that overlap it, summed by name. Nested host spans each count (a parent and its child
     both cover the gap), so the rows say which spans were open, not a partition of the time.
     Rows: host event, overlap us per call, events per call, gaps it overlaps per call."""
-    lane_ids = {id(e) for e in lanes}
-    host = sorted((e for e in events if e.get("ph") == "X" and "dur" in e and id(e) not in lane_ids),
-                  key=lambda e: e["ts"])
     gaps = []
     for _, _, ev in _per_call(_module_events(lanes, module), calls, t0_us):
         end = None
@@ -152,6 +149,31 @@ def host_in_gaps(events: list[dict], lanes: list[dict], calls, t0_us: float, mod
             if end is not None and e["ts"] - end >= min_gap_us:
                 gaps.append((end, e["ts"]))
             end = e["ts"] + e["dur"] if end is None else max(end, e["ts"] + e["dur"])
+    return _host_overlap(events, lanes, gaps, len(calls), top)
+
+
+def host_outside_span(events: list[dict], lanes: list[dict], calls, t0_us: float, module: str,
+                      top: int = 20):
+    """What the host does in a call's window before its first kernel starts and after its last
+    kernel ends (wall time that is not device time: dispatch, allocation, argument handling,
+    waiting for completion). Rows as `host_in_gaps`, 'gaps' being these two intervals per call."""
+    spans = []
+    for _, (a, b), ev in _per_call(_module_events(lanes, module), calls, t0_us):
+        lo, hi = t0_us + a * 1e6, t0_us + b * 1e6
+        if not ev:
+            spans.append((lo, hi))
+            continue
+        spans += [(lo, ev[0]["ts"]), (max(e["ts"] + e["dur"] for e in ev), hi)]
+    return _host_overlap(events, lanes, [(a, b) for a, b in spans if b > a], len(calls), top)
+
+
+def _host_overlap(events, lanes, intervals, n_calls: int, top: int):
+    """Host events (complete events off the device lanes) overlapping the intervals, by name: overlap
+    us per call, events per call, intervals overlapped per call."""
+    lane_ids = {id(e) for e in lanes}
+    host = sorted((e for e in events if e.get("ph") == "X" and "dur" in e and id(e) not in lane_ids),
+                  key=lambda e: e["ts"])
+    gaps = intervals
     by = collections.defaultdict(lambda: [0.0, 0, set()])
     for g, (a, b) in enumerate(gaps):
         for e in host:
@@ -163,9 +185,44 @@ def host_in_gaps(events: list[dict], lanes: list[dict], calls, t0_us: float, mod
                 rec[0] += o
                 rec[1] += 1
                 rec[2].add(g)
-    n = max(len(calls), 1)
+    n = max(n_calls, 1)
     return [[name, round(o / n, 1), round(c / n, 1), round(len(gs) / n, 1)]
             for name, (o, c, gs) in sorted(by.items(), key=lambda kv: -kv[1][0])[:top]]
+
+
+def graph_launches(events: list[dict], lanes: list[dict], calls, t0_us: float, module: str,
+                   top: int = 20):
+    """Command buffers (CUDA graphs) by size and host launch time. Device side: a call's kernels
+    grouped by (hlo_op, cuda_graph_id); one launch is one correlation id. Host side: the
+    `cuGraphLaunch` spans by name (a graph's host launch can take longer than its kernels when its
+    nodes were updated for new buffer addresses). Rows: 'device' or 'host', name, launches per
+    call, kernels per launch (device) or mean us per launch (host), us per call (device busy or
+    host launch time)."""
+    dev = collections.defaultdict(lambda: [set(), 0, 0.0])
+    for k, _, ev in _per_call(_module_events(lanes, module), calls, t0_us):
+        for e in ev:
+            a = e.get("args", {})
+            if "cuda_graph_id" not in a:
+                continue
+            rec = dev[f"{a.get('hlo_op', '?')} (graph {a['cuda_graph_id']})"]
+            rec[0].add((k, a.get("correlation_id")))
+            rec[1] += 1
+            rec[2] += e["dur"]
+    lo_hi = [(t0_us + a * 1e6, t0_us + b * 1e6) for a, b in calls]
+    lane_ids = {id(e) for e in lanes}
+    host = collections.defaultdict(lambda: [0, 0.0])
+    for e in events:
+        if e.get("ph") != "X" or id(e) in lane_ids or not str(e.get("name", "")).startswith("cuGraphLaunch"):
+            continue
+        if any(lo <= e["ts"] <= hi for lo, hi in lo_hi):
+            host[str(e["name"])][0] += 1
+            host[str(e["name"])][1] += e["dur"]
+    n = max(len(calls), 1)
+    rows = [["device", name, round(len(l) / n, 1), round(c / max(len(l), 1), 1), round(d / n, 1)]
+            for name, (l, c, d) in sorted(dev.items(), key=lambda kv: -kv[1][2])[:top]]
+    rows += [["host", name, round(c / n, 1), round(d / max(c, 1), 1), round(d / n, 1)]
+             for name, (c, d) in sorted(host.items(), key=lambda kv: -kv[1][1])[:top]]
+    return rows
 
 
 def _union(iv: list[tuple[float, float]]) -> float:
@@ -335,6 +392,8 @@ def main(argv=None) -> int:
     rows, ops = summarise(lanes, calls, t0_us, sources, module.split(".")[0], args.top)
     gaps = idle_gaps(lanes, calls, t0_us, sources, module.split(".")[0], 20)
     host_rows = host_in_gaps(events, lanes, calls, t0_us, module.split(".")[0]) if dev else []
+    graph_rows = graph_launches(events, lanes, calls, t0_us, module.split(".")[0]) if dev else []
+    outside_rows = host_outside_span(events, lanes, calls, t0_us, module.split(".")[0]) if dev else []
     ops_lines = (["### ops by device time (per call)", "",
                   "| op | opcode | source (innermost jaxmotion frames) | us per call | runs per call | share |",
                   "|---|---|---|---|---|---|"] + ["| " + " | ".join(str(c) for c in r) + " |" for r in ops] + [""]
@@ -344,7 +403,13 @@ def main(argv=None) -> int:
                  + ["### host events during device gaps of 200 us or more (per call)", "",
                     "Nested host spans each count: the rows say which spans were open during the gaps.", "",
                     "| host event | overlap us per call | events per call | gaps per call |",
-                    "|---|---|---|---|"] + ["| " + " | ".join(str(c) for c in r) + " |" for r in host_rows] + [""])
+                    "|---|---|---|---|"] + ["| " + " | ".join(str(c) for c in r) + " |" for r in host_rows] + [""]
+                 + ["### host events outside the device span (before the first kernel, after the last; per call)", "",
+                    "| host event | overlap us per call | events per call | intervals per call |",
+                    "|---|---|---|---|"] + ["| " + " | ".join(str(c) for c in r) + " |" for r in outside_rows] + [""]
+                 + ["### command buffers (CUDA graphs): kernels per launch, host launch time (per call)", "",
+                    "| side | command buffer / host event | launches per call | kernels per launch / host us per launch | us per call |",
+                    "|---|---|---|---|---|"] + ["| " + " | ".join(str(c) for c in r) + " |" for r in graph_rows] + [""])
     write_table(args.name or f"kernel_profile_{args.what}", f"Device time by kernel: {label}",
                 ["call", "wall ms", "kernels", "kernel span ms", "device busy ms", "busy / wall"], rows,
                 f"{label}; " + ("uniform random configurations (two sets, alternating)" if args.what == "fk" else

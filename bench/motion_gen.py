@@ -562,6 +562,8 @@ def build_parser():
     ap.add_argument("--ik-collision-iterations", type=int, default=None, metavar="N",
                     help="the IK collision phase's L-BFGS iterations (IKConfig.pose_first_fraction set to "
                          "1 - N / lbfgs.max_iterations)")
+    ap.add_argument("--graph-set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="override a field of PlanConfig.graph (GraphPlannerConfig); repeatable")
     ap.add_argument("--no-mesh-check", action="store_true",
                     help="plan without the planner's mesh check (plan(..., meshes=)): spheres only")
     ap.add_argument("--no-ompl", action="store_true")
@@ -671,6 +673,11 @@ def main(argv=None) -> int:
             cfg.ik, pose_first_fraction=1.0 - args.ik_collision_iterations / total))
         assert total - cfg.ik.pose_first_iterations() == args.ik_collision_iterations
         cfg_label += f"; IK collision phase {args.ik_collision_iterations} L-BFGS iterations"
+    if args.graph_set:
+        from bench.graph_variants import parse_variant
+        _, kw = parse_variant("graph=" + ",".join(args.graph_set), base=cfg.graph)
+        cfg = dataclasses.replace(cfg, graph=dataclasses.replace(cfg.graph, **kw))
+        cfg_label += f"; graph planner {', '.join(args.graph_set)}"
     from jaxmotion.costs.collision import self_collision_layout
     from jaxmotion.robot.kinematics import layout_for_batch
     cfg_label += f"; self-collision layout {self_collision_layout()!r}"

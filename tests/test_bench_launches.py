@@ -45,7 +45,7 @@ def test_launch_counts_scale_with_trips_and_locate_loops():
 def test_kernel_profile_gaps_and_the_host_events_inside_them():
     """bench.kernel_profile on a synthetic trace: the device idle between kernels is charged to
     the kernel before each gap, and the host spans open during a long gap are summed by name."""
-    from bench.kernel_profile import device_events, host_in_gaps, idle_gaps
+    from bench.kernel_profile import device_events, host_in_gaps, host_outside_span, idle_gaps
 
     meta = [{"ph": "M", "name": "process_name", "pid": 1, "args": {"name": "/device:GPU:0"}},
             {"ph": "M", "name": "process_name", "pid": 2, "args": {"name": "/host:CPU"}}]
@@ -64,3 +64,27 @@ def test_kernel_profile_gaps_and_the_host_events_inside_them():
     assert gaps[0][0] == "k1" and gaps[0][2] == 490.0 and gaps[0][3] == 1  # the other module's kernel is not ours
     rows = {r[0]: r[1:] for r in host_in_gaps(events, dev, calls, 0.0, "m", min_gap_us=200)}
     assert rows == {"Execute": [490.0, 1, 1], "GraphUpdate": [300.0, 1, 1]}  # the 10 us gap is below the bar
+    # before the first kernel (0-0 us: empty) and after the last (530-1000 us; 'late' ends before)
+    out = {r[0]: r[1:] for r in host_outside_span(events, dev, calls, 0.0, "m")}
+    assert out == {"Execute": [70.0, 1, 1]}
+
+
+def test_kernel_profile_groups_graph_kernels_by_launch():
+    """Command-buffer kernels are grouped by graph and launch (correlation id); the host's
+    cuGraphLaunch spans inside the calls are summed by name."""
+    from bench.kernel_profile import device_events, graph_launches
+
+    meta = [{"ph": "M", "name": "process_name", "pid": 1, "args": {"name": "/device:GPU:0"}}]
+
+    def ev(pid, name, ts, dur, **args):
+        return {"ph": "X", "pid": pid, "tid": 0, "name": name, "ts": ts, "dur": dur, "args": args}
+
+    g = dict(hlo_module="m", hlo_op="command_buffer_1", cuda_graph_id="7")
+    kernels = [ev(1, "a", 0, 10, correlation_id="1", **g), ev(1, "b", 10, 10, correlation_id="1", **g),
+               ev(1, "a", 100, 10, correlation_id="2", **g), ev(1, "b", 110, 10, correlation_id="2", **g),
+               ev(1, "c", 200, 5, hlo_op="fusion", hlo_module="m")]
+    host = [ev(2, "cuGraphLaunch (CudaGraph:7)", 50, 40), ev(2, "cuGraphLaunch (CudaGraph:7)", 2000, 99)]
+    events = meta + kernels + host
+    rows = graph_launches(events, device_events({"traceEvents": events}), [(0.0, 0.001)], 0.0, "m")
+    assert rows == [["device", "command_buffer_1 (graph 7)", 2.0, 2.0, 40.0],
+                    ["host", "cuGraphLaunch (CudaGraph:7)", 1.0, 40.0, 40.0]]  # the second launch is after the call

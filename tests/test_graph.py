@@ -25,7 +25,8 @@ import jax.numpy as jnp
 from _loops import rolled_loops
 from jaxmotion import status
 from jaxmotion.planning.graph_batch import plan_batch_core
-from jaxmotion.planning.graph_core import GraphPlannerConfig, sample_informed, sample_local
+from jaxmotion.planning.graph_core import (GraphPlannerConfig, plan_path_core, sample_informed,
+                                          sample_local)
 from jaxmotion.planning.graph_search import (HOP_PENALTY, bellman_ford, extract_path, predecessors,
                                              random_apply, random_candidates, vertex_apply,
                                              vertex_edges)
@@ -64,8 +65,9 @@ def wall_valid(gap, q):
 # ----------------------------------------------------------------------------------------------
 # steering
 
-@pytest.mark.parametrize("budget,chunk", [(4000, None), (60, None), (4000, 64), (60, 16)])
-def test_check_edges_matches_bruteforce(budget, chunk):
+@pytest.mark.parametrize("budget,chunk,peel", [(4000, None, False), (60, None, False), (4000, 64, False),
+                                               (60, 16, False), (4000, 64, True), (60, 16, True)])
+def test_check_edges_matches_bruteforce(budget, chunk, peel):
     rng = np.random.default_rng(0)
     E, res = 40, 0.03
     centers = rng.uniform(0, 1, (6, 2))
@@ -82,8 +84,8 @@ def test_check_edges_matches_bruteforce(budget, chunk):
         return valid_fn(q)
 
     out = jax.jit(lambda a, b, on: check_edges(counted, a, b, on, res, budget, short_first=True,
-                                               chunk=chunk))(a, b, active)
-    assert calls == [chunk or budget]
+                                               chunk=chunk, first_chunk_outside=peel))(a, b, active)
+    assert calls == [chunk or budget] * (2 if peel else 1)  # peeled: the first chunk's own call site
     # reference: pack active edges shortest first (stable), keep the prefix that fits
     counts = {}
     for e in range(E):
@@ -453,6 +455,29 @@ def test_point_work_queue_matches_vmap(point_planner, point_results):
     np.testing.assert_array_equal(lanes.rounds, res.rounds)
     np.testing.assert_array_equal(lanes.n_waypoints, res.n_waypoints)
     np.testing.assert_allclose(lanes.waypoints, res.waypoints, atol=1e-5)
+
+
+def test_single_query_switches_select_or_branch_alike(point_results):
+    """One query at a time (lax.map: real lax.conds, not vmap's selects): computing both sides of
+    the step's and the finish's switches and selecting (`select_branches`, the default) gives the
+    lax.cond results, and both give the vmapped batch's."""
+    _, args, res = point_results
+    out = {}
+    for sel in (True, False):
+        cfg = POINT_CFG.replace(select_branches=sel)
+
+        @jax.jit
+        def one_by_one(gaps, starts, goals, gmask, keys, cfg=cfg):
+            return jax.lax.map(lambda a: plan_path_core(lambda q: wall_valid(a[0], q), LO, HI, a[1], a[2],
+                                                        RETRACT, cfg, a[4], a[3]), (gaps, starts, goals, gmask, keys))
+        out[sel] = jax.tree_util.tree_map(np.asarray, one_by_one(*args))
+        n_case = one_by_one.lower(*args).as_text().count("stablehlo.case")  # lax.cond's lowering
+        assert (n_case == 0) if sel else (n_case >= 3)
+    for r in out.values():
+        np.testing.assert_array_equal(r.status, res.status)
+        np.testing.assert_array_equal(r.rounds, res.rounds)
+        np.testing.assert_array_equal(r.n_waypoints, res.n_waypoints)
+        np.testing.assert_allclose(r.waypoints, res.waypoints, atol=1e-5)
 
 
 # ----------------------------------------------------------------------------------------------

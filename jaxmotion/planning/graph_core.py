@@ -100,6 +100,13 @@ class GraphPlannerConfig:
     # relaxations per Bellman-Ford loop trip: one convergence test (on a GPU a host sync, ~30 us) per
     # trip against a scatter-min over all edges (~22 us on an H200) per relaxation past convergence
     bf_unroll: int = static_field(default=8)
+    # compute both sides of the step's heuristics / round switch and of the finish's post-process /
+    # give-up switch, then select: a lax.cond costs a GPU a host round trip for its predicate
+    # (~100 us per switch, more than the cheap side), twice per round; False: lax.cond (less work)
+    select_branches: bool = static_field(default=True)
+    # a check of more than one chunk runs its first chunk before its while loop (one host round
+    # trip less per check on a GPU, a second validity call site to compile): `check_edges`
+    peel_first_chunk: bool = static_field(default=False)
     keep_prefix: bool = static_field(default=True)  # blocked edges' valid prefixes become nodes
     connect_terminals: bool = static_field(default=True)  # also steer from the start's and the
     #   goals' components (nearest member) toward every sample: bidirectional growth, as RRTConnect
@@ -330,6 +337,13 @@ def init_state(lower, upper, start, goal, retract, config: GraphPlannerConfig, k
         done=jnp.asarray(False), key=key)
 
 
+def _switch(cfg: GraphPlannerConfig, pred, true_fn, false_fn):
+    """lax.cond(pred, true_fn, false_fn, None), or both sides and a select (cfg.select_branches)."""
+    if not cfg.select_branches:
+        return jax.lax.cond(pred, true_fn, false_fn, None)
+    return jax.tree_util.tree_map(lambda x, y: jnp.where(pred, x, y), true_fn(None), false_fn(None))
+
+
 def _pad_rows(x, n, value=0):
     pad = n - x.shape[0]
     if pad == 0:
@@ -432,12 +446,12 @@ def step_state(valid_fn: ValidFn, state: GraphState, config: GraphPlannerConfig)
 
     setup = st.t == 0
     if cfg.rounds > 0:
-        nodes, node_on, a, b, active, aux = jax.lax.cond(setup, build_heuristics, build_round, None)
+        nodes, node_on, a, b, active, aux = _switch(cfg, setup, build_heuristics, build_round)
     else:
         nodes, node_on, a, b, active, aux = build_heuristics(None)
 
     res = check_edges(valid, a, b, active, cfg.resolution, L.budget, short_first=True,
-                      chunk=cfg.check_chunk)
+                      chunk=cfg.check_chunk, first_chunk_outside=cfg.peel_first_chunk)
     ok_all = res.valid
     pt_ok = ok_all[:L.n_points]
     s_res = jax.tree_util.tree_map(lambda x: x[L.n_points:], res)
@@ -487,7 +501,7 @@ def step_state(valid_fn: ValidFn, state: GraphState, config: GraphPlannerConfig)
                     start_ok=st.start_ok, goal_ok=st.goal_ok)
 
     if cfg.rounds > 0:
-        new = jax.lax.cond(setup, use_heuristics, use_round, None)
+        new = _switch(cfg, setup, use_heuristics, use_round)
     else:
         new = use_heuristics(None)
     goal_src = jnp.full((L.n_cap,), jnp.inf, st.dist.dtype).at[goal_nodes].set(
@@ -539,7 +553,8 @@ def finish_state(valid_fn: ValidFn, state: GraphState, config: GraphPlannerConfi
             return jnp.where(kind == 0, v, jnp.where(kind == 1, r, p))
 
         e = check_edges(valid, pick(va, ra, pa), pick(vb, rb, pb), pick(von, ron, pon),
-                        cfg.resolution, cfg.post_budget, short_first=True, chunk=cfg.check_chunk)
+                        cfg.resolution, cfg.post_budget, short_first=True, chunk=cfg.check_chunk,
+                        first_chunk_outside=cfg.peel_first_chunk)
         vw, vh = vertex_apply(wp, h, e.valid[:n_pairs])
         rw, rh = random_apply(wp, h, cand, e.valid[:3 * cfg.shortcut_candidates])
         path_ok = jnp.all(jnp.where(pon, e.valid[:W], True))
@@ -564,7 +579,7 @@ def finish_state(valid_fn: ValidFn, state: GraphState, config: GraphPlannerConfi
                            jnp.where(n_valid_goals == 0, GOAL_INVALID, NO_PATH))
         return wp, jnp.int32(2), status.astype(jnp.int32)
 
-    wp, h, status = jax.lax.cond(found & complete, run_post, give_up, None)
+    wp, h, status = _switch(cfg, found & complete, run_post, give_up)
     status = jnp.where(found & ~complete, NO_PATH, status).astype(jnp.int32)
     return GraphResult(success=status == SUCCESS, status=status, waypoints=wp, n_waypoints=h,
                        length=path_length(wp, h), graph_length=graph_len,

@@ -62,10 +62,12 @@ def bellman_ford(dist: jax.Array, src: jax.Array, dst: jax.Array, weight: jax.Ar
 
     def body(carry):
         d, _, it = carry
-        nd = d
+        prev = d
         for _ in range(unroll):  # amortise the loop's per-iteration cost
-            nd = nd.at[v].min(jnp.where(act, nd[u] + w, inf))
-        return nd, jnp.any(nd < d), it + 1
+            prev, d = d, d.at[v].min(jnp.where(act, d[u] + w, inf))
+        # converged iff the trip's last relaxation changed nothing (testing the whole trip instead
+        # would always cost one more trip, a host round trip and `unroll` relaxations on a GPU)
+        return d, jnp.any(d < prev), it + 1
 
     d, _, _ = jax.lax.while_loop(lambda c: c[1] & (c[2] < max_iters), body,
                                  (dist, jnp.asarray(True), jnp.int32(0)))
