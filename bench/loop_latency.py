@@ -34,7 +34,8 @@ CMDBUF = "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUD
 PARALLEL = "--xla_gpu_enable_llvm_module_compilation_parallelism"
 # (the parallelism flag is unknown to the jax 0.11.2 image's XLA, which aborts on it: bench/results/
 # loop_latency_compile.md)
-UPDATE_NEVER = "--xla_gpu_command_buffer_update_mode=NEVER_UPDATE"
+UPDATE_NEVER = "--xla_gpu_command_buffer_update_mode=NEVER_UPDATE"  # jaxlib 0.10.2 parses it; the jax
+# 0.11.2 GPU image's XLA does not know it and aborts (bench/results/h200_2026-12-25_s39_a.log)
 UNROLL = "--xla_gpu_command_buffer_unroll_loops=true"
 CMDBUF_NEVER, CMDBUF_UNROLL = "graphs never updated (VA remapping)", "known-trip loops unrolled into graphs"
 PRESETS = {"command-buffers": ["default=", f"command buffers with while/conditional={CMDBUF}",

@@ -26,10 +26,12 @@ coalesce the store; the backward kernel reads cotangent tiles the same way (2-wa
 Triton lowering needs power-of-two tile shapes: a row count that is not a multiple of `block` is
 masked (never padded in memory), and a column count that is not a multiple of `chunk` is cut into
 power-of-two pieces (244 sphere columns = 7 x 32 + 16 + 4). `chunk=1` stores / loads single
-(strided) columns, with no joins. An output of 8 k + 4 columns (244) starts every odd row 16 bytes
-into a 32-byte sector; with `FKKernelConfig.aligned_rows` its tiles are uniform `chunk`-wide windows,
-4 columns earlier on odd rows, stored through explicit element offsets with the columns outside the
-row masked, so each tile row starts on a sector boundary (`_row_shift`, `_Lanes.store_shifted`).
+(strided) columns, with no joins. Row b of an n-column output starts (b n) % 8 floats into a
+32-byte sector (244 sphere columns: every odd row 16 bytes in; 105 pose columns: rows 0-7 floats in);
+with `FKKernelConfig.aligned_rows` the tiles of an output of at least 16 columns are uniform
+`chunk`-wide windows, (b n) % 8 columns earlier on row b, stored through explicit element offsets
+with the columns outside the row masked, so each tile row starts on a sector boundary (`_row_shift`,
+`_Lanes.store_shifted`: a select stage per shift bit picks each row's columns).
 
 Poses (`poses_and_spheres`, what `forward_kinematics` runs in the kernel layout): the same kernel
 writes each frame as a pose (B, 7 n) [t, quat wxyz] instead of R (B, 9 n) and t (B, 3 n), the
@@ -121,12 +123,13 @@ class FKKernelConfig:
             run also checks its values (`bench.fk_kernel_check --fk-max-groups 8`). Interpret mode with its
             compile-time tweaks (the CPU) runs one group: the grouping changes how a GPU schedules
             the work, not what is computed, and would only add compile time there.
-        aligned_rows: an output whose rows are 8 k + 4 float32 columns wide (the spheres of a
-            robot with an odd sphere count: the Franka's 244) has every odd row start mid-way
-            through a 32-byte sector, so every tile store of such a row writes partial sectors.
-            With this on (the Triton code path) odd rows store their tiles 4 columns earlier,
-            from a sector boundary (`_row_shift`). At 1M Franka configurations on an H200 the
-            same kernel with 3 zero spheres appended (1024-byte rows) took 512 against 621 us
+        aligned_rows: an output whose rows are not a multiple of 8 float32 columns wide (the
+            spheres of a robot with an odd sphere count: the Franka's 244; its 15 link poses'
+            105) has rows that start inside a 32-byte sector, so every tile store of such a row
+            writes partial sectors. With this on (the Triton code path) row b of an output of
+            at least 16 columns stores its tiles (b n) % 8 columns earlier, from a sector
+            boundary (`_row_shift`). At 1M Franka configurations on an H200 the same kernel
+            with 3 zero spheres appended (1024-byte rows) took 512 against 621 us
             (bench/results/fk_variants_s38.md).
     All but `large_batch` and `aligned_rows` are powers of two.
     """
@@ -389,17 +392,23 @@ class _Lanes:
         pltriton.store(ref.at[rows, pl.ds(jnp.int32(start), n)], tile,
                        mask=None if self.tweaks else self._mask2(n))
 
-    def store_shifted(self, ref, start: int, even, odd, width: int, shift: int):
-        """One `len(even)`-column tile of a `width`-column output: even rows take columns
-        start + j (values `even`), odd rows start - shift + j (values `odd`); columns outside
-        [0, width) are masked. Element offsets are explicit (block, n) index arrays."""
-        n = len(even)
+    def store_shifted(self, ref, start: int, window, width: int):
+        """One tile of a `width`-column output whose rows start `(b * width) % 8` floats into a
+        32-byte sector (row b): row b stores columns start - s_b + j, s_b = (b * width) % 8, so
+        each row's tile starts on a sector. `window`: the values of columns start - m + i for
+        i < m + n (m = the largest s_b, n the tile width; 0.0 for columns outside the row, which
+        are masked). A barrel shifter (one select stage per bit of s_b that some row sets) picks
+        each row's columns. Element offsets are explicit (block, n) index arrays."""
+        m = _max_shift(width)
+        n = len(window) - m
         r = self.b0 + jnp.arange(self.block, dtype=jnp.int32)
-        is_odd = (r & 1) == 1
-        tile = _join_tree([lax.select(is_odd, self.vec(o), self.vec(e)) for e, o in zip(even, odd)])
-        tile = tile.reshape(self.block, n)
-        col0 = jnp.int32(start) - jnp.where(is_odd, jnp.int32(shift), jnp.int32(0))
-        cols = col0[:, None] + jnp.arange(n, dtype=jnp.int32)[None, :]
+        s_b = ((r & 7) * jnp.int32(width % 8)) & 7  # (block,); r * width could overflow int32
+        x = [self.vec(v) for v in window]
+        for bit in _shift_bits(width):  # x[i] <- x[i - bit] in the rows whose shift has the bit
+            on = (s_b & bit) != 0
+            x = x[:bit] + [lax.select(on, x[i - bit], x[i]) for i in range(bit, len(x))]
+        tile = _join_tree(x[m:]).reshape(self.block, n)  # x[m + j] = column start - s_b + j
+        cols = (jnp.int32(start) - s_b)[:, None] + jnp.arange(n, dtype=jnp.int32)[None, :]
         mask = self.mask[:, None] & (cols >= 0) & (cols < width)
         rows = jnp.broadcast_to(r[:, None], (self.block, n))
         if self.interpret:
@@ -424,20 +433,37 @@ class _Lanes:
 
 
 def _out_tiles(n: int, chunk: int, shift: int) -> list[tuple[int, int]]:
-    """Tiles (start, size) of an n-column output: `_chunks`, or with an odd-row `shift`, uniform
-    `chunk`-wide tiles (masked past the row's end) whose odd-row windows start `shift` earlier."""
+    """Tiles (start, size) of an n-column output: `_chunks`, or with a largest row `shift`
+    (`_row_shift`), uniform `chunk`-wide tiles (masked outside the row) whose windows start up to
+    `shift` columns earlier."""
     if not shift:
         return _chunks(n, chunk)
     return [(k * chunk, chunk) for k in range(-(-(n + shift) // chunk))]
 
 
+def _shift_bits(n: int) -> list[int]:
+    """The bits (1, 2, 4) set in some row shift (b * n) % 8 of an n-column float32 output."""
+    shifts = {(b * n) % 8 for b in range(8)}
+    return [bit for bit in (1, 2, 4) if any(x & bit for x in shifts)]
+
+
+def _max_shift(n: int) -> int:
+    """The largest row shift (b * n) % 8, in columns: 7 for odd n, 6 for n = 8 k +- 2, 4 for 8 k + 4."""
+    return max((b * n) % 8 for b in range(8))
+
+
+ALIGN_MIN_COLUMNS = 16  # narrower outputs (a tool's 9 R and 3 t columns) keep plain tiles: most
+#   of a shifted window would be masked
+
+
 def _row_shift(spec: "_Spec", n: int) -> int:
-    """Odd rows' tile offset (columns) of an n-column float32 output (`FKKernelConfig.aligned_rows`):
-    with n = 8 k + 4, row b starts 16 bytes into a 32-byte sector when b is odd, and tiles that
-    start 4 columns earlier there start on a sector boundary. Only on the Triton code path
-    (interpret mode's tweaked stores are unmasked slices); the values written are the same."""
-    ok = spec.cfg.aligned_rows and not spec.tweaks and spec.cfg.chunk >= 8 and n % 8 == 4
-    return 4 if ok else 0
+    """The largest row offset (columns) of an n-column float32 output's shifted tiles
+    (`FKKernelConfig.aligned_rows`), 0 for plain tiles: row b starts (b n) % 8 floats into a
+    32-byte sector, and its tiles start that much earlier, on the sector boundary. Only on the
+    Triton code path (interpret mode's tweaked stores are unmasked slices), for outputs of at
+    least ALIGN_MIN_COLUMNS columns; the values written are the same."""
+    ok = spec.cfg.aligned_rows and not spec.tweaks and spec.cfg.chunk >= 8 and n >= ALIGN_MIN_COLUMNS
+    return _max_shift(n) if ok else 0
 
 
 class _Writer:
@@ -481,8 +507,7 @@ class _Writer:
             return
         n = len(self.cols)
         get = lambda k: self.vals[k] if 0 <= k < n else 0.0  # noqa: E731  (masked columns)
-        self.lanes.store_shifted(self.ref, start, [get(start + j) for j in range(size)],
-                                 [get(start - self.shift + j) for j in range(size)], n, self.shift)
+        self.lanes.store_shifted(self.ref, start, [get(start - self.shift + i) for i in range(self.shift + size)], n)
 
 
 class _Reader:

@@ -298,21 +298,27 @@ def test_large_batches_store_large_chunk_tiles(mimic_robot, monkeypatch):
     _assert_close(got[0], _reference(robot, q, None), 2e-6, "large_chunk tiles vs reference")
 
 
-def test_odd_rows_store_from_sector_boundaries(mimic_robot, monkeypatch):
-    """`FKKernelConfig.aligned_rows`: outputs of 8 k + 4 columns (7 spheres: 28 columns) store odd
-    rows' tiles 4 columns earlier, so each row's tiles start on a 32-byte sector.
-    Every column of every row is in exactly one tile window; the values equal the unshifted
-    kernel's and the reference's, with a masked last block (B = 37), two tile widths and column
-    groups."""
-    for n in (4, 12, 28, 36, 244):
-        for chunk in (8, 32, 64):
-            tiles = K._out_tiles(n, chunk, 4)
-            for odd in (0, 1):
-                cols = [s - 4 * odd + j for s, size in tiles for j in range(size)]
+def test_rows_store_from_sector_boundaries(mimic_robot, monkeypatch):
+    """`FKKernelConfig.aligned_rows`: an output of n columns (n >= 16, not a multiple of 8) stores
+    row b's tiles (b n) % 8 columns earlier, so each row's tiles start on a 32-byte sector (8 k + 4
+    columns: odd rows 4 earlier; odd n: rows 0-7 columns earlier). Every column of every row is in
+    exactly one tile window; the values (frames, poses, spheres) equal the unshifted kernel's and
+    the reference's, with a masked last block (B = 37), two tile widths and column groups."""
+    for n in (4, 12, 28, 36, 244, 105, 35, 45, 17, 22, 30):
+        m = K._max_shift(n)
+        for chunk in (8, 16, 32, 64):
+            tiles = K._out_tiles(n, chunk, m)
+            for b in range(16):
+                s_b = (b * n) % 8
+                assert s_b <= m and s_b & ~sum(K._shift_bits(n)) == 0  # the stages reach every shift
+                cols = [st - s_b + j for st, size in tiles for j in range(size)]
                 cols = [c for c in cols if 0 <= c < n]
-                assert sorted(cols) == list(range(n)), (n, chunk, odd)
-                # flat float offset of every window start (row 1 of n columns starts at n)
-                assert all((odd * n + s - 4 * odd) % 8 == 0 for s, _ in tiles), (n, chunk)
+                assert sorted(cols) == list(range(n)), (n, chunk, b)
+                # flat float offset of every window start (row b of n columns starts at b n)
+                assert all((b * n + st - s_b) % 8 == 0 for st, _ in tiles), (n, chunk, b)
+    assert (K._max_shift(244), K._shift_bits(244)) == (4, [4])
+    assert (K._max_shift(105), K._shift_bits(105)) == (7, [1, 2, 4])
+    assert (K._max_shift(30), K._shift_bits(30)) == (6, [2, 4])
     monkeypatch.setattr(K, "_INTERPRET_TWEAKS", False)
     r = mimic_robot
     robot = dataclasses.replace(r, sphere_centers=r.sphere_centers[:7], sphere_radii=r.sphere_radii[:7],
@@ -323,15 +329,21 @@ def test_odd_rows_store_from_sector_boundaries(mimic_robot, monkeypatch):
     cfgs.append(K.FKKernelConfig(chunk=8, max_groups=4))  # column groups: tiles share edge columns
     spec = K._Spec(parent=tuple(robot.parent), joint_type=(), joint_source=(), sphere_link=(0,) * 7, dof=robot.dof,
                    links=tuple(range(robot.n_links)), cfg=cfgs[0], interpret=True, tweaks=False)
-    # R (45) and t (15) of the 5 links keep the plain tiles, the spheres (28) take the shifted ones
-    assert [(n, K._row_shift(spec, n)) for n in K._output_columns(spec)] == [(45, 0), (15, 0), (28, 4)]
+    # R (45) and the spheres (28) of the 5 links take shifted tiles, t (15, narrow) the plain ones;
+    # as poses (35 columns) the frames shift by up to 7
+    assert [(n, K._row_shift(spec, n)) for n in K._output_columns(spec)] == [(45, 7), (15, 0), (28, 4)]
+    pspec = dataclasses.replace(spec, poses=True)
+    assert [(n, K._row_shift(pspec, n)) for n in K._output_columns(pspec)] == [(35, 7), (28, 4)]
     assert K._row_shift(spec, 28) == 4 and K._row_shift(dataclasses.replace(spec, tweaks=True), 28) == 0
-    run = lambda q: [K.frames_and_spheres(robot, q, None, True, impl="kernel", config=c) for c in cfgs]  # noqa: E731
+    run = lambda q: [(K.frames_and_spheres(robot, q, None, True, impl="kernel", config=c),  # noqa: E731
+                      K.poses_and_spheres(robot, q, None, True, impl="kernel", config=c)) for c in cfgs]
     assert "program_id[axis=1" in str(jax.make_jaxpr(run)(q))  # the grouped kernel was traced
     got = _jit(run)(q)
     want = _reference(robot, q, None)
-    for c, g in zip(cfgs, got):
+    want_poses = K.poses_and_spheres_reference(robot, q, None, True)
+    for c, (g, gp) in zip(cfgs, got):
         _assert_close(g, want, 2e-6, f"{c} vs reference")
+        _assert_close(gp, want_poses, 2e-6, f"{c} poses vs reference")
     with pytest.raises(ValueError, match="aligned_rows"):
         K.FKKernelConfig(aligned_rows=1)
 

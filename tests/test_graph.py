@@ -65,9 +65,8 @@ def wall_valid(gap, q):
 # ----------------------------------------------------------------------------------------------
 # steering
 
-@pytest.mark.parametrize("budget,chunk,peel", [(4000, None, False), (60, None, False), (4000, 64, False),
-                                               (60, 16, False), (4000, 64, True), (60, 16, True)])
-def test_check_edges_matches_bruteforce(budget, chunk, peel):
+@pytest.mark.parametrize("budget,chunk", [(4000, None), (60, None), (4000, 64), (60, 16)])
+def test_check_edges_matches_bruteforce(budget, chunk):
     rng = np.random.default_rng(0)
     E, res = 40, 0.03
     centers = rng.uniform(0, 1, (6, 2))
@@ -84,8 +83,8 @@ def test_check_edges_matches_bruteforce(budget, chunk, peel):
         return valid_fn(q)
 
     out = jax.jit(lambda a, b, on: check_edges(counted, a, b, on, res, budget, short_first=True,
-                                               chunk=chunk, first_chunk_outside=peel))(a, b, active)
-    assert calls == [chunk or budget] * (2 if peel else 1)  # peeled: the first chunk's own call site
+                                               chunk=chunk))(a, b, active)
+    assert calls == [chunk or budget]
     # reference: pack active edges shortest first (stable), keep the prefix that fits
     counts = {}
     for e in range(E):
@@ -459,8 +458,8 @@ def test_point_work_queue_matches_vmap(point_planner, point_results):
 
 def test_single_query_switches_select_or_branch_alike(point_results):
     """One query at a time (lax.map: real lax.conds, not vmap's selects): computing both sides of
-    the step's and the finish's switches and selecting (`select_branches`, the default) gives the
-    lax.cond results, and both give the vmapped batch's."""
+    the step's and the finish's switches and selecting (`select_branches`) gives the lax.cond
+    results (the default), and both give the vmapped batch's."""
     _, args, res = point_results
     out = {}
     for sel in (True, False):

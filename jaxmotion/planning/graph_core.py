@@ -100,13 +100,11 @@ class GraphPlannerConfig:
     # relaxations per Bellman-Ford loop trip: one convergence test (on a GPU a host sync, ~30 us) per
     # trip against a scatter-min over all edges (~22 us on an H200) per relaxation past convergence
     bf_unroll: int = static_field(default=8)
-    # compute both sides of the step's heuristics / round switch and of the finish's post-process /
-    # give-up switch, then select: a lax.cond costs a GPU a host round trip for its predicate
-    # (~100 us per switch, more than the cheap side), twice per round; False: lax.cond (less work)
-    select_branches: bool = static_field(default=True)
-    # a check of more than one chunk runs its first chunk before its while loop (one host round
-    # trip less per check on a GPU, a second validity call site to compile): `check_edges`
-    peel_first_chunk: bool = static_field(default=False)
+    # True: compute both sides of the step's heuristics / round switch and of the finish's
+    # post-process / give-up switch, then select (what vmap does), instead of a lax.cond, whose
+    # predicate a GPU reads on the host. Measured slower: 6.89 against 6.73 ms per query on an H200
+    # (bench/results/graph_variants_s39.md; on the CPU 1.4 against 1.0 s), so off
+    select_branches: bool = static_field(default=False)
     keep_prefix: bool = static_field(default=True)  # blocked edges' valid prefixes become nodes
     connect_terminals: bool = static_field(default=True)  # also steer from the start's and the
     #   goals' components (nearest member) toward every sample: bidirectional growth, as RRTConnect
@@ -451,7 +449,7 @@ def step_state(valid_fn: ValidFn, state: GraphState, config: GraphPlannerConfig)
         nodes, node_on, a, b, active, aux = build_heuristics(None)
 
     res = check_edges(valid, a, b, active, cfg.resolution, L.budget, short_first=True,
-                      chunk=cfg.check_chunk, first_chunk_outside=cfg.peel_first_chunk)
+                      chunk=cfg.check_chunk)
     ok_all = res.valid
     pt_ok = ok_all[:L.n_points]
     s_res = jax.tree_util.tree_map(lambda x: x[L.n_points:], res)
@@ -553,8 +551,7 @@ def finish_state(valid_fn: ValidFn, state: GraphState, config: GraphPlannerConfi
             return jnp.where(kind == 0, v, jnp.where(kind == 1, r, p))
 
         e = check_edges(valid, pick(va, ra, pa), pick(vb, rb, pb), pick(von, ron, pon),
-                        cfg.resolution, cfg.post_budget, short_first=True, chunk=cfg.check_chunk,
-                        first_chunk_outside=cfg.peel_first_chunk)
+                        cfg.resolution, cfg.post_budget, short_first=True, chunk=cfg.check_chunk)
         vw, vh = vertex_apply(wp, h, e.valid[:n_pairs])
         rw, rh = random_apply(wp, h, cand, e.valid[:3 * cfg.shortcut_candidates])
         path_ok = jnp.all(jnp.where(pon, e.valid[:W], True))

@@ -52,7 +52,7 @@ def edge_steps(a: jax.Array, b: jax.Array, resolution) -> jax.Array:
 
 def check_edges(valid_fn: ValidFn, a: jax.Array, b: jax.Array, active: jax.Array, resolution,
                 budget: int, check_start: bool = False, short_first: bool = False,
-                chunk: int | None = None, first_chunk_outside: bool = False) -> EdgeCheck:
+                chunk: int | None = None) -> EdgeCheck:
     """Check edges a[e] -> b[e] at `resolution`, all packed into one buffer of `budget` states.
 
     Args:
@@ -67,9 +67,6 @@ def check_edges(valid_fn: ValidFn, a: jax.Array, b: jax.Array, active: jax.Array
         `valid_fn` on `chunk` states at a time and stops after the last used state, so the cost
         follows the states actually needed and `budget` can be a generous cap (still one call
         site for the compiler).
-      first_chunk_outside: check the first chunk before the loop, which then starts at the
-        second: a GPU while loop syncs with the host before every trip, so a check that needs
-        one chunk costs one round trip instead of two (at a second `valid_fn` call site).
 
     Returns:
       EdgeCheck with per-edge first invalid index, step count and checked flag.
@@ -116,11 +113,8 @@ def check_edges(valid_fn: ValidFn, a: jax.Array, b: jax.Array, active: jax.Array
         first = run(jnp.int32(0), first)
     else:
         used = (total + chunk - 1) // chunk
-        c0 = jnp.int32(0)
-        if first_chunk_outside:
-            first, c0 = run(c0, first), jnp.int32(1)
         _, first = jax.lax.while_loop(lambda c: c[0] < used, lambda c: (c[0] + 1, run(c[0], c[1])),
-                                      (c0, first))
+                                      (jnp.int32(0), first))
     first = jnp.minimum(first, n + 1)
     checked = jnp.zeros((n_edges,), bool).at[order].set(fits) & active
     return EdgeCheck(first_invalid=first, n_steps=n, checked=checked)
