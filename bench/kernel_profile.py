@@ -173,9 +173,8 @@ def _host_overlap(events, lanes, intervals, n_calls: int, top: int):
     lane_ids = {id(e) for e in lanes}
     host = sorted((e for e in events if e.get("ph") == "X" and "dur" in e and id(e) not in lane_ids),
                   key=lambda e: e["ts"])
-    gaps = intervals
     by = collections.defaultdict(lambda: [0.0, 0, set()])
-    for g, (a, b) in enumerate(gaps):
+    for g, (a, b) in enumerate(intervals):
         for e in host:
             if e["ts"] >= b:
                 break
@@ -194,8 +193,8 @@ def graph_launches(events: list[dict], lanes: list[dict], calls, t0_us: float, m
                    top: int = 20):
     """Command buffers (CUDA graphs) by size and host launch time. Device side: a call's kernels
     grouped by (hlo_op, cuda_graph_id); one launch is one correlation id. Host side: the
-    `cuGraphLaunch` spans by name (a graph's host launch can take longer than its kernels when its
-    nodes were updated for new buffer addresses). Rows: 'device' or 'host', name, launches per
+    `cuGraphLaunch` spans by name (while traced, about 2-3 us per kernel node on an H200 machine:
+    kernel_profile_graph_s39b.md). Rows: 'device' or 'host', name, launches per
     call, kernels per launch (device) or mean us per launch (host), us per call (device busy or
     host launch time)."""
     dev = collections.defaultdict(lambda: [set(), 0, 0.0])

@@ -507,7 +507,8 @@ class _Writer:
             return
         n = len(self.cols)
         get = lambda k: self.vals[k] if 0 <= k < n else 0.0  # noqa: E731  (masked columns)
-        self.lanes.store_shifted(self.ref, start, [get(start - self.shift + i) for i in range(self.shift + size)], n)
+        window = [get(start - self.shift + i) for i in range(self.shift + size)]
+        self.lanes.store_shifted(self.ref, start, window, n)
 
 
 class _Reader:

@@ -103,7 +103,7 @@ class GraphPlannerConfig:
     # True: compute both sides of the step's heuristics / round switch and of the finish's
     # post-process / give-up switch, then select (what vmap does), instead of a lax.cond, whose
     # predicate a GPU reads on the host. Measured slower: 6.89 against 6.73 ms per query on an H200
-    # (bench/results/graph_variants_s39.md; on the CPU 1.4 against 1.0 s), so off
+    # (bench/results/graph_variants_s39.md), so off
     select_branches: bool = static_field(default=False)
     keep_prefix: bool = static_field(default=True)  # blocked edges' valid prefixes become nodes
     connect_terminals: bool = static_field(default=True)  # also steer from the start's and the
