@@ -15,6 +15,10 @@ Variants ('+' joins changes):
   values by design (its error column is not a check);
 - spheres_only: no frame outputs (links=(), what `sphere_positions` runs): the tool frames'
   narrow (9- and 3-column) arrays left out;
+- all_links: every link's frame (R 9 n and t 3 n columns) instead of the tool frames: what
+  `forward_kinematics` writes before its quaternion conversion;
+- poses: every link's pose (7 n columns, [t, quat] computed in the kernel, `poses_and_spheres`):
+  what `forward_kinematics` runs in the kernel layout (with no_chain: the outputs' cost alone);
 - pad64: 3 zero spheres appended (64 spheres, 256-float rows of 1024 bytes, so every row starts on
   a 128-byte line; the Franka's 244-float rows start mid-sector on odd rows): what the row stride's
   misalignment costs (since FKKernelConfig.aligned_rows the base kernel stores odd rows from a sector
@@ -58,11 +62,14 @@ def _padded(robot, n_spheres: int):
         sphere_link=StaticArray(np.concatenate([links, np.full(extra, links.max())])))
 
 
-def _outputs(robot, changes, all_links: bool = False):
-    """(the robot a variant runs, the frame links it writes): pad64's padded robot; no frames for
-    spheres_only, else the tool frames (every link with all_links)."""
+def _outputs(robot, changes):
+    """(the robot a variant runs, the frame links it writes, floats written per configuration):
+    pad64's padded robot; no frames for spheres_only, every link for all_links / poses, else the
+    tool frames."""
     rv = _padded(robot, 64) if "pad64" in changes else robot
-    return rv, () if "spheres_only" in changes else None if all_links else rv.tool_links
+    every = bool({"all_links", "poses"} & changes)
+    links = () if "spheres_only" in changes else tuple(range(rv.n_links)) if every else rv.tool_links
+    return rv, links, (7 if "poses" in changes else 12) * len(links) + 4 * rv.n_spheres
 
 
 def _patched(K, changes, robot):
@@ -138,19 +145,19 @@ def main(argv=None):
              f"interpret={interpret}.")
     for v in args.variants.split(","):
         changes = set(v.split("+"))
-        rv, links = _outputs(robot, changes)
-        floats = 12 * len(links) + 4 * rv.n_spheres
+        rv, links, floats = _outputs(robot, changes)
+        run = K.poses_and_spheres if "poses" in changes else K.frames_and_spheres
         try:
             with _patched(K, changes, rv):
                 # the robot is closed over (not an argument) so that const_leaves can bake it in
-                fwd = jax.jit(lambda q, rv=rv, links=links: K.frames_and_spheres(
+                fwd = jax.jit(lambda q, rv=rv, links=links, run=run: run(
                     rv, q, links, True, impl="kernel", interpret=interpret, config=cfg))
                 out = jax.block_until_ready(fwd(q))
                 tw = time_fn(fwd, q)["median"]
                 td = loop_time(fwd, q)
             flat = np.concatenate([np.asarray(o).reshape(n, -1) for o in out], axis=1)
             # against the first variant with the same outputs (the same robot and frame set)
-            base = bases.setdefault(("pad64" in changes, "spheres_only" in changes), flat)
+            base = bases.setdefault(tuple(t in changes for t in ("pad64", "spheres_only", "all_links", "poses")), flat)
             err = float(np.max(np.abs(flat - base)))
             rows.append([n, v, str(cfg.forward(n)).replace("FKKernelConfig", ""), "%d / %d" % cfg.launch(n), floats,
                          tw * 1e6, td * 1e6, n * floats * 4 / td / 1e9, err])
