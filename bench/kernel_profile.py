@@ -224,6 +224,13 @@ def graph_launches(events: list[dict], lanes: list[dict], calls, t0_us: float, m
     return rows
 
 
+def _section(title: str, header: list[str], rows: list[list], note: str = "") -> list[str]:
+    """Lines of one '###' section of the report: title, optional note, a table of the rows as given
+    (`str` of each cell, the helpers above having rounded them)."""
+    return ([f"### {title}", ""] + ([note, ""] if note else []) + ["| " + " | ".join(header) + " |",
+            "|" + "---|" * len(header)] + ["| " + " | ".join(str(c) for c in r) + " |" for r in rows] + [""])
+
+
 def _union(iv: list[tuple[float, float]]) -> float:
     total, end = 0.0, -1e300
     for a, b in sorted(iv):
@@ -388,27 +395,25 @@ def main(argv=None) -> int:
     for e in dev[:12]:
         print("sample device event:", json.dumps(e)[:300], flush=True)
     lanes = dev or [e for e in events if e.get("ph") == "X" and "hlo_op" in e.get("args", {})]  # CPU: host lanes
-    rows, ops = summarise(lanes, calls, t0_us, sources, module.split(".")[0], args.top)
-    gaps = idle_gaps(lanes, calls, t0_us, sources, module.split(".")[0], 20)
-    host_rows = host_in_gaps(events, lanes, calls, t0_us, module.split(".")[0]) if dev else []
-    graph_rows = graph_launches(events, lanes, calls, t0_us, module.split(".")[0]) if dev else []
-    outside_rows = host_outside_span(events, lanes, calls, t0_us, module.split(".")[0]) if dev else []
-    ops_lines = (["### ops by device time (per call)", "",
-                  "| op | opcode | source (innermost jaxmotion frames) | us per call | runs per call | share |",
-                  "|---|---|---|---|---|---|"] + ["| " + " | ".join(str(c) for c in r) + " |" for r in ops] + [""]
-                 + ["### device idle, by the op before the gap (per call)", "",
-                    "| op before the gap | source | idle us per call | gaps per call | largest gap (us) |",
-                    "|---|---|---|---|---|"] + ["| " + " | ".join(str(c) for c in r) + " |" for r in gaps] + [""]
-                 + ["### host events during device gaps of 200 us or more (per call)", "",
-                    "Nested host spans each count: the rows say which spans were open during the gaps.", "",
-                    "| host event | overlap us per call | events per call | gaps per call |",
-                    "|---|---|---|---|"] + ["| " + " | ".join(str(c) for c in r) + " |" for r in host_rows] + [""]
-                 + ["### host events outside the device span (before the first kernel, after the last; per call)", "",
-                    "| host event | overlap us per call | events per call | intervals per call |",
-                    "|---|---|---|---|"] + ["| " + " | ".join(str(c) for c in r) + " |" for r in outside_rows] + [""]
-                 + ["### command buffers (CUDA graphs): kernels per launch, host launch time (per call)", "",
-                    "| side | command buffer / host event | launches per call | kernels per launch / host us per launch | us per call |",
-                    "|---|---|---|---|---|"] + ["| " + " | ".join(str(c) for c in r) + " |" for r in graph_rows] + [""])
+    mod = module.split(".")[0]
+    rows, ops = summarise(lanes, calls, t0_us, sources, mod, args.top)
+    gaps = idle_gaps(lanes, calls, t0_us, sources, mod, 20)
+    host_rows = host_in_gaps(events, lanes, calls, t0_us, mod) if dev else []
+    graph_rows = graph_launches(events, lanes, calls, t0_us, mod) if dev else []
+    outside_rows = host_outside_span(events, lanes, calls, t0_us, mod) if dev else []
+    ops_lines = (
+        _section("ops by device time (per call)",
+                 ["op", "opcode", "source (innermost jaxmotion frames)", "us per call", "runs per call", "share"], ops)
+        + _section("device idle, by the op before the gap (per call)",
+                   ["op before the gap", "source", "idle us per call", "gaps per call", "largest gap (us)"], gaps)
+        + _section("host events during device gaps of 200 us or more (per call)",
+                   ["host event", "overlap us per call", "events per call", "gaps per call"], host_rows,
+                   "Nested host spans each count: the rows say which spans were open during the gaps.")
+        + _section("host events outside the device span (before the first kernel, after the last; per call)",
+                   ["host event", "overlap us per call", "events per call", "intervals per call"], outside_rows)
+        + _section("command buffers (CUDA graphs): kernels per launch, host launch time (per call)",
+                   ["side", "command buffer / host event", "launches per call",
+                    "kernels per launch / host us per launch", "us per call"], graph_rows))
     write_table(args.name or f"kernel_profile_{args.what}", f"Device time by kernel: {label}",
                 ["call", "wall ms", "kernels", "kernel span ms", "device busy ms", "busy / wall"], rows,
                 f"{label}; " + ("uniform random configurations (two sets, alternating)" if args.what == "fk" else
