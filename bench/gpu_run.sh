@@ -3,6 +3,8 @@
 # Usage (device run, after `source bench/device_prelude.sh`): bash bench/gpu_run.sh "kinematics:90" "ik:150 --x"
 # Each argument is "[VAR=value ]<module>:<seconds> [args...]" for `python -m bench.<module>`;
 # XLA_EXTRA=--one_xla_flag appends that flag to XLA_FLAGS for that module only (repeat it for more flags).
+# GPU_RUN_PARALLEL=1 starts every module at once (bench.motion_gen runs compile side by side, then time
+# one at a time: `take_turn`), each logging to its own file, appended to log.txt at the end.
 # The device brings back only a few files, so the benchmarks write into a scratch folder and, after
 # each module, everything they wrote is packed into $OUT/results_<tag>.tgz (tag: $GPU_RUN_TAG).
 set -u
@@ -37,21 +39,35 @@ if [ "${JCACHE:-1}" != 0 ]; then
   echo "compile cache: $JC, $(ls "$JC" | wc -l) entries carried in" >> "$OUT/log.txt"
   export JAX_COMPILATION_CACHE_DIR="$JC" JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=5
 fi
-for spec in "$@"; do
-  envs=()
+# one module: its spec, the log it appends to
+run_one() {
+  local spec="$1" log="$2" envs=() head rest mod secs extra t0 e
   while [[ "$spec" =~ ^[A-Z_]+=[^\ ]+\  ]]; do envs+=("${spec%% *}"); spec="${spec#* }"; done
   head="${spec%% *}"; rest=""; [ "$head" != "$spec" ] && rest="${spec#* }"
   mod="${head%%:*}"; secs="${head##*:}"
-  echo "=== bench.$mod ($secs s) ${envs[*]:-} $rest $(date -u +%T)" | tee -a "$OUT/log.txt"
+  echo "=== bench.$mod ($secs s) ${envs[*]:-} $rest $(date -u +%T)" | tee -a "$log"
   t0=$(date +%s)
-  # shellcheck disable=SC2086
   extra=""
   for e in "${envs[@]}"; do [[ "$e" == XLA_EXTRA=* ]] && extra="$extra ${e#XLA_EXTRA=}"; done
-  env "${envs[@]}" XLA_FLAGS="${XLA_FLAGS:-} $extra" OUT="$RAW" timeout --signal=INT --kill-after=10 "$secs" python -m "bench.$mod" $rest >> "$OUT/log.txt" 2>&1
-  echo "=== bench.$mod rc=$? in $(( $(date +%s) - t0 )) s" | tee -a "$OUT/log.txt"
+  # shellcheck disable=SC2086
+  env "${envs[@]}" XLA_FLAGS="${XLA_FLAGS:-} $extra" OUT="$RAW" timeout --signal=INT --kill-after=10 "$secs" python -m "bench.$mod" $rest >> "$log" 2>&1
+  echo "=== bench.$mod rc=$? in $(( $(date +%s) - t0 )) s" | tee -a "$log"
+}
+pack() {
   tar czf "$OUT/results_$TAG.tgz" -C "$RAW" . 2>/dev/null
   if [ "${JCACHE:-1}" != 0 ]; then  # what comes back is at most 16 MiB a file
     tar czf "$OUT/jcache.tgz" -C "$JC" . 2>/dev/null
     [ "$(du -m "$OUT/jcache.tgz" | cut -f1)" -lt 15 ] || { rm -f "$OUT/jcache.tgz"; echo "compile cache over 15 MiB: not brought back" >> "$OUT/log.txt"; }
   fi
-done
+}
+if [ "${GPU_RUN_PARALLEL:-0}" = 1 ]; then
+  # all modules at once: they compile side by side, then (bench.motion_gen's take_turn) time one at a time
+  export JAXMOTION_BENCH_TURNS="$RAW/turns_$$:$#"
+  i=0
+  for spec in "$@"; do i=$((i + 1)); run_one "$spec" "$OUT/log_$i.txt" & done
+  wait
+  for f in "$OUT"/log_*.txt; do cat "$f" >> "$OUT/log.txt"; rm -f "$f"; done
+  pack
+else
+  for spec in "$@"; do run_one "$spec" "$OUT/log.txt"; pack; done
+fi

@@ -24,7 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 def parse_variant(spec: str, base=None):
     """'name=field=value,field=value' -> (name, overrides typed as the fields of `base` (default
-    GraphPlannerConfig()), `bench._common.typed_override`)."""
+    GraphPlannerConfig(); any dataclass), `bench._common.typed_override`)."""
     from bench._common import typed_override
     from jaxmotion.planning.graph_core import GraphPlannerConfig
 
@@ -34,7 +34,7 @@ def parse_variant(spec: str, base=None):
     for item in filter(None, rest.split(",")):
         k, _, v = item.partition("=")
         if not hasattr(base, k):
-            raise SystemExit(f"unknown GraphPlannerConfig field {k!r} in --variant {spec!r}")
+            raise SystemExit(f"unknown {type(base).__name__} field {k!r} in {spec!r}")
         kw[k] = typed_override(getattr(base, k), v, spec)
     return name, kw
 

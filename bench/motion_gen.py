@@ -512,6 +512,32 @@ CSV_FIELDS = ["scene", "index", "problem", "position", "goal", "mode", "valid", 
 
 # ----------------------------------------------------------------------------- main
 
+def take_turn():
+    """JAXMOTION_BENCH_TURNS=<folder>:<n>: n benchmark processes started side by side compile
+    together, then time one at a time. Each marks itself ready here (after its warm-up), waits until
+    all n are (at most JAXMOTION_BENCH_TURN_WAIT_S, default 900 s: a process that died before then is
+    not waited for), then takes an exclusive lock on <folder>/lock, held until it exits (its
+    report and plots included), so no timed loop shares the host with another's work. Returns the
+    lock's file (None when unset)."""
+    spec = os.environ.get("JAXMOTION_BENCH_TURNS", "").strip()
+    if not spec:
+        return None
+    import fcntl
+
+    folder, _, n = spec.rpartition(":")
+    d = Path(folder)
+    d.mkdir(parents=True, exist_ok=True)
+    (d / f"ready.{os.getpid()}").touch()
+    t_end = time.time() + float(os.environ.get("JAXMOTION_BENCH_TURN_WAIT_S", "900"))
+    while len(list(d.glob("ready.*"))) < int(n) and time.time() < t_end:
+        time.sleep(0.2)
+    f = open(d / "lock", "w")
+    t0 = time.time()
+    fcntl.flock(f, fcntl.LOCK_EX)
+    print(f"turn taken after {time.time() - t0:.1f} s", flush=True)
+    return f
+
+
 def build_parser():
     ap = argparse.ArgumentParser(prog="python -m bench.motion_gen", description=__doc__.split("\n")[0])
     ap.add_argument("--dataset", default="mbm", choices=["mbm", "robometrics"])
@@ -564,6 +590,11 @@ def build_parser():
                          "1 - N / lbfgs.max_iterations)")
     ap.add_argument("--graph-set", action="append", default=[], metavar="FIELD=VALUE",
                     help="override a field of PlanConfig.graph (GraphPlannerConfig); repeatable")
+    ap.add_argument("--plan-set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="override a scalar field of PlanConfig (e.g. graph_seeds_after=1, mesh_chunk=4096); repeatable")
+    ap.add_argument("--trajopt-set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="override a scalar field of PlanConfig.trajopt (TrajOptConfig, e.g. refine_iterations=25); "
+                         "repeatable")
     ap.add_argument("--no-mesh-check", action="store_true",
                     help="plan without the planner's mesh check (plan(..., meshes=)): spheres only")
     ap.add_argument("--no-ompl", action="store_true")
@@ -655,6 +686,10 @@ def main(argv=None) -> int:
     if args.no_freeze:
         tc = dataclasses.replace(tc, lbfgs=dataclasses.replace(tc.lbfgs, freeze_finished=False))
         cfg_label += "; trajopt L-BFGS freeze_finished=False"
+    if args.trajopt_set:
+        from bench.graph_variants import parse_variant
+        tc = dataclasses.replace(tc, **parse_variant("trajopt=" + ",".join(args.trajopt_set), base=tc)[1])
+        cfg_label += f"; trajopt {', '.join(args.trajopt_set)}"
     cfg = dataclasses.replace(cfg, trajopt=tc)
     if args.lm_impl is not None:
         cfg = dataclasses.replace(cfg, ik=dataclasses.replace(cfg.ik, lm_impl=args.lm_impl))
@@ -678,6 +713,12 @@ def main(argv=None) -> int:
         _, kw = parse_variant("graph=" + ",".join(args.graph_set), base=cfg.graph)
         cfg = dataclasses.replace(cfg, graph=dataclasses.replace(cfg.graph, **kw))
         cfg_label += f"; graph planner {', '.join(args.graph_set)}"
+    if args.plan_set:
+        from bench.graph_variants import parse_variant
+        cfg = dataclasses.replace(cfg, **parse_variant("plan=" + ",".join(args.plan_set), base=cfg)[1])
+        cfg_label += f"; PlanConfig {', '.join(args.plan_set)}"
+    if os.environ.get("JAXMOTION_FK_MAX_GROUPS"):
+        cfg_label += f"; FK kernel column groups {os.environ['JAXMOTION_FK_MAX_GROUPS']} (JAXMOTION_FK_MAX_GROUPS)"
     from jaxmotion.costs.collision import self_collision_layout
     from jaxmotion.robot.kinematics import layout_for_batch
     cfg_label += f"; self-collision layout {self_collision_layout()!r}"
@@ -843,6 +884,7 @@ def main(argv=None) -> int:
             for i in range(1, min(3, n)):  # warm-up on other data
                 block(jm.plan(robot, worlds[i], dev_starts[i], goals[i], cfg, keys[i], meshes))
             print(f"{label}: warm-up (compile) {compile_s:.1f} s", flush=True)
+            _turn = take_turn()  # the lock (if any) is held until the process exits
             c0 = compile_count()
             bar = Progress(label, n)
             recs, stopped = [], None

@@ -182,7 +182,8 @@ class FKKernelConfig:
         return g
 
 
-DEFAULT_FK_CONFIG = FKKernelConfig()
+# JAXMOTION_FK_MAX_GROUPS sets the default config's column groups (an A/B switch for whole programs)
+DEFAULT_FK_CONFIG = FKKernelConfig(max_groups=_config._env_int("JAXMOTION_FK_MAX_GROUPS", 1))
 
 
 @dataclasses.dataclass(frozen=True)

@@ -1,6 +1,8 @@
 """Trajectory stencils, held ends and quintic interpolation (pure functions, fast); feasibility and the
 trajopt cost judged on the interpolated trajectory (a Franka check, a two-joint arm's trajopt)."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -553,3 +555,43 @@ def test_limit_and_smoothness_cost_is_the_sum_of_its_terms():
             assert float(v2) > 0
             np.testing.assert_allclose(float(v1), float(v2), rtol=2e-5)
             np.testing.assert_allclose(np.asarray(g1), np.asarray(g2), rtol=2e-4, atol=2e-4 * float(jnp.max(jnp.abs(g2))))
+
+
+def test_refine_iterations_run_the_later_stages_shorter(post_problem):
+    """`TrajOptConfig.refine_iterations`: stage 0 runs lbfgs.max_iterations L-BFGS iterations, the
+    later stages this many. `optimize_trajectory` (two traced stage loops) equals the stages run one
+    by one with `for_stage`'s configs, and differs from the uniform count; bad values fail early."""
+    import jaxmotion as jm
+    from jaxmotion.planning.trajopt import finish_stages, linear_seed, optimize_trajectory, prepare_seeds, trajopt_stage
+
+    robot, _, _ = post_problem  # no world: less to compile
+    start, goal = jnp.array([-1.2, 0.2]), jnp.array([1.2, 0.2])
+    lbfgs = jm.LBFGSConfig(max_iterations=4, fixed_iterations=True, history=2)
+    cfg = jm.TrajOptConfig(horizon=10, lbfgs=lbfgs, stages=3, max_output_steps=160, refine_iterations=1)
+    assert [(lo, hi, c.lbfgs.max_iterations) for lo, hi, c in cfg.stage_groups()] == [(0, 1, 4), (1, 3, 1)]
+    assert cfg.for_stage(0) == cfg and cfg.for_stage(2).lbfgs.max_iterations == 1
+    uniform = dataclasses.replace(cfg, refine_iterations=None)
+    assert len(uniform.stage_groups()) == 1 and uniform.for_stage(2) == uniform
+    seed, key, no_pose = linear_seed(start, goal, cfg.horizon)[None], jax.random.PRNGKey(0), jnp.zeros((1, 1, 7))
+    run = jax.jit(lambda c: optimize_trajectory(robot, None, start, seed, no_pose, goal, key, c, True),
+                  static_argnums=0)
+    got, full = run(cfg), run(uniform)
+
+    @jax.jit
+    def stage_by_stage():
+        traj = prepare_seeds(seed, cfg.seed_timing)
+        dts = jnp.full((1,), cfg.initial_dt)
+        last, last_dt = traj, dts
+        for s in range(cfg.stages):
+            prev, prev_dt, last_dt = last, last_dt, dts
+            traj, dts, last = trajopt_stage(robot, None, start, traj, dts, no_pose, goal, key, jnp.int32(s),
+                                            cfg.for_stage(s), True)
+        return finish_stages(robot, None, last, last_dt, prev, prev_dt, no_pose, goal, cfg, True)
+
+    want = stage_by_stage()
+    np.testing.assert_allclose(np.asarray(got.coarse), np.asarray(want.coarse), atol=1e-5)
+    np.testing.assert_allclose(float(got.dt), float(want.dt), rtol=1e-5)
+    assert np.max(np.abs(np.asarray(got.coarse) - np.asarray(full.coarse))) > 1e-4
+    for bad in (-1, 2.5):
+        with pytest.raises(ValueError, match="refine_iterations"):
+            jm.TrajOptConfig(refine_iterations=bad)

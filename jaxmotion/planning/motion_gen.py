@@ -21,7 +21,7 @@ from jaxmotion._host import array_module, is_traced
 from jaxmotion._pytree import pytree_dataclass
 from jaxmotion.costs.backend import self_distance
 from jaxmotion.costs.collision import sphere_world_distance
-from jaxmotion.costs.mesh_collision import (DEFAULT_CHUNK, DEFAULT_MARGIN, mesh_world_collision,
+from jaxmotion.costs.mesh_collision import (DEFAULT_BLOCK, DEFAULT_CHUNK, DEFAULT_MARGIN, mesh_world_collision,
                                             trajectory_mesh_collision)
 from jaxmotion.planning.graph import collision_free_fn, path_seeds
 from jaxmotion.planning.graph_core import GraphPlannerConfig, plan_path_core
@@ -109,10 +109,12 @@ class PlanConfig:
     # re-interpolated every `mesh_fine_dt` s (the grid jaxmotion.validate checks), obstacles grown by
     # `mesh_margin` m; a plan whose meshes touch the world fails the attempt (MESH_COLLISION) and the
     # next attempt runs; IK solutions whose meshes touch the world are not aimed at (`_ik_targets`).
-    # `mesh_chunk`: narrow-phase pairs per step (memory vs loop trips)
+    # `mesh_chunk`: narrow-phase pairs per step, `mesh_block`: trajectory samples per FK + broad-phase
+    # step (memory vs loop trips; each trip of those loops waits on the host on a GPU)
     mesh_fine_dt: float = 1e-3
     mesh_margin: float = DEFAULT_MARGIN
     mesh_chunk: int = DEFAULT_CHUNK
+    mesh_block: int = DEFAULT_BLOCK
     # plan_batch of B >= retry_min_batch problems (outside jit): attempt 1 for all of them, then the
     # failed ones gathered into calls of ceil(B * retry_fraction) problems for the remaining attempts.
     # Under vmap a while loop runs every problem until the slowest is done, so a batch with a few hard
@@ -139,6 +141,10 @@ class PlanConfig:
         check_config_layout(self.fk_layout, "PlanConfig")
         if not self.retry_clearance >= 0:
             raise ValueError(f"retry_clearance must be >= 0 (m), got {self.retry_clearance!r}")
+        for name in ("mesh_chunk", "mesh_block"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 1:
+                raise ValueError(f"PlanConfig.{name} must be a positive int, got {v!r}")
 
 
 @pytree_dataclass
@@ -292,7 +298,7 @@ def _mesh_check(robot, world, meshes: Optional[CollisionMeshes], res: TrajOptRes
     tc = cfg.trajopt
     parts = trajectory_mesh_collision(meshes, robot, world, res.q, res.qd, res.qdd, tc.output_dt, res.length,
                                       cfg.mesh_fine_dt, cfg.mesh_margin, cfg.mesh_chunk, active=res.success,
-                                      per_part=True)
+                                      block=cfg.mesh_block, per_part=True)
     res = res.replace(success=res.success & ~jnp.any(parts))
     return res, jnp.any(parts) | (ik_blocked & ~res.success), parts
 
@@ -599,7 +605,8 @@ def _staged_attempt(robot, world, start_c, goal_pose, goal_q, key, i: int, parts
     for s in range(tc.stages):
         prev, prev_dt, last_dt = last, last_dt, dts
         (traj, dts, last), dt = _timed(_t_stage, robot, world, start_c, traj, dts, goal_pose, targets[0], k_traj,
-                                       jnp.int32(s), clearance=clearance, cfg=tc, joint_goal=joint_goal, layout=lay)
+                                       jnp.int32(s), clearance=clearance, cfg=tc.for_stage(s), joint_goal=joint_goal,
+                                       layout=lay)
         add(f"trajopt_stage{s + 1}", dt)
     res, dt = _timed(_t_finish, robot, world, last, last_dt, prev, prev_dt, goal_pose, targets[0], cfg=tc,
                      joint_goal=joint_goal, layout=lay)

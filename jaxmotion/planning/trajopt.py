@@ -92,6 +92,10 @@ class TrajOptConfig:
                                      gradient_tol=1e-9, cost_delta_tol=0.0,
                                      line_search_scales=(0.01, 0.1, 0.3, 0.6, 1.0), step_clamp=0.2)
     stages: int = 3  # optimise at initial_dt, then re-optimise at the retimed dt (twice)
+    # L-BFGS iterations of the re-optimisation stages (stage 1 on), which start from the previous
+    # stage's optimised trajectory; None: lbfgs.max_iterations. Another count traces the stage body
+    # twice (stage 0, then the rest), so the program takes longer to compile
+    refine_iterations: Optional[int] = None
     # the retimed dt is scaled by this before the next stage (cuRobo's finetune_dt_scale): below 1 the
     # next stage starts past the limits and its bound costs reshape the trajectory into a faster one
     # (the final retime restores the limits exactly); 1: re-optimise at the limit-tight dt.
@@ -129,6 +133,22 @@ class TrajOptConfig:
             raise ValueError(f"respace_timing must be 'none' or one of {SEED_TIMINGS}, got {self.respace_timing!r}")
         if self.check_steps < 1:
             raise ValueError(f"check_steps must be >= 1, got {self.check_steps}")
+        if self.refine_iterations is not None and (not isinstance(self.refine_iterations, int)
+                                                   or self.refine_iterations < 0):
+            raise ValueError(f"refine_iterations must be None or an int >= 0, got {self.refine_iterations!r}")
+
+    def stage_groups(self) -> tuple:
+        """((first stage, end stage, config of those stages), ...): runs of stages that share an
+        L-BFGS iteration count, each one traced loop body."""
+        n = self.refine_iterations
+        if n is None or n == self.lbfgs.max_iterations or self.stages == 1:
+            return ((0, self.stages, self),)
+        refine = dataclasses.replace(self, lbfgs=dataclasses.replace(self.lbfgs, max_iterations=n))
+        return ((0, 1, self), (1, self.stages, refine))
+
+    def for_stage(self, s: int) -> "TrajOptConfig":
+        """The config stage s (static) runs with."""
+        return next(c for lo, hi, c in self.stage_groups() if lo <= s < hi)
 
 
 @pytree_dataclass
@@ -463,15 +483,22 @@ def optimize_trajectory(robot: Robot, world: Optional[World], start, seeds, goal
     seeds = prepare_seeds(seeds, cfg.seed_timing)
     dt0 = jnp.full((N,), cfg.initial_dt, seeds.dtype)
 
-    # the stages share one traced body (half the program to compile): optimise at the large dt,
-    # retime each seed to its limits, then re-optimise at the new dt (jerk is in the cost)
-    def stage(i, carry):
-        traj, dt, last, last_dt, _, _ = carry
-        nxt, new_dt, optimised = trajopt_stage(robot, world, start, traj, dt, goal_pose, goal_q, key, i, cfg,
-                                               joint_goal, clearance)
-        return nxt, new_dt, optimised, dt, last, last_dt
+    # stages of one iteration count share one traced body (`TrajOptConfig.stage_groups`; less to
+    # compile): optimise at the large dt, retime each seed to its limits, then re-optimise at the new
+    # dt (jerk is in the cost)
+    def run(lo, hi, c, carry):
+        def stage(i, carry):
+            traj, dt, last, last_dt, _, _ = carry
+            nxt, new_dt, optimised = trajopt_stage(robot, world, start, traj, dt, goal_pose, goal_q, key, i, c,
+                                                   joint_goal, clearance)
+            return nxt, new_dt, optimised, dt, last, last_dt
 
-    _, _, last, last_dt, prev, prev_dt = jax.lax.fori_loop(0, cfg.stages, stage, (seeds, dt0) * 3)
+        return jax.lax.fori_loop(lo, hi, stage, carry)
+
+    carry = (seeds, dt0) * 3
+    for lo, hi, c in cfg.stage_groups():
+        carry = run(lo, hi, c, carry)
+    _, _, last, last_dt, prev, prev_dt = carry
     return finish_stages(robot, world, last, last_dt, prev, prev_dt, goal_pose, goal_q, cfg, joint_goal)
 
 
