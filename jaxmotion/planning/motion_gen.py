@@ -86,7 +86,11 @@ class PlanConfig:
     # the trajectory's collision cost starts no farther from obstacles than IK's (1 cm): with
     # TrajOptConfig's 2.5 cm the held terminal state was pushed off IK goals in tight spots (the
     # MotionBenchMaker bookshelf goal has 1.03 cm clearance: TRAJOPT_FAIL at 3.4 cm, now reached)
-    trajopt: TrajOptConfig = TrajOptConfig(activation_distance=0.01)
+    # the re-optimisation stages (1 and 2) run 25 L-BFGS iterations, not stage 0's 40: on an H100,
+    # 105 MotionBenchMaker pose goals one per call, 8 configs side by side, median 24.34 ms against
+    # 26.68 / 27.73 ms for two runs of 40 (p98 38.66 against 47.66 / 50.61 ms), 104/104 valid solved
+    # either way, motion time 1.684 against 1.659 s (bench/results/mg_s40_refine25.md, mg_s40_base_*.md)
+    trajopt: TrajOptConfig = TrajOptConfig(activation_distance=0.01, refine_iterations=25)
     num_goal_seeds: int = 3  # IK solutions turned into straight-line trajopt seeds
     num_via_seeds: int = 1  # seeds through the retract configuration
     max_attempts: int = 3
