@@ -88,6 +88,7 @@ class TrajOptConfig:
     # (bench/results/motion_gen_latency_s35_it40.md); 30 lost a problem (..._s35_it30.md). An older
     # CPU run (f091c20, motion_gen_cpu_trajopt40.md) matched 60 on the 7 hard problems but retried 4
     # of 27 easy ones against 1. The GPU plan is launch-bound: its time scales with iterations.
+    # PlanConfig runs the later stages shorter (`refine_iterations` = 25)
     lbfgs: LBFGSConfig = LBFGSConfig(max_iterations=40, fixed_iterations=True, history=6,
                                      gradient_tol=1e-9, cost_delta_tol=0.0,
                                      line_search_scales=(0.01, 0.1, 0.3, 0.6, 1.0), step_clamp=0.2)
