@@ -209,3 +209,23 @@ def test_unvalidated_plans_saved_and_validated_later(tmp_path, monkeypatch):
     assert sum(bad) > 0 and "## False successes" in md
     with pytest.raises(SystemExit):
         vp.main([str(tmp_path / "missing.npz")])
+
+
+def test_take_turn_waits_for_all_then_locks(tmp_path, monkeypatch):
+    """`take_turn` (JAXMOTION_BENCH_TURNS=<folder>:<n>): nothing without the variable; with it a
+    process marks itself ready, waits for the others (up to JAXMOTION_BENCH_TURN_WAIT_S), then holds
+    an exclusive lock that a second holder cannot take."""
+    import fcntl
+
+    monkeypatch.delenv("JAXMOTION_BENCH_TURNS", raising=False)
+    assert mg.take_turn() is None
+    folder = tmp_path / "turns"
+    monkeypatch.setenv("JAXMOTION_BENCH_TURNS", f"{folder}:2")
+    monkeypatch.setenv("JAXMOTION_BENCH_TURN_WAIT_S", "0.5")  # the second process never comes
+    f = mg.take_turn()
+    assert len(list(folder.glob("ready.*"))) == 1
+    with open(folder / "lock", "w") as other, pytest.raises(BlockingIOError):
+        fcntl.flock(other, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    f.close()  # released: another process may take its turn
+    with open(folder / "lock", "w") as other:
+        fcntl.flock(other, fcntl.LOCK_EX | fcntl.LOCK_NB)

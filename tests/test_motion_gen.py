@@ -265,6 +265,10 @@ def test_fk_layout_choice_reaches_the_program(franka, monkeypatch):
         jm.IKConfig(fk_layout="sparse")
     with pytest.raises(ValueError, match="retry_clearance"):
         jm.PlanConfig(retry_clearance=-0.01)
+    for bad in (dict(mesh_block=0), dict(mesh_chunk=-1), dict(mesh_block=2.5)):
+        with pytest.raises(ValueError, match="mesh_"):
+            jm.PlanConfig(**bad)
+    assert jm.PlanConfig().trajopt.refine_iterations == 25  # the re-optimisation stages run shorter
     from jaxmotion.robot.meshes import load_collision_meshes
 
     meshes = load_collision_meshes(franka)
