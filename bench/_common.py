@@ -118,6 +118,18 @@ def typed_override(old, v: str, spec: str):
     return int(v) if old is None else type(old)(v)
 
 
+def field_overrides(base, items, spec: str) -> dict:
+    """'field=value' items (each may hold several, comma-separated) -> {field: value typed as
+    `base`'s field, `typed_override`}; a field `base` (a dataclass) lacks exits naming its class."""
+    kw = {}
+    for item in (i for s in items for i in s.split(",") if i):
+        k, _, v = item.partition("=")
+        if not hasattr(base, k):
+            raise SystemExit(f"unknown {type(base).__name__} field {k!r} in {spec!r}")
+        kw[k] = typed_override(getattr(base, k), v, spec)
+    return kw
+
+
 def markdown_table(header: list[str], rows: list[list]) -> list[str]:
     """The lines of a markdown table, numbers formatted by `_fmt`."""
     return (["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]

@@ -24,19 +24,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 def parse_variant(spec: str, base=None):
     """'name=field=value,field=value' -> (name, overrides typed as the fields of `base` (default
-    GraphPlannerConfig(); any dataclass), `bench._common.typed_override`)."""
-    from bench._common import typed_override
+    GraphPlannerConfig()), `bench._common.field_overrides`)."""
+    from bench._common import field_overrides
     from jaxmotion.planning.graph_core import GraphPlannerConfig
 
-    base = GraphPlannerConfig() if base is None else base
     name, _, rest = spec.partition("=")
-    kw = {}
-    for item in filter(None, rest.split(",")):
-        k, _, v = item.partition("=")
-        if not hasattr(base, k):
-            raise SystemExit(f"unknown {type(base).__name__} field {k!r} in {spec!r}")
-        kw[k] = typed_override(getattr(base, k), v, spec)
-    return name, kw
+    return name, field_overrides(GraphPlannerConfig() if base is None else base, [rest], spec)
 
 
 def main(argv=None) -> int:

@@ -167,12 +167,17 @@ def host_outside_span(events: list[dict], lanes: list[dict], calls, t0_us: float
     return _host_overlap(events, lanes, [(a, b) for a, b in spans if b > a], len(calls), top)
 
 
-def _host_overlap(events, lanes, intervals, n_calls: int, top: int):
-    """Host events (complete events off the device lanes) overlapping the intervals, by name: overlap
-    us per call, events per call, intervals overlapped per call."""
+def _host_events(events: list[dict], lanes: list[dict]) -> list[dict]:
+    """The complete events off the device lanes (the host's spans), in start order."""
     lane_ids = {id(e) for e in lanes}
-    host = sorted((e for e in events if e.get("ph") == "X" and "dur" in e and id(e) not in lane_ids),
+    return sorted((e for e in events if e.get("ph") == "X" and "dur" in e and id(e) not in lane_ids),
                   key=lambda e: e["ts"])
+
+
+def _host_overlap(events, lanes, intervals, n_calls: int, top: int):
+    """Host events (`_host_events`) overlapping the intervals, by name: overlap us per call, events
+    per call, intervals overlapped per call."""
+    host = _host_events(events, lanes)
     by = collections.defaultdict(lambda: [0.0, 0, set()])
     for g, (a, b) in enumerate(intervals):
         for e in host:
@@ -208,10 +213,9 @@ def graph_launches(events: list[dict], lanes: list[dict], calls, t0_us: float, m
             rec[1] += 1
             rec[2] += e["dur"]
     lo_hi = [(t0_us + a * 1e6, t0_us + b * 1e6) for a, b in calls]
-    lane_ids = {id(e) for e in lanes}
     host = collections.defaultdict(lambda: [0, 0.0])
-    for e in events:
-        if e.get("ph") != "X" or id(e) in lane_ids or not str(e.get("name", "")).startswith("cuGraphLaunch"):
+    for e in _host_events(events, lanes):
+        if not str(e.get("name", "")).startswith("cuGraphLaunch"):
             continue
         if any(lo <= e["ts"] <= hi for lo, hi in lo_hi):
             host[str(e["name"])][0] += 1

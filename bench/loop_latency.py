@@ -43,7 +43,8 @@ PRESETS = {"command-buffers": ["default=", f"command buffers with while/conditio
            # command buffers are re-recorded / updated on the host when the buffers they reference move
            # (a plan's inputs and outputs do every call): NEVER_UPDATE keeps their addresses stable by
            # virtual-address remapping instead; unroll_loops records known-trip loops into one graph.
-           # Both flags parse in jaxlib 0.10.2 (the CPU); not yet run on the GPU image.
+           # Both flags parse in jaxlib 0.10.2 (the CPU). On the jax 0.11.2 GPU image NEVER_UPDATE aborts
+           # (see UPDATE_NEVER) and unrolled loops made the planner slower (bench/results/graph_s39_unroll.md)
            "cmdbuf-update": ["default=", f"{CMDBUF_NEVER}={UPDATE_NEVER}", f"{CMDBUF_UNROLL}={UNROLL}",
                              f"{CMDBUF_NEVER} + {CMDBUF_UNROLL}={UPDATE_NEVER} {UNROLL}"],
            # XLA:GPU compiles a program's kernels as one LLVM module unless told to split it over threads

@@ -636,7 +636,7 @@ def main(argv=None) -> int:
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
     import bench._common as common
-    from bench._common import block, device_name, write_table
+    from bench._common import block, device_name, field_overrides, write_table
     from jaxmotion.planning.motion_gen import _config_status, compile_count
     from jaxmotion.world import World, stack_worlds
 
@@ -687,8 +687,7 @@ def main(argv=None) -> int:
         tc = dataclasses.replace(tc, lbfgs=dataclasses.replace(tc.lbfgs, freeze_finished=False))
         cfg_label += "; trajopt L-BFGS freeze_finished=False"
     if args.trajopt_set:
-        from bench.graph_variants import parse_variant
-        tc = dataclasses.replace(tc, **parse_variant("trajopt=" + ",".join(args.trajopt_set), base=tc)[1])
+        tc = dataclasses.replace(tc, **field_overrides(tc, args.trajopt_set, "--trajopt-set"))
         cfg_label += f"; trajopt {', '.join(args.trajopt_set)}"
     cfg = dataclasses.replace(cfg, trajopt=tc)
     if args.lm_impl is not None:
@@ -709,13 +708,11 @@ def main(argv=None) -> int:
         assert total - cfg.ik.pose_first_iterations() == args.ik_collision_iterations
         cfg_label += f"; IK collision phase {args.ik_collision_iterations} L-BFGS iterations"
     if args.graph_set:
-        from bench.graph_variants import parse_variant
-        _, kw = parse_variant("graph=" + ",".join(args.graph_set), base=cfg.graph)
+        kw = field_overrides(cfg.graph, args.graph_set, "--graph-set")
         cfg = dataclasses.replace(cfg, graph=dataclasses.replace(cfg.graph, **kw))
         cfg_label += f"; graph planner {', '.join(args.graph_set)}"
     if args.plan_set:
-        from bench.graph_variants import parse_variant
-        cfg = dataclasses.replace(cfg, **parse_variant("plan=" + ",".join(args.plan_set), base=cfg)[1])
+        cfg = dataclasses.replace(cfg, **field_overrides(cfg, args.plan_set, "--plan-set"))
         cfg_label += f"; PlanConfig {', '.join(args.plan_set)}"
     if os.environ.get("JAXMOTION_FK_MAX_GROUPS"):
         cfg_label += f"; FK kernel column groups {os.environ['JAXMOTION_FK_MAX_GROUPS']} (JAXMOTION_FK_MAX_GROUPS)"
