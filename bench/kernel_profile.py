@@ -378,7 +378,7 @@ def main(argv=None) -> int:
         meshes = jm.load_collision_meshes(robot)
         cfg = jm.PlanConfig()
         run = lambda i: jm.plan(robot, worlds[i], starts[i], goals[i], cfg, keys[i], meshes)  # noqa: E731
-        captured = (mg, "_plan_batch_jit")
+        captured = (mg, "_plan_single_jit")
         label = "jm.plan, pose goals, default PlanConfig, mesh check on"
     if captured is not None:  # the public entry point runs; its jitted program's arguments are kept
         from bench.plan_launches import capture

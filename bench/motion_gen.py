@@ -614,6 +614,9 @@ def build_parser():
     ap.add_argument("--budget-s", type=float, default=None, help="skip remaining stages past this wall time")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--compile-cache", default=None, help="jax persistent compilation cache directory")
+    ap.add_argument("--plan-entry", default="plan", choices=["plan", "batch"],
+                    help="latency: time jm.plan (one program per query: default) or, as plan was before "
+                         "session 41, plan_batch of one plus the slice of its result (three dispatches)")
     ap.add_argument("--quick", action="store_true",
                     help="CPU smoke run: 2 problems, CPU config, one OMPL problem, in-process validation")
     return ap
@@ -745,6 +748,8 @@ def main(argv=None) -> int:
                       f"retry_clearance {cfg.retry_clearance * 1e3:g} mm for the links that touched)")
     else:
         cfg_label += "; mesh check off (spheres only)"
+    if args.plan_entry == "batch":
+        cfg_label += "; latency through plan_batch of one and a slice of its result (plan up to session 40)"
     cap = capacity_for(allp)
     cpu_count = os.cpu_count() or 2
 
@@ -861,6 +866,13 @@ def main(argv=None) -> int:
 
     # ---- latency
     if "latency" in timing_modes:
+        plan_one = jm.plan
+        if args.plan_entry == "batch":
+            from jaxmotion.planning import motion_gen as mg_mod
+
+            def plan_one(robot, world, start, goal, cfg, key, meshes):  # `plan` up to session 40
+                return mg_mod._first_of_batch(mg_mod.plan_batch(robot, world, start[None], mg_mod._as_batch_of_one(goal),
+                                                                cfg, key, meshes))
         # one key per data-set position: a --problems rerun plans each problem with the full run's key
         keys = [jax.random.fold_in(jax.random.fold_in(key0, 7), p.get("position", i)) for i, p in enumerate(problems)]
         dev_starts = [jnp.asarray(s) for s in starts]
@@ -874,12 +886,13 @@ def main(argv=None) -> int:
             if args.launches:  # keep the plan program's arguments to count its launches after the run
                 from bench.plan_launches import capture
                 from jaxmotion.planning import motion_gen as mg_mod
-                seen, originals = capture(mg_mod, ["_plan_batch_jit"])
+                program = "_plan_single_jit" if args.plan_entry == "plan" else "_plan_batch_jit"
+                seen, originals = capture(mg_mod, [program])
             t0 = time.perf_counter()
-            block(jm.plan(robot, worlds[0], dev_starts[0], goals[0], cfg, keys[0], meshes))
+            block(plan_one(robot, worlds[0], dev_starts[0], goals[0], cfg, keys[0], meshes))
             compile_s = time.perf_counter() - t0
             for i in range(1, min(3, n)):  # warm-up on other data
-                block(jm.plan(robot, worlds[i], dev_starts[i], goals[i], cfg, keys[i], meshes))
+                block(plan_one(robot, worlds[i], dev_starts[i], goals[i], cfg, keys[i], meshes))
             print(f"{label}: warm-up (compile) {compile_s:.1f} s", flush=True)
             _turn = take_turn()  # the lock (if any) is held until the process exits
             c0 = compile_count()
@@ -891,7 +904,7 @@ def main(argv=None) -> int:
                     bar.close()
                     break
                 t1 = time.perf_counter()
-                res = block(jm.plan(robot, worlds[i], dev_starts[i], goals[i], cfg, keys[i], meshes))
+                res = block(plan_one(robot, worlds[i], dev_starts[i], goals[i], cfg, keys[i], meshes))
                 dt = time.perf_counter() - t1
                 one = jax.tree_util.tree_map(lambda a: np.asarray(a)[None], res)
                 recs += plan_records(one, [i], problems, goal_mode, "latency", [dt], valid, codes)
@@ -903,9 +916,9 @@ def main(argv=None) -> int:
             if stopped is not None:
                 skipped.append(f"{label}: stopped after {stopped}/{n} problems (budget)")
             if args.launches:
-                mg_mod._plan_batch_jit = originals["_plan_batch_jit"]
+                setattr(mg_mod, program, originals[program])
                 from bench.plan_launches import write_launches
-                write_launches(f"{name}_launches_{goal_mode}", originals["_plan_batch_jit"], seen["_plan_batch_jit"],
+                write_launches(f"{name}_launches_{goal_mode}", originals[program], seen[program],
                                float(np.median([r["plan_time"] for r in recs])) * 1e3 if recs else None, label,
                                notes="The attempt loop counts as one attempt: a first-attempt success.")
             end(label)

@@ -407,35 +407,57 @@ _PLAN_BATCH_STATIC = ("cfg", "joint_goal", "batched_world")  # also the tests' r
 _plan_batch_jit = jax.jit(_plan_batch, static_argnames=_PLAN_BATCH_STATIC)
 
 
+def _plan_single(robot, world, start, goal, key, cfg: PlanConfig, meshes=None) -> MotionPlan:
+    """`plan`'s program: the problem as `plan_batch`'s batch of one (key fold_in(key, 0)), its result
+    unbatched. The goal's reshapes, the key's fold and the result's slices are inside the program, so a
+    single query costs the host one dispatch where `plan_batch` and its slices cost three and eager ops."""
+    gp, gq, joint_goal, _ = _split_goal(robot, _as_batch_of_one(goal))
+    keys = jax.random.fold_in(key, 0)[None]
+    out = _plan_batch(robot, world, jnp.asarray(start, jnp.float32)[None], gp, gq, keys, cfg, joint_goal, False,
+                      meshes=meshes)
+    return jax.tree_util.tree_map(lambda a: a[0], out)
+
+
+_plan_single_jit = jax.jit(_plan_single, static_argnames=("cfg",))
+
+
 def compile_count() -> int:
-    """Compiled variants of the planning program so far (a jit cache-miss counter)."""
-    return _plan_batch_jit._cache_size()
+    """Compiled variants of the planning programs so far (a jit cache-miss counter): `plan_batch`'s
+    and `plan`'s."""
+    return _plan_batch_jit._cache_size() + _plan_single_jit._cache_size()
 
 
-def _split_goal(robot: Robot, goal, batch_ndim_hint=None):
-    """-> (goal_pose (B, G, n_tools, 7), goal_q (B, dof), joint_goal, batch shape). Concrete goals are
-    shaped in numpy (no dispatch per reshape for a single query), traced ones in jnp."""
-    nt = robot.n_tools
-    xp = array_module(goal)
+def _goal_shape(robot: Robot, goal):
+    """-> (batch shape, G, joint_goal) of a goal (pose, GoalSet or JointGoal), read from its shapes alone
+    (no data is copied); a malformed goal raises here, at call time."""
     if isinstance(goal, JointGoal):
-        gq = xp.asarray(goal.q, np.float32)
-        if gq.shape[-1:] != (robot.dof,):
-            raise ValueError(f"JointGoal.q must have shape (..., {robot.dof}), got {gq.shape}")
-        batch = gq.shape[:-1]
-        B = int(np.prod(batch)) if batch else 1
-        gp = np.broadcast_to(np.array([0, 0, 0, 1, 0, 0, 0], np.float32), (B, 1, nt, 7))
-        return gp, gq.reshape(B, robot.dof), True, batch
+        shape = np.shape(goal.q)
+        if shape[-1:] != (robot.dof,):
+            raise ValueError(f"JointGoal.q must have shape (..., {robot.dof}), got {shape}")
+        return shape[:-1], 1, True
+    nt = robot.n_tools
     is_set = isinstance(goal, GoalSet)
-    g = xp.asarray(goal.poses if is_set else goal, np.float32)
+    shape = np.shape(goal.poses if is_set else goal)
     tool = (7,) if nt == 1 else (nt, 7)
     core = len(tool) + int(is_set)
-    if g.ndim < core or g.shape[g.ndim - len(tool):] != tool:
+    if len(shape) < core or shape[len(shape) - len(tool):] != tool:
         raise ValueError(f"pose goal must have shape (..., {'G, ' if is_set else ''}{'' if nt == 1 else f'{nt}, '}7) "
-                         f"for {robot.name!r}, got {g.shape}; use JointGoal(q) for a joint-space goal")
-    batch = g.shape[:g.ndim - core]
+                         f"for {robot.name!r}, got {shape}; use JointGoal(q) for a joint-space goal")
+    batch = shape[:len(shape) - core]
+    return batch, (shape[len(batch)] if is_set else 1), False
+
+
+def _split_goal(robot: Robot, goal):
+    """-> (goal_pose (B, G, n_tools, 7), goal_q (B, dof), joint_goal, batch shape). Concrete goals are
+    shaped in numpy (no dispatch per reshape for a single query), traced ones in jnp."""
+    batch, G, joint_goal = _goal_shape(robot, goal)
     B = int(np.prod(batch)) if batch else 1
-    G = g.shape[len(batch)] if is_set else 1
-    return g.reshape(B, G, nt, 7), np.zeros((B, robot.dof), np.float32), False, batch
+    xp = array_module(goal)
+    if joint_goal:
+        gp = np.broadcast_to(np.array([0, 0, 0, 1, 0, 0, 0], np.float32), (B, 1, robot.n_tools, 7))
+        return gp, xp.asarray(goal.q, np.float32).reshape(B, robot.dof), True, batch
+    g = xp.asarray(goal.poses if isinstance(goal, GoalSet) else goal, np.float32)
+    return g.reshape(B, G, robot.n_tools, 7), np.zeros((B, robot.dof), np.float32), False, batch
 
 
 # one dispatch each, where eager jnp paid one per op: a single query's host time
@@ -490,13 +512,7 @@ def plan_batch(robot: Robot, world, start, goal, config: PlanConfig = PlanConfig
 def _batch_inputs(robot: Robot, world, start, goal, key, meshes=None):
     """Checked `plan_batch` inputs (shared with `plan_batch_sharded`): start (B, dof), goal poses and
     joints, whether the goal is a JointGoal, the world (a list stacked), whether it is batched, key."""
-    if meshes is not None:
-        if not isinstance(meshes, CollisionMeshes):
-            raise TypeError(f"meshes must be CollisionMeshes (load_collision_meshes(robot)), got {type(meshes).__name__}")
-        links = [robot.link_names[i] if 0 <= i < robot.n_links else None for i in meshes.part_link.array.tolist()]
-        if links != list(meshes.part_names):
-            raise ValueError(f"meshes are for links {list(meshes.part_names)}, not {robot.name!r}'s: "
-                             "load them with load_collision_meshes(robot) for this robot")
+    _check_meshes(robot, meshes)
     start = array_module(start).asarray(start, np.float32)
     robot.check_q(start)
     gp, gq, joint_goal, _ = _split_goal(robot, goal)
@@ -510,6 +526,16 @@ def _batch_inputs(robot: Robot, world, start, goal, key, meshes=None):
         raise ValueError(f"start has {B} problems but the batched world has {world.cuboid_pose.shape[0]}")
     key = _default_key() if key is None else key
     return start.reshape(B, robot.dof), gp, gq, joint_goal, world, batched_world, key
+
+
+def _check_meshes(robot: Robot, meshes) -> None:
+    if meshes is not None:
+        if not isinstance(meshes, CollisionMeshes):
+            raise TypeError(f"meshes must be CollisionMeshes (load_collision_meshes(robot)), got {type(meshes).__name__}")
+        links = [robot.link_names[i] if 0 <= i < robot.n_links else None for i in meshes.part_link.array.tolist()]
+        if links != list(meshes.part_names):
+            raise ValueError(f"meshes are for links {list(meshes.part_names)}, not {robot.name!r}'s: "
+                             "load them with load_collision_meshes(robot) for this robot")
 
 
 @functools.lru_cache(maxsize=None)
@@ -540,11 +566,18 @@ def plan(robot: Robot, world: Optional[World], start, goal, config: PlanConfig =
     >>> world = jm.load_scene("franka_table")
     >>> result = jm.plan(robot, world, robot.retract, jnp.array([0.45, 0.2, 0.4, 0, 1, 0, 0]))  # doctest: +SKIP
     """
-    start = array_module(start).asarray(start, np.float32)
-    if start.shape != (robot.dof,):
-        raise ValueError(f"start must have shape ({robot.dof},), got {start.shape}; use plan_batch for batches")
-    goal = _as_batch_of_one(goal)
-    res = plan_batch(robot, world, start[None], goal, config, key, meshes)
+    if np.shape(start) != (robot.dof,):
+        raise ValueError(f"start must have shape ({robot.dof},), got {np.shape(start)}; use plan_batch for batches")
+    if world is None or (isinstance(world, World) and world.cuboid_pose.ndim == 2):
+        _check_meshes(robot, meshes)
+        if _goal_shape(robot, goal)[0] != ():
+            raise ValueError(f"plan takes one goal; got a batch of shape {_goal_shape(robot, goal)[0]}: "
+                             "use plan_batch for batches")
+        key = _default_key() if key is None else key
+        return _plan_single_jit(robot, world, start, goal, key, config, meshes)
+    # a list of one World, or a batched World of one: plan_batch stacks and checks it
+    res = plan_batch(robot, world, array_module(start).asarray(start, np.float32)[None], _as_batch_of_one(goal),
+                     config, key, meshes)
     return _first_of_batch(res)
 
 
