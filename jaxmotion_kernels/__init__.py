@@ -14,9 +14,11 @@ from jaxmotion_kernels.self_collision import (self_collision, self_collision_dis
                                              self_collision_distance_reference, self_collision_reference)
 from jaxmotion_kernels.swept_collision import (swept_world_collision, swept_world_collision_reference,
                                                world_collision, world_collision_reference)
+from jaxmotion_kernels.world_distance import world_distance, world_distance_reference
 
 __all__ = ["KernelConfig", "DEFAULT_CONFIG", "use_kernels", "self_collision", "self_collision_reference",
            "self_collision_distance", "self_collision_distance_reference",
            "world_collision", "world_collision_reference", "swept_world_collision",
            "swept_world_collision_reference", "FKKernelConfig", "frames_and_spheres", "frames_and_spheres_reference",
-           "poses_and_spheres", "poses_and_spheres_reference", "PoseLMConfig", "pose_lm", "pose_lm_reference"]
+           "poses_and_spheres", "poses_and_spheres_reference", "PoseLMConfig", "pose_lm", "pose_lm_reference",
+           "world_distance", "world_distance_reference"]

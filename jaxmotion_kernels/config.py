@@ -55,6 +55,10 @@ class KernelConfig:
             least this many programs, so small problems (one trajopt batch) still fill the GPU.
         world_skip_far: test each obstacle's bounding sphere first and skip the exact SDF for a
             whole block when no sphere of the block is near it (a uniform branch, no divergence).
+        world_distance: `jaxmotion.costs.backend.world_distance` (the validity checks' clipped
+            sphere-world distance, `in_collision`) runs the `world_distance` kernel under
+            `impl="auto"` / `"kernel"`; False: the reference. `JAXMOTION_WORLD_DISTANCE=0` sets the
+            default config's (an A/B switch for the benchmarks).
     All block sizes and warp counts are powers of two.
     """
 
@@ -71,6 +75,7 @@ class KernelConfig:
     world_num_warps: int = 1
     world_min_programs: int = 512
     world_skip_far: bool = True
+    world_distance: bool = True
 
     def __post_init__(self):
         for name in ("self_block_b", "self_tile_block_b", "world_block", "self_num_warps",
@@ -101,7 +106,8 @@ def _env_int(name: str, default: int) -> int:
         raise ValueError(f"{name} must be an integer, got {v!r}") from None
 
 
-DEFAULT_CONFIG = KernelConfig(self_gather_max_batch=_env_int("JAXMOTION_SELF_GATHER_MAX_BATCH", 16384))
+DEFAULT_CONFIG = KernelConfig(self_gather_max_batch=_env_int("JAXMOTION_SELF_GATHER_MAX_BATCH", 16384),
+                              world_distance=_env_int("JAXMOTION_WORLD_DISTANCE", 1) != 0)
 
 
 def on_gpu() -> bool:

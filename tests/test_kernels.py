@@ -15,11 +15,13 @@ import numpy as np
 import pytest
 
 from jaxmotion.costs.backend import world_table
-from jaxmotion.world import World, WorldCapacity
+from jaxmotion.costs.collision import sphere_world_distance
+from jaxmotion.world import World, WorldCapacity, stack_worlds
 from jaxmotion_kernels import config as kcfg
 from jaxmotion_kernels.self_collision import self_collision
 from jaxmotion_kernels.swept_collision import (obstacle_table, prepare_table, swept_world_collision, table_layout,
                                                world_collision)
+from jaxmotion_kernels.world_distance import world_distance
 
 # small blocks so that a few lanes already span several programs and a partial last block
 SMALL = kcfg.KernelConfig(self_block_b=16, self_num_warps=1, self_tile_max_spheres=128,
@@ -299,6 +301,79 @@ def test_empty_world_and_batch():
     sph = _spheres(3, (2, 3, 4))
     out = world_collision(empty, sph, impl="kernel", config=SMALL)
     assert out.shape == (2, 3, 4) and not np.any(np.asarray(out))
+
+
+# --------------------------------------------------------------------------- world distance
+
+
+@pytest.fixture(scope="module")
+def distance_fns():
+    def make(impl, cfg):
+        f = lambda w, s, c: world_distance(w, s, c, impl=impl, config=cfg)  # noqa: E731
+        return jax.jit(f), jax.jit(jax.vmap(f, in_axes=(0, 0, None)))
+
+    return {"kernel": make("kernel", SMALL), "reference": make("reference", None),
+            "noskip": make("kernel", dataclasses.replace(SMALL, world_skip_far=False))}
+
+
+def test_world_distance_matches_reference(world, distance_fns):
+    """min(cap, sphere distance) on 63 lanes (a partial last block), with caps that clip most, some
+    and none of the distances; disabled spheres report min(cap, FAR_DISTANCE) as the reference."""
+    sph = _spheres(5, (9, 7))
+    full = distance_fns["reference"][0](world, sph, 1e3)
+    assert 0.1 < float(jnp.mean(full < 0)) < 0.9, "inputs should mix penetrations and clearances"
+    for cap in (0.0, 0.03, 1e3):
+        ref = distance_fns["reference"][0](world, sph, cap)
+        assert float(jnp.max(ref)) <= cap
+        for variant in ("kernel", "noskip"):
+            _close(distance_fns[variant][0](world, sph, cap), ref, 2e-6, f"distance ({variant}, cap {cap})")
+    # vmapped over stacked worlds (the planner's batched queries): the second world has its big box on
+    two = stack_worlds([world, world.set_enabled("box_off", True)])
+    sph2 = jnp.stack([sph, _spheres(6, (9, 7))])
+    ref2 = distance_fns["reference"][1](two, sph2, 0.05)
+    assert float(jnp.mean(ref2[1] < 0)) > float(jnp.mean(ref2[0] < 0))
+    _close(distance_fns["kernel"][1](two, sph2, 0.05), ref2, 2e-6, "distance under vmap")
+
+
+def test_world_distance_gradient_is_the_reference_gradient(world):
+    sph = _spheres(8, (5, 4))
+    leaves = {n: getattr(world, n) for n in ("cuboid_pose", "cylinder_radius")}
+
+    def grads(impl):
+        def f(leaves, s):
+            return jnp.sum(jnp.sin(7.0 * world_distance(world.replace(**leaves), s, 0.05, impl=impl, config=SMALL)))
+        return jax.jit(jax.grad(f, argnums=(0, 1)))(leaves, sph)
+
+    (gw_r, gs_r), (gw_k, gs_k) = grads("reference"), grads("kernel")
+    assert float(jnp.max(jnp.abs(gs_r))) > 0 and float(jnp.max(jnp.abs(gw_r["cuboid_pose"]))) > 0
+    _close(gs_k, gs_r, 1e-5, "d/d spheres")
+    for name in leaves:
+        _close(gw_k[name], gw_r[name], 1e-5, f"d/d world.{name}")
+
+
+def test_in_collision_with_the_distance_kernel_matches_reference():
+    """`in_collision` (the planner's validity check) with the kernel and a prepared table gives the
+    reference's answers on Franka configurations in a MotionBenchMaker scene, margins 0 and 2 cm."""
+    import jaxmotion as jm
+    from jaxmotion.world import read_scene
+
+    robot = jm.load_robot("franka_panda")
+    scene = read_scene("mbm_bookshelf_small_0")
+    w = scene.world
+    rng = np.random.default_rng(9)
+    lo, hi = np.asarray(robot.lower), np.asarray(robot.upper)
+    q = jnp.asarray(rng.uniform(lo, hi, (48, robot.dof)), jnp.float32)
+    table = world_table(w, "kernel")
+    spheres = jm.forward_kinematics(robot, q).spheres
+    d = np.asarray(sphere_world_distance(w, spheres))
+    for margin in (0.0, 0.02):
+        ref = jax.jit(lambda q: jm.in_collision(robot, w, q, margin, impl="reference"))(q)
+        ker = jax.jit(lambda q: jm.in_collision(robot, w, q, margin, impl="kernel", table=table))(q)
+        assert 0 < int(jnp.sum(ref)) < q.shape[0], "configurations should mix collisions and free ones"
+        # a configuration may flip only where some sphere sits within float rounding of the margin
+        flip = np.asarray(ref != ker)
+        near = np.any(np.abs(d - margin) < 1e-5, axis=-1)
+        assert not np.any(flip & ~near), f"margin {margin}: {int(flip.sum())} answers differ"
 
 
 # --------------------------------------------------------------------------- swept collision

@@ -10,6 +10,8 @@ kernel on a GPU unless `JAXMOTION_KERNELS=0`, the reference elsewhere; see
 
 from __future__ import annotations
 
+import jax.numpy as jnp
+
 from jaxmotion.costs import collision as _ref
 
 IMPLS = ("auto", "kernel", "reference")
@@ -21,15 +23,24 @@ def check_impl(impl: str) -> str:
     return impl
 
 
-def world_table(world, impl: str = "reference"):
-    """What a solver builds once outside its loop for `world_cost` / `swept_cost` (their `table`):
-    the kernels' obstacle table where `impl` resolves to the kernel (`prepare_table`), else None."""
-    if world is None or check_impl(impl) == "reference":
-        return None
+def uses_kernel(impl: str) -> bool:
+    """Whether `impl` resolves to the Pallas kernels here (see `jaxmotion_kernels.config`)."""
+    if check_impl(impl) == "reference":
+        return False
     from jaxmotion_kernels import config as kconfig
+
+    return kconfig.resolve_impl(impl) == "kernel"
+
+
+def world_table(world, impl: str = "reference"):
+    """What a solver builds once outside its loop for `world_cost` / `swept_cost` / `world_distance`
+    (their `table`): the kernels' obstacle table where `impl` resolves to the kernel
+    (`prepare_table`), else None."""
+    if world is None or not uses_kernel(impl):
+        return None
     from jaxmotion_kernels.swept_collision import prepare_table
 
-    return None if kconfig.resolve_impl(impl) == "reference" else prepare_table(world)
+    return prepare_table(world)
 
 
 def world_cost(world, spheres, activation_distance, impl: str = "reference", table=None):
@@ -52,6 +63,26 @@ def swept_cost(world, spheres_traj, dt, activation_distance, sweep_steps: int, s
 
     return swept_world_collision(world, spheres_traj, dt, activation_distance, sweep_steps, speed_metric,
                                  impl=impl, table=table)
+
+
+def uses_distance_kernel(impl: str) -> bool:
+    """Whether `world_distance` runs its kernel for `impl` (`KernelConfig.world_distance`)."""
+    from jaxmotion_kernels import config as kconfig
+
+    return uses_kernel(impl) and kconfig.DEFAULT_CONFIG.world_distance
+
+
+def world_distance(world, spheres, cap, impl: str = "auto", table=None):
+    """min(cap, `sphere_world_distance`) (..., S) of spheres (..., S, 4): for validity checks, which ask
+    only whether a distance is below a margin (`in_collision`: cap = margin). With "auto" / "kernel"
+    the Pallas kernel runs where `jaxmotion_kernels.config.resolve_impl` says (on a GPU); `table`: as in
+    `world_cost`."""
+    if not uses_distance_kernel(impl):
+        d = _ref.sphere_world_distance(world, spheres)
+        return jnp.minimum(d, jnp.asarray(cap, d.dtype))
+    from jaxmotion_kernels.world_distance import world_distance as kernel
+
+    return kernel(world, spheres, cap, impl=impl, table=table)
 
 
 def self_cost(spheres, pairs, buffer, impl: str = "reference"):

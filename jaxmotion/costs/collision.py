@@ -657,7 +657,7 @@ def self_collision_cost_autodiff(spheres, pairs, buffer=None) -> jax.Array:
 # ---- boolean queries ----
 
 def in_collision(robot, world: World, q, margin: float = 0.0, self_collision: bool = True,
-                 frames=None) -> jax.Array:
+                 frames=None, impl: str = "auto", table=None) -> jax.Array:
     """Whether configurations collide, for validation and planning.
 
     Collision with the world: some sphere's surface is closer than `margin` to an obstacle.
@@ -673,16 +673,24 @@ def in_collision(robot, world: World, q, margin: float = 0.0, self_collision: bo
         self_collision: also check the robot's self-collision pairs.
         frames: optionally `world.local_transforms()`, computed once by a caller that checks in a
             loop (XLA leaves the obstacles' quaternion -> matrix in a while loop's body).
+        impl: the world distance's implementation (`jaxmotion.costs.backend.world_distance`):
+            "auto" runs the Pallas kernel on a GPU, the reference elsewhere.
+        table: with the kernel, optionally `backend.world_table(world, impl)` built once by such a
+            caller (as `frames` for the reference).
     Returns:
         (...) bool.
     """
-    from jaxmotion.costs.backend import self_distance  # (backend imports this module)
+    from jaxmotion.costs import backend  # (backend imports this module)
     from jaxmotion.robot.kinematics import sphere_positions
 
     spheres = sphere_positions(robot, q)  # (the kernel layout then writes no link frames)
-    hit = jnp.any(sphere_world_distance(world, spheres, frames) < margin, axis=-1)
+    if backend.uses_distance_kernel(impl):  # distances clipped at the margin: only "below it" matters
+        d_world = backend.world_distance(world, spheres, margin, impl, table)
+    else:
+        d_world = sphere_world_distance(world, spheres, frames)
+    hit = jnp.any(d_world < margin, axis=-1)
     if self_collision:
-        d_self = self_distance(spheres, robot.self_collision_pairs, robot.self_collision_buffer)
+        d_self = backend.self_distance(spheres, robot.self_collision_pairs, robot.self_collision_buffer)
         hit = hit | (d_self < margin)
     return hit
 

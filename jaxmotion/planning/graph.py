@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxmotion._host import device_leaves
+from jaxmotion.costs.backend import uses_distance_kernel, world_table
 from jaxmotion.costs.collision import in_collision
 from jaxmotion.planning.graph_batch import plan_batch_core
 from jaxmotion.planning.graph_core import GraphPlannerConfig, GraphResult, plan_path_core
@@ -33,11 +34,13 @@ from jaxmotion.planning.graph_steer import resample_path
 
 def collision_free_fn(robot, world, margin=0.0, self_collision: bool = True):
     """valid_fn(q (M, dof)) -> (M,) bool: no world or self collision with clearance `margin` (m).
-    The obstacles' local frames are computed here, once, not in every loop trip that checks."""
-    frames = world.local_transforms()
+    The obstacles' local frames (or the kernel's obstacle table) are computed here, once, not in every
+    loop trip that checks."""
+    table = world_table(world, "auto") if uses_distance_kernel("auto") else None
+    frames = None if table is not None else world.local_transforms()
 
     def valid(q):
-        return ~in_collision(robot, world, q, margin, self_collision, frames)
+        return ~in_collision(robot, world, q, margin, self_collision, frames, table=table)
     return valid
 
 
