@@ -75,7 +75,9 @@ class OMPLPeer:
 
         @jax.jit
         def free(robot, world, q):  # (M, dof) -> (M,) bool
-            return ~in_collision(robot, world, q, margin_)
+            # the references: this runs on the CPU device, also on a GPU machine, where "auto" would
+            # pick the GPU kernels
+            return ~in_collision(robot, world, q, margin_, impl="reference")
 
         self._free = free
         self.world = None

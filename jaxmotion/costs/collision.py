@@ -673,8 +673,9 @@ def in_collision(robot, world: World, q, margin: float = 0.0, self_collision: bo
         self_collision: also check the robot's self-collision pairs.
         frames: optionally `world.local_transforms()`, computed once by a caller that checks in a
             loop (XLA leaves the obstacles' quaternion -> matrix in a while loop's body).
-        impl: the world distance's implementation (`jaxmotion.costs.backend.world_distance`):
-            "auto" runs the Pallas kernel on a GPU, the reference elsewhere.
+        impl: the implementation of the world and self distances (`jaxmotion.costs.backend`'s
+            `world_distance` and `self_distance`): "auto" runs the Pallas kernels on a GPU, the
+            references elsewhere; "reference" for a function jitted on the CPU of a GPU machine.
         table: with the kernel, optionally `backend.world_table(world, impl)` built once by such a
             caller (as `frames` for the reference).
     Returns:
@@ -690,7 +691,7 @@ def in_collision(robot, world: World, q, margin: float = 0.0, self_collision: bo
         d_world = sphere_world_distance(world, spheres, frames)
     hit = jnp.any(d_world < margin, axis=-1)
     if self_collision:
-        d_self = backend.self_distance(spheres, robot.self_collision_pairs, robot.self_collision_buffer)
+        d_self = backend.self_distance(spheres, robot.self_collision_pairs, robot.self_collision_buffer, impl)
         hit = hit | (d_self < margin)
     return hit
 
