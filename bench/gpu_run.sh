@@ -3,8 +3,9 @@
 # Usage (device run, after `source bench/device_prelude.sh`): bash bench/gpu_run.sh "kinematics:90" "ik:150 --x"
 # Each argument is "[VAR=value ]<module>:<seconds> [args...]" for `python -m bench.<module>`;
 # XLA_EXTRA=--one_xla_flag appends that flag to XLA_FLAGS for that module only (repeat it for more flags).
-# GPU_RUN_PARALLEL=1 starts every module at once (bench.motion_gen runs compile side by side, then time
-# one at a time: `take_turn`), each logging to its own file, appended to log.txt at the end.
+# GPU_RUN_PARALLEL=1 runs the other modules first, in turn, then starts every bench.motion_gen at once
+# (they compile side by side, then time one at a time: `take_turn`), each logging to its own file,
+# appended to log.txt at the end.
 # The device brings back only a few files, so the benchmarks write into a scratch folder and, after
 # each module, everything they wrote is packed into $OUT/results_<tag>.tgz (tag: $GPU_RUN_TAG).
 set -u
@@ -61,10 +62,16 @@ pack() {
   fi
 }
 if [ "${GPU_RUN_PARALLEL:-0}" = 1 ]; then
-  # all modules at once: they compile side by side, then (bench.motion_gen's take_turn) time one at a time
-  export JAXMOTION_BENCH_TURNS="$RAW/turns_$$:$#"
+  # the other modules first, one after another (their timings keep the machine to themselves); then
+  # every bench.motion_gen at once: they compile side by side, then (take_turn) time one at a time
+  par=()
+  for spec in "$@"; do
+    s="$spec"; while [[ "$s" =~ ^[A-Z_]+=[^\ ]+\  ]]; do s="${s#* }"; done
+    if [[ "$s" == motion_gen:* ]]; then par+=("$spec"); else run_one "$spec" "$OUT/log.txt"; pack; fi
+  done
+  export JAXMOTION_BENCH_TURNS="$RAW/turns_$$:${#par[@]}"
   i=0
-  for spec in "$@"; do i=$((i + 1)); run_one "$spec" "$OUT/log_$i.txt" & done
+  for spec in "${par[@]}"; do i=$((i + 1)); run_one "$spec" "$OUT/log_$i.txt" & done
   wait
   for f in "$OUT"/log_*.txt; do cat "$f" >> "$OUT/log.txt"; rm -f "$f"; done
   pack
