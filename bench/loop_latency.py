@@ -120,17 +120,23 @@ def _child(args) -> int:
         world = jm.load_scene("franka_table")
         s = robot.retract
         g = jm.forward_kinematics(robot, robot.retract + 0.2).tool_poses[0]
-        jax.block_until_ready(jm.plan(robot, world, s, g, cfg))
-        ret, total = [], []
-        for _ in range(7):
-            t0 = time.perf_counter()
-            r = jm.plan(robot, world, s, g, cfg)
-            t1 = time.perf_counter()
-            jax.block_until_ready(r)
-            ret.append(t1 - t0)
-            total.append(time.perf_counter() - t0)
-        out["plan host: call returns after (ms)"] = float(np.median(ret)) * 1e3
-        out["plan host: blocked total (ms)"] = float(np.median(total)) * 1e3
+        from jaxmotion.planning import motion_gen as mg
+
+        def batch_of_one(robot, world, s, g, cfg):  # `plan` up to session 40: three dispatches
+            return mg._first_of_batch(mg.plan_batch(robot, world, s[None], mg._as_batch_of_one(g), cfg))
+
+        for label, fn in (("plan host", jm.plan), ("plan_batch of one host", batch_of_one)):
+            jax.block_until_ready(fn(robot, world, s, g, cfg))
+            ret, total = [], []
+            for _ in range(7):
+                t0 = time.perf_counter()
+                r = fn(robot, world, s, g, cfg)
+                t1 = time.perf_counter()
+                jax.block_until_ready(r)
+                ret.append(t1 - t0)
+                total.append(time.perf_counter() - t0)
+            out[f"{label}: call returns after (ms)"] = float(np.median(ret)) * 1e3
+            out[f"{label}: blocked total (ms)"] = float(np.median(total)) * 1e3
     if args.ik:
         q = jax.random.uniform(jax.random.PRNGKey(1), (1, 7), minval=robot.lower, maxval=robot.upper)
         goal = jm.forward_kinematics(robot, q).tool_poses[:, 0]
@@ -201,7 +207,8 @@ def main(argv=None) -> int:
     keys = ["while_loop (dynamic trips)", "scan", "body alone"] + (["IK, 1 query (ms)", "IK success"] if args.ik else []) \
         + (["plan, 1 problem, median (ms)", "plan success"] if args.plan else []) \
         + ([f"{n}: {k} (s)" for n in ("IK with a world", "plan") for k in ("lower", "compile")] if args.compile else []) \
-        + (["plan host: call returns after (ms)", "plan host: blocked total (ms)"] if args.host else [])
+        + ([f"{w}: {k} (ms)" for w in ("plan host", "plan_batch of one host")
+            for k in ("call returns after", "blocked total")] if args.host else [])
     if args.compile and not set(args.compile.split(",")) <= {"ik", "plan"}:
         raise SystemExit(f"--compile takes a comma list of ik, plan; got {args.compile!r}")
     header = ["variant", "extra XLA flags", "device"] + [k + (" (us per trip)" if k in keys[:2] else
@@ -216,7 +223,8 @@ def main(argv=None) -> int:
              f"IKConfig, one pose) and of plan's program (default PlanConfig, no mesh check, one problem). Plan host: "
              f"jm.plan on franka_table (CPU-sized PlanConfig, one attempt, a pose goal), median of 7 warm calls of "
              f"the time until the call returns (argument shaping, key folding, dispatch, unbatching) and of the "
-             f"blocked total.")
+             f"blocked total; 'plan_batch of one': the same problem as `plan` ran it up to session 40 (plan_batch "
+             f"of one problem, then a jitted slice of its result).")
     title = "Loop overhead and one-query latency under XLA flag sets"
     rows = LiveRows(args.name, title, header, notes)
     base = os.environ.get("XLA_FLAGS", "")
