@@ -151,6 +151,27 @@ def _identity():
     return lambda acc: acc
 
 
+_N_PARAMS = {"cuboid": 3, "cylinder": 2, "capsule": 2, "sphere": 1}
+
+
+def _row_local(tab_ref, row, kind: str, x, y, z):
+    """Obstacle `row` of the table read as scalars: (world->local R (9, row-major), its SDF size
+    parameters, the points (x, y, z) in its local frame)."""
+    Rm = [tab_ref[row, 4 + k] for k in range(9)]
+    tv = [tab_ref[row, 13 + k] for k in range(3)]
+    params = [tab_ref[row, 16 + k] for k in range(_N_PARAMS[kind])]
+    local = tuple(Rm[3 * i] * x + Rm[3 * i + 1] * y + Rm[3 * i + 2] * z + tv[i] for i in range(3))
+    return Rm, params, local
+
+
+def _when_any(near, fn, acc, skip_far: bool):
+    """fn(acc) where some lane of the block is `near`, else acc: a uniform branch (`skip_far`)."""
+    if not skip_far:
+        return fn(acc)
+    any_near = jnp.max(jnp.where(near, 1, 0).astype(jnp.int32)) > 0
+    return lax.cond(any_near, fn, _identity(), acc)
+
+
 def _world_kernel(sph_ref, tab_ref, eta_ref, dt_ref, cost_ref, *grad_refs, n_total: int, T: int,
                   S: int, layout, block: int, sweep_steps: int, speed_metric: bool,
                   skip_far: bool):
@@ -198,7 +219,6 @@ def _world_kernel(sph_ref, tab_ref, eta_ref, dt_ref, cost_ref, *grad_refs, n_tot
         lim = (bound + r1 + reach) * (1.0 + _SKIP_SLACK) + _SKIP_SLACK * 1e-2
         near = active & (bound >= 0.0) & (ex * ex + ey * ey + ez * ez <= lim * lim)
         sdfg = _SDF_AND_GRAD[kind]
-        nparams = {"cuboid": 3, "cylinder": 2, "capsule": 2, "sphere": 1}[kind]
 
         def sample(px, py, pz, on, params):
             d, gx, gy, gz = sdfg(px, py, pz, *params)
@@ -210,12 +230,7 @@ def _world_kernel(sph_ref, tab_ref, eta_ref, dt_ref, cost_ref, *grad_refs, n_tot
             return p, val, (-d_p * gx, -d_p * gy, -d_p * gz, d_p, jnp.where(on, d_p + d_eta, 0.0))
 
         def hit(acc):
-            Rm = [tab_ref[row, 4 + k] for k in range(9)]
-            tv = [tab_ref[row, 13 + k] for k in range(3)]
-            params = [tab_ref[row, 16 + k] for k in range(nparams)]
-            lx = Rm[0] * x + Rm[1] * y + Rm[2] * z + tv[0]
-            ly = Rm[3] * x + Rm[4] * y + Rm[5] * z + tv[1]
-            lz = Rm[6] * x + Rm[7] * y + Rm[8] * z + tv[2]
+            Rm, params, (lx, ly, lz) = _row_local(tab_ref, row, kind, x, y, z)
             p0, total, g = sample(lx, ly, lz, near, params)
             glx, gly, glz, gr, ge = g
             if do_sweep:
@@ -244,10 +259,7 @@ def _world_kernel(sph_ref, tab_ref, eta_ref, dt_ref, cost_ref, *grad_refs, n_tot
                         acc[4] + gr, acc[5] + ge]
             return tuple(out)
 
-        if not skip_far:
-            return hit(acc)
-        any_near = jnp.max(jnp.where(near, 1, 0).astype(jnp.int32)) > 0
-        return lax.cond(any_near, hit, _identity(), acc)
+        return _when_any(near, hit, acc, skip_far)
 
     acc = tuple(zeros for _ in range(6 if with_grad else 1))
     for kind, start, count in layout:

@@ -33,10 +33,10 @@ from jaxmotion.costs import collision as _costs
 from jaxmotion.geometry import sdf as _sdf
 from jaxmotion.world.world import PRIMITIVE_TYPES, World
 from jaxmotion_kernels import config as _config
-from jaxmotion_kernels.swept_collision import _check_world, _identity, _SKIP_SLACK, obstacle_table, table_layout
+from jaxmotion_kernels.swept_collision import (_SKIP_SLACK, _check_world, _row_local, _when_any, obstacle_table,
+                                               table_layout)
 
-_SDF = {"cuboid": (_sdf.box_sdf, 3), "cylinder": (_sdf.cylinder_sdf, 2), "capsule": (_sdf.capsule_sdf, 2),
-        "sphere": (_sdf.sphere_sdf, 1)}
+_SDF = {"cuboid": _sdf.box_sdf, "cylinder": _sdf.cylinder_sdf, "capsule": _sdf.capsule_sdf, "sphere": _sdf.sphere_sdf}
 
 
 def world_distance_reference(world: World, spheres: jax.Array, cap) -> jax.Array:
@@ -62,21 +62,12 @@ def _distance_kernel(sph_ref, tab_ref, cap_ref, out_ref, *, n_total: int, layout
         # that is negative: it is never deeper than -bound inside)
         lim = (bound + r + dmin) * (1.0 + _SKIP_SLACK) + _SKIP_SLACK * 1e-2
         near = active & (bound >= 0.0) & (lim > 0.0) & (ex * ex + ey * ey + ez * ez <= lim * lim)
-        sdf, n_params = _SDF[kind]
 
         def hit(dmin):
-            Rm = [tab_ref[row, 4 + k] for k in range(9)]
-            tv = [tab_ref[row, 13 + k] for k in range(3)]
-            params = [tab_ref[row, 16 + k] for k in range(n_params)]
-            lx = Rm[0] * x + Rm[1] * y + Rm[2] * z + tv[0]
-            ly = Rm[3] * x + Rm[4] * y + Rm[5] * z + tv[1]
-            lz = Rm[6] * x + Rm[7] * y + Rm[8] * z + tv[2]
-            return jnp.where(near, jnp.minimum(dmin, sdf(lx, ly, lz, *params) - r), dmin)
+            _, params, local = _row_local(tab_ref, row, kind, x, y, z)
+            return jnp.where(near, jnp.minimum(dmin, _SDF[kind](*local, *params) - r), dmin)
 
-        if not skip_far:
-            return hit(dmin)
-        any_near = jnp.max(jnp.where(near, 1, 0).astype(jnp.int32)) > 0
-        return lax.cond(any_near, hit, _identity(), dmin)
+        return _when_any(near, hit, dmin, skip_far)
 
     dmin = jnp.full((block,), cap, dtype)
     for kind, start, count in layout:
