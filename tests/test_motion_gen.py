@@ -305,8 +305,46 @@ def test_fk_layout_choice_reaches_the_program(franka, monkeypatch):
     assert fk_layout() == "dense"  # the scope ends with the trace
 
 
+def test_plan_is_plan_batch_of_one_in_one_program(franka, table, monkeypatch):
+    """`plan`'s program hands `_plan_batch` the batch of one that `plan_batch` would (start, goal, key
+    fold_in(key, 0), attempts from 0) and unbatches its result; a list of Worlds still goes through
+    `plan_batch`. `_plan_batch` is replaced by a probe: no planning program compiles."""
+    from jaxmotion.planning import motion_gen as mg
+
+    seen = {}
+
+    def probe(robot, worlds, starts, gp, gq, keys, cfg, joint_goal, batched_world, attempts=None, meshes=None):
+        seen.update(joint_goal=joint_goal, batched_world=batched_world, attempts=attempts, world=worlds is not None)
+        return {"starts": starts, "gp": gp, "gq": gq, "keys": keys}
+
+    monkeypatch.setattr(mg, "_plan_batch", probe)
+    single = jax.jit(mg._plan_single, static_argnames=("cfg",))  # its own cache: the library's keeps real plans
+    key = jax.random.PRNGKey(5)
+    pose = np.array([0.4, 0.1, 0.5, 0.0, 1.0, 0.0, 0.0], np.float32)
+    want_keys = np.asarray(mg._problem_keys(key, 1))[0]
+    for goal, joint in ((jnp.asarray(pose), False), (jm.JointGoal(franka.retract), True)):
+        out = single(franka, table.world, franka.retract, goal, key, CFG)
+        gp, gq, _, _ = mg._split_goal(franka, mg._as_batch_of_one(jax.tree_util.tree_map(np.asarray, goal)))
+        np.testing.assert_array_equal(np.asarray(out["keys"]), want_keys)
+        np.testing.assert_array_equal(np.asarray(out["starts"]), np.asarray(franka.retract))
+        np.testing.assert_array_equal(np.asarray(out["gp"]), gp[0])
+        np.testing.assert_array_equal(np.asarray(out["gq"]), gq[0])
+        assert seen == dict(joint_goal=joint, batched_world=False, attempts=None, world=True)
+    calls = []
+    monkeypatch.setattr(mg, "_plan_single_jit", lambda *a: calls.append("single") or "single")
+    monkeypatch.setattr(mg, "plan_batch", lambda *a: calls.append("batch") or {"x": jnp.zeros((1, 2))})
+    assert jm.plan(franka, table.world, franka.retract, pose, CFG) == "single"
+    assert jm.plan(franka, None, franka.retract, pose, CFG) == "single"
+    assert jm.plan(franka, [table.world], franka.retract, pose, CFG)["x"].shape == (2,)
+    assert calls == ["single", "single", "batch"]
+
+
 def test_bad_inputs_are_clear_errors(franka, table):
     with pytest.raises(ValueError, match="start"):
         jm.plan(franka, table.world, jnp.zeros(6), jnp.zeros(7), CFG)
     with pytest.raises(ValueError, match="JointGoal"):
         jm.plan(franka, table.world, franka.retract, jnp.zeros(5), CFG)
+    with pytest.raises(ValueError, match="use plan_batch"):
+        jm.plan(franka, table.world, franka.retract, jnp.zeros((2, 7)), CFG)
+    with pytest.raises(ValueError, match="JointGoal.q"):
+        jm.plan(franka, None, franka.retract, jm.JointGoal(jnp.zeros(6)), CFG)
