@@ -130,6 +130,14 @@ def field_overrides(base, items, spec: str) -> dict:
     return kw
 
 
+def plan_via_batch(robot, world, start, goal, cfg, key=None, meshes=None):
+    """`jm.plan` as it ran up to session 40, the peer of today's single program: `plan_batch` of one
+    problem, then a jitted slice of its result (three dispatches and eager reshapes per query)."""
+    from jaxmotion.planning import motion_gen as mg
+
+    return mg._first_of_batch(mg.plan_batch(robot, world, start[None], mg._as_batch_of_one(goal), cfg, key, meshes))
+
+
 def markdown_table(header: list[str], rows: list[list]) -> list[str]:
     """The lines of a markdown table, numbers formatted by `_fmt`."""
     return (["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]

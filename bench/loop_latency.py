@@ -120,12 +120,9 @@ def _child(args) -> int:
         world = jm.load_scene("franka_table")
         s = robot.retract
         g = jm.forward_kinematics(robot, robot.retract + 0.2).tool_poses[0]
-        from jaxmotion.planning import motion_gen as mg
+        from bench._common import plan_via_batch
 
-        def batch_of_one(robot, world, s, g, cfg):  # `plan` up to session 40: three dispatches
-            return mg._first_of_batch(mg.plan_batch(robot, world, s[None], mg._as_batch_of_one(g), cfg))
-
-        for label, fn in (("plan host", jm.plan), ("plan_batch of one host", batch_of_one)):
+        for label, fn in (("plan host", jm.plan), ("plan_batch of one host", plan_via_batch)):
             jax.block_until_ready(fn(robot, world, s, g, cfg))
             ret, total = [], []
             for _ in range(7):

@@ -866,13 +866,7 @@ def main(argv=None) -> int:
 
     # ---- latency
     if "latency" in timing_modes:
-        plan_one = jm.plan
-        if args.plan_entry == "batch":
-            from jaxmotion.planning import motion_gen as mg_mod
-
-            def plan_one(robot, world, start, goal, cfg, key, meshes):  # `plan` up to session 40
-                return mg_mod._first_of_batch(mg_mod.plan_batch(robot, world, start[None], mg_mod._as_batch_of_one(goal),
-                                                                cfg, key, meshes))
+        plan_one = jm.plan if args.plan_entry == "plan" else common.plan_via_batch
         # one key per data-set position: a --problems rerun plans each problem with the full run's key
         keys = [jax.random.fold_in(jax.random.fold_in(key0, 7), p.get("position", i)) for i, p in enumerate(problems)]
         dev_starts = [jnp.asarray(s) for s in starts]

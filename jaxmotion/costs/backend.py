@@ -10,8 +10,6 @@ kernel on a GPU unless `JAXMOTION_KERNELS=0`, the reference elsewhere; see
 
 from __future__ import annotations
 
-import jax.numpy as jnp
-
 from jaxmotion.costs import collision as _ref
 
 IMPLS = ("auto", "kernel", "reference")
@@ -77,11 +75,10 @@ def world_distance(world, spheres, cap, impl: str = "auto", table=None):
     only whether a distance is below a margin (`in_collision`: cap = margin). With "auto" / "kernel"
     the Pallas kernel runs where `jaxmotion_kernels.config.resolve_impl` says (on a GPU); `table`: as in
     `world_cost`."""
-    if not uses_distance_kernel(impl):
-        d = _ref.sphere_world_distance(world, spheres)
-        return jnp.minimum(d, jnp.asarray(cap, d.dtype))
-    from jaxmotion_kernels.world_distance import world_distance as kernel
+    from jaxmotion_kernels.world_distance import world_distance as kernel, world_distance_reference
 
+    if not uses_distance_kernel(impl):
+        return world_distance_reference(world, spheres, cap)
     return kernel(world, spheres, cap, impl=impl, table=table)
 
 

@@ -570,9 +570,9 @@ def plan(robot: Robot, world: Optional[World], start, goal, config: PlanConfig =
         raise ValueError(f"start must have shape ({robot.dof},), got {np.shape(start)}; use plan_batch for batches")
     if world is None or (isinstance(world, World) and world.cuboid_pose.ndim == 2):
         _check_meshes(robot, meshes)
-        if _goal_shape(robot, goal)[0] != ():
-            raise ValueError(f"plan takes one goal; got a batch of shape {_goal_shape(robot, goal)[0]}: "
-                             "use plan_batch for batches")
+        batch = _goal_shape(robot, goal)[0]
+        if batch != ():
+            raise ValueError(f"plan takes one goal; got a batch of shape {batch}: use plan_batch for batches")
         key = _default_key() if key is None else key
         return _plan_single_jit(robot, world, start, goal, key, config, meshes)
     # a list of one World, or a batched World of one: plan_batch stacks and checks it
