@@ -24,10 +24,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -115,19 +115,6 @@ def _ompl_solve(job):
     return i, r
 
 
-def run_ompl(problems, idx, cap, workers: int, time_limit: float, cache_dir: str, quick: bool):
-    jobs = [(i, problems[i]["obstacles"], cap, problems[i]["start"], problems[i]["goal"], time_limit)
-            for i in idx]
-    import multiprocessing as mp
-
-    out = {}
-    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
-                             initializer=_ompl_init, initargs=(RESOLUTION, cache_dir, quick)) as ex:
-        for i, r in ex.map(_ompl_solve, jobs, chunksize=1):
-            out[i] = r
-    return out
-
-
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="CPU smoke run (tiny)")
@@ -140,6 +127,8 @@ def main(argv=None):
     ap.add_argument("--ompl-limit", type=int, default=None, help="OMPL: problems per scene")
     ap.add_argument("--ompl-workers", type=int, default=None)
     ap.add_argument("--ompl-time-limit", type=float, default=20.0)
+    ap.add_argument("--ompl-budget-s", type=float, default=None,
+                    help="stop OMPL this many s after it starts (the problems done by then are reported)")
     ap.add_argument("--no-cage-fix", action="store_true")
     ap.add_argument("--launches", action="store_true",
                     help="after the single queries, count the plan_path program's kernel launches (<name>_launches.md)")
@@ -332,11 +321,15 @@ def main(argv=None):
             if args.quick:
                 idx = idx[:1]
             workers = args.ompl_workers or max(1, min(len(idx), (os.cpu_count() or 2) - 2))
-            cache = os.path.join(os.environ.get("TMPDIR", "/tmp"), "jaxmotion_ompl_cache")
+            from bench.motion_gen import run_ompl_peer
+
             t0 = time.perf_counter()
-            ompl = run_ompl(problems, idx, cap, workers, args.ompl_time_limit, cache, args.quick)
-            ompl_note = (f"OMPL: {len(idx)} problems on {workers} worker processes (one thread "
-                         f"each), {time.perf_counter() - t0:.0f} s wall incl. start-up; time limit "
+            deadline = math.inf if args.ompl_budget_s is None else t0 + args.ompl_budget_s
+            ompl = run_ompl_peer(problems, idx, cap, workers, args.ompl_time_limit, deadline, args.quick)
+            ompl_note = (f"OMPL: {len(ompl)}/{len(idx)} problems done on {workers} worker processes (one thread "
+                         f"each), {time.perf_counter() - t0:.0f} s wall incl. start-up"
+                         + (f" (stopped by --ompl-budget-s {args.ompl_budget_s:g})" if len(ompl) < len(idx) else "")
+                         + "; time limit "
                          f"{args.ompl_time_limit:g} s per problem.")
         else:
             ompl_note = f"OMPL not available here ({IMPORT_ERROR}); peer rows left out."
