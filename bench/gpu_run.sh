@@ -3,6 +3,9 @@
 # Usage (device run, after `source bench/device_prelude.sh`): bash bench/gpu_run.sh "kinematics:90" "ik:150 --x"
 # Each argument is "[VAR=value ]<module>:<seconds> [args...]" for `python -m bench.<module>`;
 # XLA_EXTRA=--one_xla_flag appends that flag to XLA_FLAGS for that module only (repeat it for more flags).
+# SNAP=<dir> (relative to the repo) runs that module against the jaxmotion in <dir> (bench/snap_run.py):
+# an A/B against an earlier commit, `git archive <commit> jaxmotion jaxmotion_kernels | tar -x -C
+# .snap/<name>` (the git-ignored .snap/ then travels with `carry`).
 # GPU_RUN_PARALLEL=1 runs the other modules first, in turn, then starts every bench.motion_gen at once
 # (they compile side by side, then time one at a time: `take_turn`), each logging to its own file,
 # appended to log.txt at the end.
@@ -49,9 +52,13 @@ run_one() {
   echo "=== bench.$mod ($secs s) ${envs[*]:-} $rest $(date -u +%T)" | tee -a "$log"
   t0=$(date +%s)
   extra=""
-  for e in "${envs[@]}"; do [[ "$e" == XLA_EXTRA=* ]] && extra="$extra ${e#XLA_EXTRA=}"; done
+  local launch=(-m "bench.$mod")
+  for e in "${envs[@]}"; do
+    [[ "$e" == XLA_EXTRA=* ]] && extra="$extra ${e#XLA_EXTRA=}"
+    [[ "$e" == SNAP=* ]] && launch=(bench/snap_run.py "${e#SNAP=}" "$mod")
+  done
   # shellcheck disable=SC2086
-  env "${envs[@]}" XLA_FLAGS="${XLA_FLAGS:-} $extra" OUT="$RAW" timeout --signal=INT --kill-after=10 "$secs" python -m "bench.$mod" $rest >> "$log" 2>&1
+  env "${envs[@]}" XLA_FLAGS="${XLA_FLAGS:-} $extra" OUT="$RAW" timeout --signal=INT --kill-after=10 "$secs" python "${launch[@]}" $rest >> "$log" 2>&1
   echo "=== bench.$mod rc=$? in $(( $(date +%s) - t0 )) s" | tee -a "$log"
 }
 pack() {

@@ -162,7 +162,9 @@ def _narrow(meshes, Rp, tp, group, round_shape, cand, margin, chunk, stop_at_fir
         n, rest = jnp.divmod(idx, P * M)
         p, m = jnp.divmod(rest, M)
         h = _pair_hits(meshes, Rp, tp, group, round_shape, margin, n, p, m) & valid
-        return i + 1, hits.at[n].max(h), parts.at[p].max(h) if per_part else parts
+        # only hits update (the padding's n = 0 elsewhere: a GPU would serialise those atomics)
+        return (i + 1, hits.at[jnp.where(h, n, N)].max(h, mode="drop"),
+                parts.at[jnp.where(h, p, P)].max(h, mode="drop") if per_part else parts)
 
     def cond(c):
         i, hits, _ = c

@@ -39,6 +39,13 @@ def _norm(x):
     return jnp.sqrt(jnp.sum(jnp.square(x), axis=-1))
 
 
+def _dropped_unless(keep: jax.Array, index: jax.Array, n: int) -> jax.Array:
+    """`index` where `keep`, else n (out of bounds: a scatter with mode="drop" skips it). Masked
+    entries must not land on a real index: the thousands of unused edge slots all point at node 0,
+    and a GPU scatter serialises their atomic updates of that one address."""
+    return jnp.where(keep, index, n).astype(index.dtype)
+
+
 def bellman_ford(dist: jax.Array, src: jax.Array, dst: jax.Array, weight: jax.Array,
                  active: jax.Array, max_iters: int, unroll: int = 8) -> jax.Array:
     """Single-source shortest distances on an undirected graph, warm-started from `dist`.
@@ -53,18 +60,16 @@ def bellman_ford(dist: jax.Array, src: jax.Array, dst: jax.Array, weight: jax.Ar
       distances like `dist` (with HOP_PENALTY per edge) after convergence or max_iters iterations.
     """
     u = jnp.concatenate([src, dst])
-    v = jnp.concatenate([dst, src])
+    v = _dropped_unless(jnp.concatenate([active, active]), jnp.concatenate([dst, src]), dist.shape[0])
     w = jnp.concatenate([weight, weight]) + HOP_PENALTY
-    act = jnp.concatenate([active, active])
     if dist.ndim == 2:  # several sources relaxed together
-        w, act = w[:, None], act[:, None]
-    inf = jnp.asarray(jnp.inf, dist.dtype)
+        w = w[:, None]
 
     def body(carry):
         d, _, it = carry
         prev = d
         for _ in range(unroll):  # amortise the loop's per-iteration cost
-            prev, d = d, d.at[v].min(jnp.where(act, d[u] + w, inf))
+            prev, d = d, d.at[v].min(d[u] + w, mode="drop")
         # converged iff the trip's last relaxation changed nothing (testing the whole trip instead
         # would always cost one more trip, a host round trip and `unroll` relaxations on a GPU)
         return d, jnp.any(d < prev), it + 1
@@ -87,8 +92,8 @@ def predecessors(dist: jax.Array, src: jax.Array, dst: jax.Array, weight: jax.Ar
     act = jnp.concatenate([active, active])
     cand = dist[u] + w
     tight = act & jnp.isfinite(cand) & (cand <= dist[v]) & (v != source)
-    eid = jnp.where(tight, jnp.arange(u.shape[0], dtype=jnp.int32), -1)
-    best = jnp.full(dist.shape, -1, jnp.int32).at[v].max(eid)
+    eid = jnp.arange(u.shape[0], dtype=jnp.int32)
+    best = jnp.full(dist.shape, -1, jnp.int32).at[_dropped_unless(tight, v, dist.shape[0])].max(eid, mode="drop")
     return jnp.where(best >= 0, u[jnp.maximum(best, 0)], -1)
 
 

@@ -105,8 +105,10 @@ def check_edges(valid_fn: ValidFn, a: jax.Array, b: jax.Array, active: jax.Array
         j = t - offset[slot_edge] + j0
         s = (j.astype(a.dtype) / n[edge].astype(a.dtype))[:, None]
         ok = valid_fn(a[edge] + s * (b[edge] - a[edge]))
-        bad = jnp.where((t < total) & ~ok, j, big)
-        return first.at[edge].min(bad)
+        # slots past the packed states (and valid states) update nothing: an out-of-bounds index,
+        # dropped, not a no-op `big` on the last edge, whose atomics a GPU would serialise
+        hit = (t < total) & ~ok
+        return first.at[jnp.where(hit, edge, n_edges)].min(j, mode="drop")
 
     first = jnp.full((n_edges,), big, jnp.int32)
     if n_chunks == 1:
