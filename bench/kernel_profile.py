@@ -12,6 +12,7 @@ the host events open during the long gaps (what the host did while the device wa
     python -m bench.kernel_profile --what graph --calls 5     # plan_path, joint goals
     python -m bench.kernel_profile --what plan --calls 5      # jm.plan, pose goals, mesh check
     python -m bench.kernel_profile --what graph_batch --calls 1   # the 700 queries in one batched call
+    python -m bench.kernel_profile --what plan_batch --limit 10 --calls 2   # jm.plan_batch of 70 problems
     python -m bench.kernel_profile --what fk --batch 1000 --calls 20  # forward_kinematics
 
 Writes bench/results/kernel_profile_<what>.md (or --name).
@@ -307,12 +308,13 @@ def device_columns(fn, args) -> list:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--what", choices=["graph", "graph_batch", "plan", "fk"], default="graph")
+    ap.add_argument("--what", choices=["graph", "graph_batch", "plan", "plan_batch", "fk"], default="graph")
     ap.add_argument("--batch", type=int, default=1000, help="fk: configurations per call")
     ap.add_argument("--fk-max-groups", type=int, default=None, help="fk: the FK kernel's FKKernelConfig.max_groups")
     ap.add_argument("--calls", type=int, default=5, help="traced calls (problems: the first of each scene in turn)")
     ap.add_argument("--top", type=int, default=30)
-    ap.add_argument("--limit", type=int, default=None, help="graph_batch: problems per scene (default all 100)")
+    ap.add_argument("--limit", type=int, default=None,
+                    help="graph_batch, plan_batch: problems per scene (default all 100)")
     ap.add_argument("--lanes", type=int, default=128, help="graph_batch: plan_path_batch's lanes (0: plain vmap)")
     ap.add_argument("--name", default=None)
     args = ap.parse_args(argv)
@@ -328,7 +330,7 @@ def main(argv=None) -> int:
     # made before any call: a key built inside the timed call would add its own work and copy
     keys = [jax.random.PRNGKey(i) for i in range(2 + args.calls)]
     captured = None  # (module, name) of the jitted program a mode's public call runs
-    if args.what not in ("graph_batch", "fk"):  # one problem per call: the first of each scene in turn
+    if args.what not in ("graph_batch", "plan_batch", "fk"):  # one problem per call: the first of each scene in turn
         problems, allp = load_dataset("mbm", None, cage_fix=True)
         cap = capacity_for(allp)
         order = scenes_interleaved(problems)[:args.calls + 2]
@@ -350,6 +352,22 @@ def main(argv=None) -> int:
         run = lambda i: gmod.plan_path_batch(robot, bw, bs, bg, cfg, keys[i], lanes=lanes)  # noqa: E731
         captured = (gmod, "_plan_path_batch")
         label = f"plan_path_batch, {len(gp)} joint-goal problems in one call, lanes={lanes}"
+    elif args.what == "plan_batch":  # jm.plan_batch of the first --limit problems per scene, pose goals
+        from jaxmotion.planning import motion_gen as mg
+        from jaxmotion.world import stack_worlds
+
+        problems, allp = load_dataset("mbm", args.limit, cage_fix=True)
+        cap = capacity_for(allp)
+        bw = stack_worlds([jm.World.from_obstacles(p["obstacles"], cap) for p in problems])
+        bs = jnp.asarray([p["start"] for p in problems], jnp.float32)
+        fk = jax.jit(lambda q: jm.forward_kinematics(robot, q).tool_poses[..., 0, :])
+        bg = fk(jnp.asarray([p["goal"] for p in problems], jnp.float32))
+        meshes = jm.load_collision_meshes(robot)
+        cfg = jm.PlanConfig()
+        run = lambda i: jm.plan_batch(robot, bw, bs, bg, cfg, keys[i], meshes)  # noqa: E731
+        captured = (mg, "_plan_batch_jit")
+        label = (f"jm.plan_batch, {len(problems)} pose-goal problems in one call (and its retry calls), "
+                 "default PlanConfig, mesh check on")
     elif args.what == "fk":  # jm.forward_kinematics (link poses, tool poses, spheres), as bench.kinematics
         qs = [jax.random.uniform(jax.random.PRNGKey(i), (args.batch, robot.dof), minval=robot.lower,
                                  maxval=robot.upper) for i in range(2)]
