@@ -16,6 +16,9 @@ root = Path(__file__).resolve().parents[1]
 snap, module, rest = Path(sys.argv[1]).resolve(), sys.argv[2], sys.argv[3:]
 if not (snap / "jaxmotion" / "__init__.py").is_file():
     raise SystemExit(f"snap_run: {snap} has no jaxmotion/ package")
+for data in ("robots", "scenes"):  # the packages find their data beside them
+    if not (snap / data).exists():
+        (snap / data).symlink_to(root / data)
 sys.path[:0] = [str(snap), str(root)]
 import jaxmotion  # noqa: E402,F401  (from the snapshot)
 import jaxmotion_kernels  # noqa: E402,F401
