@@ -287,16 +287,14 @@ def _world_kernel(sph_ref, tab_ref, eta_ref, dt_ref, cost_ref, *grad_refs, n_tot
     pltriton.store(cost_ref.at[blk], jnp.where(active, cost, 0.0).astype(dtype), mask=in_range)
     if with_grad:
         (g_ref,) = grad_refs
-        # lane-major (N, K), like the sphere input: the VJP's (N, 4) sphere cotangent is then a slice
-        # and a concatenation of columns, where (K, N) rows needed an XLA transpose per solver iteration
         for k, g in enumerate(grads):
-            pltriton.store(g_ref.at[blk, jnp.int32(k)], jnp.where(active, g, 0.0).astype(dtype),
+            pltriton.store(g_ref.at[jnp.int32(k), blk], jnp.where(active, g, 0.0).astype(dtype),
                            mask=in_range)
 
 
 def _launch(spheres, table, eta, dt_b, *, layout, T: int, sweep_steps: int, speed_metric: bool,
             with_grad: bool, cfg: _config.KernelConfig, interpret: bool):
-    """spheres (N, 4) flat (lane n = (b T + t) S + s) -> cost (N,) [, grads (N, K)]."""
+    """spheres (N, 4) flat (lane n = (b T + t) S + s) -> cost (N,) [, grads (K, N)]."""
     N = spheres.shape[0]
     S = N // (dt_b.shape[0] * T)
     dtype = spheres.dtype
@@ -305,7 +303,7 @@ def _launch(spheres, table, eta, dt_b, *, layout, T: int, sweep_steps: int, spee
     n_grad = (9 if speed else 5) if with_grad else 0
     out_shape = [jax.ShapeDtypeStruct((N,), dtype)]
     if with_grad:
-        out_shape.append(jax.ShapeDtypeStruct((N, n_grad), dtype))
+        out_shape.append(jax.ShapeDtypeStruct((n_grad, N), dtype))
     kernel = functools.partial(_world_kernel, n_total=N, T=T, S=S, layout=layout, block=block,
                                sweep_steps=sweep_steps, speed_metric=speed,
                                skip_far=cfg.world_skip_far)
@@ -359,21 +357,21 @@ def _make_kernel_fn(T: int, S: int, sweep_steps: int, speed_metric: bool,
     def bwd(res, g):
         grads, dt_b, world_vjp = res
         if isinstance(g, SymbolicZero):
-            g = jnp.zeros(grads.shape[:1], grads.dtype)
-        gg = g[:, None] * grads  # (N, K)
-        d_c = gg[:, 0:3]
-        if grads.shape[1] == 9:  # speed metric: t couples to t -+ 1 through w = gg[:, 5:8]
+            g = jnp.zeros(grads.shape[1:], grads.dtype)
+        gg = g[None] * grads  # (K, N)
+        d_c = gg[0:3]
+        if grads.shape[0] == 9:  # speed metric: t couples to t -+ 1 through w = gg[5:8]
             B = dt_b.shape[0]
-            w = gg[:, 5:8].reshape(B, T, S, 3)
-            zero = jnp.zeros_like(w[:, :1])
-            from_prev = jnp.concatenate([zero, w[:, :-1]], axis=1)  # w of t-1 lands on t
-            from_next = jnp.concatenate([w[:, 1:], zero], axis=1)  # w of t+1 lands on t
-            d_c = d_c + (from_prev - from_next).reshape(-1, 3)
-            d_dt = jnp.sum(gg[:, 8].reshape(B, T * S), axis=1)
+            w = gg[5:8].reshape(3, B, T, S)
+            zero = jnp.zeros_like(w[:, :, :1])
+            from_prev = jnp.concatenate([zero, w[:, :, :-1]], axis=2)  # w of t-1 lands on t
+            from_next = jnp.concatenate([w[:, :, 1:], zero], axis=2)  # w of t+1 lands on t
+            d_c = d_c + (from_prev - from_next).reshape(3, -1)
+            d_dt = jnp.sum(gg[8].reshape(B, T * S), axis=1)
         else:
             d_dt = jnp.zeros_like(dt_b)
-        d_spheres = jnp.concatenate([d_c, gg[:, 3:4]], axis=1)
-        d_eta = jnp.sum(gg[:, 4]).astype(grads.dtype)
+        d_spheres = jnp.concatenate([d_c, gg[3:4]], axis=0).T
+        d_eta = jnp.sum(gg[4]).astype(grads.dtype)
         d_world = world_vjp(g)[0] if world_vjp is not None else None
         # None: a symbolic zero for the table (a dense zero would meet the infinite derivative of the
         # bounding radius' sqrt at an empty slot in the table's own VJP: 0 * inf = NaN)
