@@ -46,6 +46,48 @@ def hlo_sources(text: str) -> dict:
     return out
 
 
+def _instr_key(name: str, table: dict):
+    """The HLO instruction name of an op_name (the kernel-name spelling '_N' of '.N' tried too)."""
+    key = name[3:] if name.startswith("cb:") else name
+    if key in table:
+        return key
+    m = re.match(r"^(.*?)_(\d+)$", key)
+    return f"{m.group(1)}.{m.group(2)}" if m and f"{m.group(1)}.{m.group(2)}" in table else None
+
+
+def fusion_signatures(text: str, names, width: int = 160) -> list[list]:
+    """Rows [op, result shape{layout}, operand shapes{layouts}, fused root] of the fusions among `names`
+    (op_names), from an optimised HLO module's text: the layouts say which of them move data between
+    layouts (a transpose) rather than compute."""
+    from bench.plan_launches import _INSTR
+
+    lines, comps, cur = {}, {}, None
+    for line in text.splitlines():
+        c = re.match(r"^(?:ENTRY\s+)?%([\w.\-]+) \(", line)
+        if c:
+            cur = c.group(1)
+            continue
+        m = _INSTR.match(line)
+        if not m:
+            continue
+        lines[m.group(1)] = (m.group(2), m.group(3), m.group(4))
+        if line.lstrip().startswith("ROOT") and cur is not None:
+            comps[cur] = (m.group(3), m.group(2))
+    rows = []
+    for name in names:
+        key = _instr_key(name, lines)
+        if key is None or lines[key][1] != "fusion":
+            continue
+        shape, _, rest = lines[key]
+        args = rest.split("), ")[0]  # "f32[..]{..} %a, %b" (shapes printed or not, by XLA version)
+        operands = [lines[n][0] if n in lines else "?" for n in re.findall(r"%([\w.\-]+)", args)]
+        called = re.search(r"calls=%([\w.\-]+)", rest)
+        root = comps.get(called.group(1)) if called else None
+        rows.append([name, shape[:width], ", ".join(operands)[:width] or "-",
+                     f"{root[0]} -> {root[1][:width]}" if root else "?"])
+    return rows
+
+
 def device_events(trace: dict) -> list[dict]:
     """Complete ('X') events on the trace's GPU device lanes (process names with '/device:GPU')."""
     events = trace["traceEvents"] if isinstance(trace, dict) else trace
@@ -67,13 +109,8 @@ def op_name(e: dict) -> str:
 
 def _source(name: str, sources: dict):
     """(opcode, source) of an op_name, trying the kernel-name spelling of instruction names."""
-    key = name[3:] if name.startswith("cb:") else name
-    if key in sources:
-        return sources[key]
-    m = re.match(r"^(.*?)_(\d+)$", key)
-    if m and f"{m.group(1)}.{m.group(2)}" in sources:
-        return sources[f"{m.group(1)}.{m.group(2)}"]
-    return ("?", "?")
+    key = _instr_key(name, sources)
+    return sources[key] if key is not None else ("?", "?")
 
 
 def _module_events(events: list[dict], module: str) -> list[dict]:
@@ -426,6 +463,11 @@ def main(argv=None) -> int:
     ops_lines = (
         _section("ops by device time (per call)",
                  ["op", "opcode", "source (innermost jaxmotion frames)", "us per call", "runs per call", "share"], ops)
+        + _section("layouts of the top fusions (optimised HLO)",
+                   ["op", "result shape{layout}", "operands", "fused root"],
+                   fusion_signatures(text, [o[0] for o in ops]),
+                   "A fused root `copy` or `transpose`, or operands whose layout differs from the result's, "
+                   "is a layout change rather than arithmetic.")
         + _section("device idle, by the op before the gap (per call)",
                    ["op before the gap", "source", "idle us per call", "gaps per call", "largest gap (us)"], gaps)
         + _section("host events during device gaps of 200 us or more (per call)",
