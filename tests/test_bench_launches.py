@@ -1,5 +1,6 @@
 """bench.plan_launches' launch counter on compiled programs whose launches are known by construction."""
 
+import re
 import sys
 from pathlib import Path
 
@@ -88,3 +89,18 @@ def test_kernel_profile_groups_graph_kernels_by_launch():
     rows = graph_launches(events, device_events({"traceEvents": events}), [(0.0, 0.001)], 0.0, "m")
     assert rows == [["device", "command_buffer_1 (graph 7)", 2.0, 2.0, 40.0],
                     ["host", "cuGraphLaunch (CudaGraph:7)", 1.0, 40.0, 40.0]]  # the second launch is after the call
+
+
+def test_kernel_profile_fusion_layouts_name_shapes_and_roots():
+    """`fusion_signatures` reads a fusion's result, operand and fused-root shapes from compiled HLO: a
+    transpose-only program shows the transposed layout, and a non-fusion op is left out."""
+    from bench.kernel_profile import fusion_signatures
+
+    text = jax.jit(lambda x: jnp.sin(x).T * 2.0 + 1.0).lower(jnp.ones((16, 8))).compile().as_text()
+    fusions = re.findall(r"^\s*(?:ROOT\s+)?%([\w.\-]+) = [^\n]* fusion\(", text, re.M)
+    assert fusions, text
+    rows = fusion_signatures(text, ["cb:" + fusions[0].replace(".", "_")] + fusions + ["no_such_op"])
+    assert len(rows) == len(fusions) + 1  # the kernel-name spelling found too; the unknown op dropped
+    name, shape, operands, root = rows[0]
+    assert "f32[8,16]" in shape and "f32[16,8]" in operands, rows[0]
+    assert "->" in root and "f32[" in root
