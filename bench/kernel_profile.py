@@ -25,6 +25,7 @@ import collections
 import glob
 import gzip
 import json
+import os
 import re
 import sys
 import tempfile
@@ -354,6 +355,9 @@ def main(argv=None) -> int:
                     help="graph_batch, plan_batch: problems per scene (default all 100)")
     ap.add_argument("--lanes", type=int, default=128, help="graph_batch: plan_path_batch's lanes (0: plain vmap)")
     ap.add_argument("--name", default=None)
+    ap.add_argument("--save-hlo", action="store_true",
+                    help="also write the program's optimised HLO text, gzipped, as <name>_hlo.txt.gz (to $OUT on "
+                         "a device run, else bench/results): its layouts and fusions, to read off the GPU")
     args = ap.parse_args(argv)
 
     import jax
@@ -447,6 +451,14 @@ def main(argv=None) -> int:
         lower = lambda: originals[name].lower(*seen[name][0], **seen[name][1])  # noqa: E731
     text = lower().compile().as_text()
     module = re.search(r"HloModule ([\w.\-]+)", text).group(1)
+    if args.save_hlo:
+        from bench._common import RESULTS
+
+        hlo_path = Path(os.environ.get("OUT") or RESULTS) / f"{args.name or f'kernel_profile_{args.what}'}_hlo.txt.gz"
+        hlo_path.parent.mkdir(parents=True, exist_ok=True)
+        with gzip.open(hlo_path, "wt") as f:
+            f.write(text)
+        print(f"optimised HLO ({len(text) / 1e6:.1f} MB) written to {hlo_path}", flush=True)
     sources = hlo_sources(text)
 
     events, dev, calls, t0_us = trace_calls(run, range(2, 2 + args.calls))
