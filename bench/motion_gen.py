@@ -22,7 +22,9 @@ timed problems must not recompile.
 
 Peer (same run, same problems, joint goals): OMPL RRTConnect + simplify on the CPU with jaxmotion's
 sphere collision model (bench/peers/ompl_rrtconnect.py), --ompl-workers processes, --ompl-time-limit s
-per problem. cuRobo's published figures are quoted as references (not run here).
+per problem. cuRobo's published figures, and the project's own H100 run of cuRobo's benchmark
+(../shared/ANCHORS.md, 2026-12-13), are quoted as references (not run here); the mean motion time of
+pose-goal plans is compared with that run's.
 
     python -m bench.motion_gen                                  # GPU: all 700, both modes and goals
     python -m bench.motion_gen --config cpu --limit 2 --name motion_gen_cpu   # CPU subset
@@ -52,14 +54,20 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 HERE = Path(__file__).resolve().parent
 ROBOMETRICS = HERE / "data" / "robometrics" / "demo_set.yaml"
 
-# published references (not run here): (label, goal, problems, success, median ms, p98 ms)
+# references, not run here: (label, goal, problems, success (valid), success (all), median ms, p75 ms,
+# p98 ms, motion time mean s)
 PUBLISHED = [
     ("cuRobo, published (tech report arXiv:2310.17274; on the paper's GPU, not re-checked here)", "pose",
-     "800 (MBM incl. flipped box)", "98.53-99.8%", "30", "-"),
-    ("cuRobo v2, published (docs; RTX 6000 Ada)", "pose", "-", "-", "31", "81"),
+     "800 (MBM incl. flipped box)", "98.53-99.8%", "-", "30", "-", "-", "-"),
+    ("cuRobo v2, published (docs; RTX 6000 Ada)", "pose", "-", "-", "-", "31", "-", "81", "-"),
+    # ../shared/ANCHORS.md: the project's own run of cuRobo's benchmark, its settings (up to 100 attempts,
+    # joint limits widened by 0.2 rad), cage Cube1 shrunk as here; times over its successes
+    ("cuRobo v2 (a35a708), measured on an H100 80GB HBM3 on 2026-12-13 with NVIDIA's benchmark settings "
+     "(not re-run here)", "pose", "700", "-", "99.6%", "69.4", "72.3", "376", "1.50"),
 ]
+CUROBO_MOTION_TIME = 1.50  # s, mean over its successes: the H100 row above
 TARGETS = "success >= 99.5% of valid problems with 0 false successes; plan time median <= 10 ms and " \
-          "98th <= 50 ms; all 700 batched <= 1 s (H100)"
+          "98th <= 50 ms; all 700 batched <= 1 s (H100); motion time and max jerk no worse than cuRobo's"
 
 
 # ----------------------------------------------------------------------------- data
@@ -1004,8 +1012,9 @@ def main(argv=None) -> int:
                      int(ov.sum()), _pct(o_ok, ov), _pct(o_ok), "-", "-", _stat(o_t, np.mean, 1e3),
                      _stat(o_t, np.median, 1e3), _stat(o_t, _p(75), 1e3), _stat(o_t, _p(98), 1e3), "-", "- (path only)",
                      _stat(o_len, np.mean), "-", "-", "-", "-", "-", "-", "-"])
-    for label, goal_mode, probs, succ, med, p98 in PUBLISHED:
-        rows.append([label, goal_mode, probs, "-", succ, "-", "-", "-", "-", med, "-", p98] + ["-"] * (len(HEADER) - 12))
+    for label, goal_mode, probs, succ, succ_all, med, p75, p98, motion in PUBLISHED:
+        rows.append([label, goal_mode, probs, "-", succ, succ_all, "-", "-", "-", med, p75, p98, "-", motion]
+                    + ["-"] * (len(HEADER) - 14))
     sec = per_scene_lines(runs, validated)
     # targets
     sec += ["", "## Targets", "", f"Targets (for the H100 run): {TARGETS}.", ""]
@@ -1029,6 +1038,10 @@ def main(argv=None) -> int:
                 med, p98 = np.median(t) * 1e3, np.percentile(t, 98) * 1e3
                 line += (f"; median {med:.2f} ms {'<=' if med <= 10 else '>'} 10 ms, "
                          f"98th {p98:.2f} ms {'<=' if p98 <= 50 else '>'} 50 ms")
+        mt = [r["motion_time"] for r in recs if r["success"]]
+        if mt and key[1] == "pose":
+            line += (f"; motion time mean {np.mean(mt):.3f} s {'<=' if np.mean(mt) <= CUROBO_MOTION_TIME else '>'} "
+                     f"cuRobo's {CUROBO_MOTION_TIME:.2f} s (its H100 run; no cuRobo jerk figure at hand)")
         sec.append(line)
     # validation breakdown
     if validated or any("val_reasons" in r for recs in runs.values() for r in recs):
