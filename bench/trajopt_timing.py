@@ -3,7 +3,9 @@
 Each variant is a set of `TrajOptConfig` overrides on one PlanConfig (`bench.motion_gen --config`),
 run as one `plan_batch` call over the first problems of every scene, then checked by the mesh
 validator (`jaxmotion.validate`). Reports per variant: success, validated plans, motion time, max
-acceleration / jerk. The baseline variant is the peer: the timing before the change being judged.
+acceleration / jerk, and where the motion time goes (`bench.motion_time`: the endpoint and path lower
+bounds, velocity-limit use, which limit the final retime binds). The baseline variant is the peer: the
+timing before the change being judged.
 
     python -m bench.trajopt_timing --config cpu --per-scene 2 --goal joint \\
         --variant "previous=seed_timing=minimum_jerk,respace_timing=none" --variant "default=" \\
@@ -59,6 +61,7 @@ def main(argv=None) -> int:
     import numpy as np
 
     from bench._common import device_name, write_table
+    from bench.motion_time import anatomy, summary
     from bench.motion_gen import capacity_for, load_dataset, plan_config, run_validation, trajectory_metrics
     from jaxmotion.validate import FCL_AVAILABLE, world_arrays
     from jaxmotion.world import World, stack_worlds
@@ -97,23 +100,31 @@ def main(argv=None) -> int:
                     for i, t in trajs.items()]
             valid, _ = run_validation(jobs, workers, {}, math.inf)
         mt = np.asarray(res.motion_time)[ok]
+        an = summary([anatomy(np.asarray(res.coarse[i]), float(res.coarse_dt[i]), robot) for i in trajs])
         mean = lambda x: f"{np.mean(x):.3g}" if len(x) else "-"  # noqa: E731
         rows.append([name, spec.partition("=")[2] or "(config as is)",
                      f"{ok.sum()}/{n}", f"{sum(r['valid'] for r in valid.values())}/{n}" if FCL_AVAILABLE else "not run",
                      mean(mt), f"{np.median(mt):.3g}" if len(mt) else "-", mean([m["max_acc"] for m in metrics]),
-                     mean([m["max_jerk"] for m in metrics]), f"{wall:.0f}"])
+                     mean([m["max_jerk"] for m in metrics]), f"{an['endpoint_bound']:.3g}", f"{an['path_bound']:.3g}",
+                     f"{an['over_path']:.3g}", f"{an['velocity_use']:.3g}", an["binding"], f"{wall:.0f}"])
         print(rows[-1], flush=True)
     notes = (f"Measured on {device_name()}. Config: {label}, TrajOptConfig overrides per variant. "
              f"{n} MotionBenchMaker problems (the first {args.per_scene} of each scene), "
              f"{args.goal} goals, one plan_batch call per variant (key {args.seed}). Success: the planner's "
              "flag; validated: the mesh validator passes (meshes at the output dt and at 1 ms, limits, goal). "
              "Motion time, max |acceleration| (rad/s^2) and max |jerk| (rad/s^3, at the output samples) are "
-             "over successful plans. Wall time includes the variant's compile. A small sample with one key: "
+             "over successful plans. Where the motion time goes (bench/motion_time.py, means over successful plans): "
+             "endpoint bound, the least rest-to-rest time between the plan's start and end under the limits (largest "
+             "per-joint S-curve time); path bound, the plan's own path with some joint always at its velocity limit plus "
+             "two S-curve speed ramps; motion / path, the mean ratio of the two; velocity use, the mean over the motion of "
+             "max_j |qd_j| / vmax_j; binding, how many plans' final retime is tight on velocity (v), acceleration (a) or "
+             "jerk (j). Wall time includes the variant's compile. A small sample with one key: "
              "differences of one problem are noise.")
     write_table(args.name or ("trajopt_timing_cpu" if on_cpu else "trajopt_timing"),
                 "Trajectory-timing variants on MotionBenchMaker",
                 ["variant", "overrides", "success", "validated", "motion time mean (s)", "median (s)",
-                 "max acc mean", "max jerk mean", "wall (s)"], rows, notes)
+                 "max acc mean", "max jerk mean", "endpoint bound (s)", "path bound (s)", "motion / path",
+                 "velocity use", "binding", "wall (s)"], rows, notes)
     return 0
 
 
