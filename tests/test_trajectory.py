@@ -479,6 +479,36 @@ def test_respace_keeps_the_path_and_follows_the_timing():
         jm.TrajOptConfig(respace_timing="cubic")
 
 
+@pytest.mark.parametrize("norm", [np.inf, 8.0])
+def test_respace_norm_spaces_the_slowest_joints_time(norm):
+    """With norm inf, respaced knot steps take the profile's share of the path's time at the velocity
+    limits (each step's largest |dq_j| / vmax_j) on a path whose dominant joint changes: the speed
+    relative to the limits follows the profile where the L2 arc would leave it uneven. A large finite
+    p does not underflow on small steps."""
+    import jaxmotion as jm
+    from jaxmotion.planning.trajectory import _step_norm
+
+    # joint 0 moves alone, then joints 1 and 2 together: L2 and max arcs differ by sqrt(2) there
+    path = np.concatenate([np.stack([np.linspace(0, 1, 14), np.zeros(14), np.zeros(14)], -1),
+                           np.stack([np.ones(14), np.linspace(0, 1, 15)[1:], np.linspace(0, 1, 15)[1:]], -1)])
+    q = np.concatenate([np.repeat(path[:1], HOLD, 0), path, np.repeat(path[-1:], HOLD, 0)]).astype(np.float32)
+    vmax = np.ones(3, np.float32)
+    r = np.asarray(jax.jit(lambda x: respace(x, 1.0 / vmax, norm=norm))(jnp.asarray(q)))
+    core = r[HOLD:len(r) - HOLD]
+    steps = np.max(np.abs(np.diff(core, axis=0)) / vmax, -1)
+    want = np.diff(np.asarray(timing_profile(jnp.linspace(0.0, 1.0, len(core)), "trapezoid"))) * 2.0
+    tol = 1e-4 if norm == np.inf else 0.1  # p = 8: within 2^(1/8) of the max on the two-joint half
+    # every step but the one across the corner (its chord is shorter than the arc) follows the profile
+    off = np.abs(steps - want) > tol * want + 1e-4
+    assert off.sum() <= 1 and np.all(steps <= want * (1 + tol) + 1e-4)
+    l2 = np.asarray(respace(jnp.asarray(q), 1.0 / vmax))[HOLD:len(r) - HOLD]
+    assert np.max(np.abs(np.max(np.abs(np.diff(l2, axis=0)), -1) - want)) > 0.01  # the L2 arc does differ
+    x = jnp.asarray(np.full((5, 7), 1e-3, np.float32))
+    np.testing.assert_allclose(np.asarray(_step_norm(x, 32.0)), 1e-3 * 7 ** (1 / 32), rtol=1e-5)
+    with pytest.raises(ValueError, match="respace_norm"):
+        jm.TrajOptConfig(respace_norm=0.5)
+
+
 @pytest.mark.parametrize("steps,product", [(0, "auto"), (1, "auto"), (3, "dot"), (3, "reduce")])
 def test_held_derivatives_match_the_stencils_and_the_interpolant(steps, product, monkeypatch):
     """`held_derivatives` (trajopt's one matrix product) gives, for held trajectories at several dt,

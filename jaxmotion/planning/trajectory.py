@@ -75,23 +75,37 @@ def hold_ends(q, hold: int = HOLD, timing: str = "linear"):
     return _held_layout(q, (T - 1.0) * s, hold)
 
 
-def respace(q, scale, hold: int = HOLD, timing: str = "trapezoid"):
+def respace(q, scale, hold: int = HOLD, timing: str = "trapezoid", norm: float = 2.0):
     """Re-time a held trajectory (T, dof) along its own path: knots placed at the arc lengths that
     `timing` reaches at uniform times, arc length measured in time at the velocity limits
-    (sum over knot steps of |dq / vmax|, `scale` = 1 / vmax (dof,)). The path is the polyline through
-    the knots; the held ends stay. An optimised trajectory that crawls through part of its path (the
-    collision term's speed-scaled margin rewards slowness near obstacles) and hurries through the
-    rest is retimed by its fastest part; respaced, its speed follows the profile everywhere."""
+    (sum over knot steps of the `norm` (p >= 1, inf: max) of dq / vmax over the joints, `scale` = 1 /
+    vmax (dof,)): with inf, the time of a step with its slowest joint at its limit, so the
+    respaced knots keep some joint equally close to its limit everywhere; 2 (the default) spreads
+    the speed of combined joint motion evenly instead. The path is the polyline through the knots;
+    the held ends stay. An optimised trajectory that crawls through part of its path (the collision
+    term's speed-scaled margin rewards slowness near obstacles) and hurries through the rest is
+    retimed by its fastest part; respaced, its speed follows the profile everywhere."""
     T = q.shape[0]
     m = T - 2 * hold
     core = q[hold:T - hold]  # the moving knots, ends included
-    step = jnp.sqrt(jnp.sum(((core[1:] - core[:-1]) * scale) ** 2, -1) + 1e-24)  # (m-1,)
+    step = _step_norm(jnp.abs((core[1:] - core[:-1]) * scale), norm)  # (m-1,)
     arc = jnp.concatenate([jnp.zeros((1,), q.dtype), jnp.cumsum(step)])
     target = timing_profile(jnp.linspace(0.0, 1.0, m, dtype=q.dtype), timing) * arc[-1]
     # unrolled binary search: no while loop (5 launches a trip on a GPU)
     j = jnp.clip(jnp.searchsorted(arc, target, side="right", method="scan_unrolled") - 1, 0, m - 2)
     f = jnp.clip((target - arc[j]) / step[j], 0.0, 1.0)
     return _held_layout(core, j + f, hold)
+
+
+def _step_norm(x, p: float):
+    """The p-norm over the last axis of non-negative x, > 0 (inf: max). Scaled by the largest entry
+    first, so large p does not underflow in float32."""
+    if p == 2.0:
+        return jnp.sqrt(jnp.sum(x * x, -1) + 1e-24)
+    top = jnp.max(x, -1) + 1e-12
+    if p == float("inf"):
+        return top
+    return top * jnp.sum((x / top[..., None]) ** p, -1) ** (1.0 / p)
 
 
 def held(q, start, end, hold: int = HOLD):

@@ -116,6 +116,9 @@ class TrajOptConfig:
     # collision margin made it slow, which then set the whole motion's dt.
     # bench/results/trajopt_timing_cpu.md has the CPU comparison behind both defaults
     respace_timing: str = "trapezoid"
+    # the joint norm of `respace`'s arc length (2, or any p >= 1; inf: the largest joint step per
+    # velocity limit, the time the step takes at the limits)
+    respace_norm: float = 2.0
     # first stage whose cost bounds the interpolant's acceleration and jerk (`trajectory_cost`). In
     # stage 0, whose dt is far below the limits, they also reshape the path into a faster one: 14
     # MotionBenchMaker joint goals on the CPU config, motion time 5.69 -> 4.21 s at 11/14 either way
@@ -132,6 +135,8 @@ class TrajOptConfig:
             raise ValueError(f"seed_timing must be one of {SEED_TIMINGS}, got {self.seed_timing!r}")
         if self.respace_timing not in SEED_TIMINGS + ("none",):
             raise ValueError(f"respace_timing must be 'none' or one of {SEED_TIMINGS}, got {self.respace_timing!r}")
+        if not self.respace_norm >= 1.0:
+            raise ValueError(f"respace_norm must be >= 1 (or inf), got {self.respace_norm!r}")
         if self.check_steps < 1:
             raise ValueError(f"check_steps must be >= 1, got {self.check_steps}")
         if self.refine_iterations is not None and (not isinstance(self.refine_iterations, int)
@@ -403,7 +408,7 @@ def trajopt_stage(robot: Robot, world: Optional[World], start, traj, dt, goal_po
     traj = optimised = _optimize_seeds(traj, dt, robot, world, start, goal_pose, goal_q, cfg, joint_goal, cfg.lbfgs,
                                        jax.random.fold_in(key, i), interp_bounds, jnp.where(i >= 1, 1.0, 0.0), clearance)
     if cfg.respace_timing != "none" and cfg.stages > 1:
-        spaced = jax.vmap(lambda x: respace(x, 1.0 / vmax, timing=cfg.respace_timing))(traj)
+        spaced = jax.vmap(lambda x: respace(x, 1.0 / vmax, timing=cfg.respace_timing, norm=cfg.respace_norm))(traj)
         traj = jnp.where(i < cfg.stages - 1, spaced, traj)
     # retimed on the interpolant (what finish_trajectories retimes too), not the waypoint stencils,
     # which miss its braking into a held end
