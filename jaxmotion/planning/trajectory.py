@@ -100,7 +100,7 @@ def respace(q, scale, hold: int = HOLD, timing: str = "trapezoid", norm: float =
 def _step_norm(x, p: float):
     """The p-norm over the last axis of non-negative x, > 0 (inf: max). Scaled by the largest entry
     first, so large p does not underflow in float32."""
-    if p == 2.0:
+    if p == 2.0:  # the default: the arithmetic respace had before the norm was a choice
         return jnp.sqrt(jnp.sum(x * x, -1) + 1e-24)
     top = jnp.max(x, -1) + 1e-12
     if p == float("inf"):
